@@ -1,0 +1,3 @@
+"""jaxfml: on-the-fly active flow control via flow map learning, in JAX."""
+
+__version__ = "0.1.0"

@@ -1,0 +1,167 @@
+"""Frozen, validated configuration of the cylinder-with-jets flow solver.
+
+All physical quantities are in units of U_inf = 1, D = 1, rho = 1 (nu = 1/Re). The
+config is hashable and static under ``jit``; the Reynolds number and the jet control
+are traced arguments of the step function, never fields here.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+
+QOI_DT = 0.1
+"""The quantity-of-interest (data, surrogate and control) interval Delta t."""
+
+
+class ConfigError(ValueError):
+    """A configuration or argument that the solver refuses before compiling anything."""
+
+
+@dataclasses.dataclass(frozen=True)
+class CylinderConfig:
+    """Cylinder in a rectangular domain, inflow (1, 0) at left, far field (1, 0) at top and
+    bottom (``"freestream"``) or no-slip walls with a parabolic inflow (``"channel"``), and
+    a convective outflow at right.
+
+    Attributes:
+      cells_per_d: uniform cells per cylinder diameter (h = 1 / cells_per_d).
+      x_range, y_range: physical domain.
+      center: cylinder centre; diameter is 1.
+      geometry: ``"freestream"`` (the paper's) or ``"channel"`` (Rabault et al. 2019).
+      q_max: jet flux per unit control, Q_j = q_max u U_inf D (DESIGN.md decision 2).
+      jet_width_deg: opening omega of each jet (degrees).
+      jet_angles_deg: centres theta0 of the top (+Q) and bottom (-Q) jets.
+      cfl: target Courant number |u|_max dt / h with |u|_max = ``u_ref``.
+      u_ref: velocity bound used to choose dt (the peak speed near the cylinder).
+      re_min, re_max: Reynolds numbers this config accepts.
+      min_cells_per_bl: required cells across D / sqrt(Re_max), the laminar boundary-layer
+        scale; guards against a grid too coarse for the Reynolds number.
+    """
+
+    cells_per_d: int = 20
+    x_range: tuple[float, float] = (-10.0, 20.0)
+    y_range: tuple[float, float] = (-10.0, 10.0)
+    center: tuple[float, float] = (0.0, 0.0)
+    geometry: str = "freestream"
+    q_max: float = 0.06
+    jet_width_deg: float = 18.0
+    jet_angles_deg: tuple[float, float] = (90.0, 270.0)
+    cfl: float = 0.5
+    u_ref: float = 2.0
+    re_min: float = 100.0
+    re_max: float = 1000.0
+    min_cells_per_bl: float = 0.6
+
+    def __post_init__(self):
+        validate_config(self)
+
+    @property
+    def h(self) -> float:
+        return 1.0 / self.cells_per_d
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """Cells (nx, ny)."""
+        nx = round((self.x_range[1] - self.x_range[0]) * self.cells_per_d)
+        ny = round((self.y_range[1] - self.y_range[0]) * self.cells_per_d)
+        return nx, ny
+
+    @property
+    def substeps(self) -> int:
+        """Solver steps per QoI interval: the smallest n with u_ref (0.1/n) / h <= cfl."""
+        return max(1, math.ceil(QOI_DT * self.u_ref / (self.cfl * self.h) - 1e-9))
+
+    @property
+    def dt(self) -> float:
+        """Solver time step; divides 0.1 exactly by construction."""
+        return QOI_DT / self.substeps
+
+    def key(self) -> str:
+        """Short stable hash of every field (names cached states and data files)."""
+        blob = json.dumps(dataclasses.asdict(self), sort_keys=True)
+        return hashlib.sha256(blob.encode()).hexdigest()[:12]
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "CylinderConfig":
+        fields = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - fields
+        if unknown:
+            raise ConfigError(f"unknown CylinderConfig fields: {sorted(unknown)}")
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+
+
+def min_cells_per_d(re: float, cells_per_bl: float = 0.6) -> float:
+    """Cells per diameter needed to put ``cells_per_bl`` cells across D / sqrt(Re)."""
+    return cells_per_bl * math.sqrt(re)
+
+
+def validate_config(cfg: CylinderConfig) -> None:
+    """Raises :class:`ConfigError` with a readable message for an unusable config."""
+    if cfg.geometry not in ("freestream", "channel"):
+        raise ConfigError(f"geometry must be 'freestream' or 'channel', got {cfg.geometry!r}")
+    if not isinstance(cfg.cells_per_d, int) or cfg.cells_per_d < 4:
+        raise ConfigError(f"cells_per_d must be an integer >= 4, got {cfg.cells_per_d!r}")
+    (x0, x1), (y0, y1) = cfg.x_range, cfg.y_range
+    if not (x0 < cfg.center[0] - 1 and x1 > cfg.center[0] + 1 and
+            y0 < cfg.center[1] - 1 and y1 > cfg.center[1] + 1):
+        raise ConfigError("the cylinder must lie at least one diameter inside the domain")
+    nx, ny = cfg.shape
+    for name, n, length in (("x", nx, x1 - x0), ("y", ny, y1 - y0)):
+        if abs(n / cfg.cells_per_d - length) > 1e-9:
+            raise ConfigError(f"{name}-extent {length} is not a whole number of cells "
+                              f"at {cfg.cells_per_d} cells per diameter")
+        if n % 2:
+            raise ConfigError(f"{name} must have an even number of cells (got {n}): the "
+                              "DCT pressure solve uses even lengths")
+    if not (0.0 < cfg.cfl <= 1.0):
+        raise ConfigError(f"cfl must be in (0, 1], got {cfg.cfl}")
+    if not (0.0 <= cfg.q_max <= 0.5):
+        raise ConfigError(f"q_max must be in [0, 0.5], got {cfg.q_max}")
+    if not (0.0 < cfg.jet_width_deg < 90.0):
+        raise ConfigError(f"jet_width_deg must be in (0, 90), got {cfg.jet_width_deg}")
+    top, bottom = cfg.jet_angles_deg
+    half = 0.5 * cfg.jet_width_deg
+    if not (half < top and top + half < bottom - half and bottom + half < 360.0):
+        raise ConfigError("jet_angles_deg must be (top, bottom) with non-overlapping openings "
+                          f"inside (0, 360) degrees, got {cfg.jet_angles_deg}")
+    if not (0.0 < cfg.re_min <= cfg.re_max) or not all(map(math.isfinite, (cfg.re_min, cfg.re_max))):
+        raise ConfigError(f"need 0 < re_min <= re_max, got {cfg.re_min}, {cfg.re_max}")
+    need = min_cells_per_d(cfg.re_max, cfg.min_cells_per_bl)
+    if cfg.cells_per_d < need:
+        raise ConfigError(
+            f"resolution too coarse for Re = {cfg.re_max:g}: {cfg.cells_per_d} cells per "
+            f"diameter, need at least {math.ceil(need)} ({cfg.min_cells_per_bl} cells across "
+            "D/sqrt(Re)); raise cells_per_d or lower re_max")
+    # Explicit diffusion limit of SSP-RK3 (stable for dt nu 8/h^2 <= 2.5, margin 2).
+    if cfg.dt * 8.0 / (cfg.re_min * cfg.h**2) > 1.25:
+        raise ConfigError(f"dt = {cfg.dt:g} breaks the explicit diffusion limit at Re = "
+                          f"{cfg.re_min:g}; raise re_min or lower cfl")
+
+
+def check_re(re, cfg: CylinderConfig) -> None:
+    """Host-side check of concrete Reynolds numbers (scalar or array) against ``cfg``."""
+    import numpy as np
+
+    arr = np.asarray(re, dtype=float)
+    if not np.all(np.isfinite(arr)) or np.any(arr <= 0):
+        raise ConfigError(f"Reynolds number must be finite and > 0, got {arr}")
+    if np.any(arr < cfg.re_min - 1e-6) or np.any(arr > cfg.re_max + 1e-6):
+        raise ConfigError(f"Reynolds number {arr} outside this config's range "
+                          f"[{cfg.re_min:g}, {cfg.re_max:g}]")
+
+
+def check_control(u) -> None:
+    """Host-side check of concrete jet controls: finite and |u| <= 1."""
+    import numpy as np
+
+    arr = np.asarray(u, dtype=float)
+    if not np.all(np.isfinite(arr)):
+        raise ConfigError("jet control contains NaN or inf")
+    if np.any(np.abs(arr) > 1.0 + 1e-6):
+        raise ConfigError(f"jet control must satisfy |u| <= 1, got max |u| = {np.abs(arr).max():g}")

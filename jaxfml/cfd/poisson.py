@@ -1,0 +1,92 @@
+"""Pressure Poisson solve with homogeneous Neumann conditions on a uniform grid.
+
+jax-cfd's pressure solvers either assume periodic axes (FFT) or fall back to dense
+eigendecompositions on every axis when any axis is non-periodic, which costs ~10x more
+at our sizes. The cell-centred 5-point Neumann Laplacian is diagonalised exactly by the
+DCT-II on each axis, and ``jax.scipy.fft.dct`` is slow on CPU, so the DCT-II and its
+exact inverse are written here on top of a complex FFT with Makhoul's reordering
+(J. Makhoul, IEEE Trans. ASSP 28, 1980).
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import jax.numpy as jnp
+import numpy as np
+
+
+def _move(x: jnp.ndarray, axis: int) -> jnp.ndarray:
+    return jnp.moveaxis(x, axis, -1)
+
+
+def _twiddle(n: int, sign: float, dtype) -> jnp.ndarray:
+    k = np.arange(n // 2 + 1)
+    cdtype = jnp.complex64 if dtype == jnp.float32 else jnp.complex128
+    return jnp.asarray(np.exp(sign * 0.5j * np.pi * k / n), dtype=cdtype)
+
+
+def dct2(x: jnp.ndarray, axis: int) -> jnp.ndarray:
+    """Unnormalised DCT-II along ``axis``: X_k = 2 sum_n x_n cos(pi k (2n+1) / (2N)).
+
+    Makhoul: v = (x_0, x_2, ..., x_3, x_1), V = FFT(v), X_k = 2 Re(W^k V_k) with
+    W = exp(-i pi / (2N)); the upper half follows from V's Hermitian symmetry as
+    X_{N-m} = -2 Im(W^m V_m), so a real FFT of length N suffices.
+
+    Args:
+      x: real array whose ``axis`` has even length N.
+      axis: axis to transform.
+
+    Returns:
+      Real array of the same shape.
+    """
+    y = _move(x, axis)
+    n = y.shape[-1]
+    v = jnp.concatenate([y[..., ::2], y[..., 1::2][..., ::-1]], axis=-1)
+    z = jnp.fft.rfft(v, axis=-1) * _twiddle(n, -1.0, x.dtype)
+    out = jnp.concatenate([2.0 * jnp.real(z), -2.0 * jnp.imag(z[..., 1:(n + 1) // 2][..., ::-1])],
+                          axis=-1)
+    return jnp.moveaxis(out.astype(x.dtype), -1, axis)
+
+
+def idct2(coef: jnp.ndarray, axis: int) -> jnp.ndarray:
+    """Exact inverse of :func:`dct2` along ``axis`` (even length): V_k = W^-k (X_k - i X_{N-k}) / 2."""
+    y = _move(coef, axis)
+    n = y.shape[-1]
+    upper = jnp.concatenate([jnp.zeros_like(y[..., :1]), y[..., : n // 2 - 1 : -1]], axis=-1)
+    spec = 0.5 * _twiddle(n, 1.0, coef.dtype) * (y[..., : n // 2 + 1] - 1j * upper)
+    v = jnp.fft.irfft(spec, n=n, axis=-1)
+    x = jnp.stack([v[..., : n // 2], v[..., n // 2 :][..., ::-1]], axis=-1).reshape(y.shape)
+    return jnp.moveaxis(x.astype(coef.dtype), -1, axis)
+
+
+def neumann_eigenvalues(n: int, h: float) -> np.ndarray:
+    """Eigenvalues of the 1-D cell-centred Neumann Laplacian, -(4/h^2) sin^2(pi k/(2n))."""
+    k = np.arange(n)
+    return -(4.0 / h**2) * np.sin(0.5 * np.pi * k / n) ** 2
+
+
+def make_neumann_solver(shape: tuple[int, int], step: tuple[float, float],
+                        dtype=jnp.float32) -> Callable[[jnp.ndarray], jnp.ndarray]:
+    """Returns ``solve(rhs) -> phi`` for lap(phi) = rhs, d(phi)/dn = 0, mean(phi) = 0.
+
+    Args:
+      shape: cells (nx, ny).
+      step: cell sizes (hx, hy).
+      dtype: floating dtype of rhs.
+
+    The right-hand side must have zero sum (the compatibility condition); its mean is
+    removed, which projects out round-off.
+    """
+    lam = (neumann_eigenvalues(shape[0], step[0])[:, None]
+           + neumann_eigenvalues(shape[1], step[1])[None, :])
+    lam[0, 0] = 1.0
+    inv = 1.0 / lam
+    inv[0, 0] = 0.0
+    inv = jnp.asarray(inv, dtype=dtype)
+
+    def solve(rhs: jnp.ndarray) -> jnp.ndarray:
+        coef = dct2(dct2(rhs, 0), 1) * inv
+        return idct2(idct2(coef, 1), 0)
+
+    return solve

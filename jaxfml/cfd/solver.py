@@ -1,0 +1,304 @@
+"""Immersed-boundary Navier-Stokes solver for the cylinder with two synthetic jets.
+
+Discretisation (uniform staggered MAC grid, jax-cfd layout: u at offset (1, 1/2), v at
+(1/2, 1), p at (1/2, 1/2)):
+
+* Convection in flux form, face values by QUICK (Leonard 1979), advecting velocities by
+  linear interpolation; diffusion by the 5-point Laplacian. Both explicit.
+* Time: three-stage SSP-RK3 (Shu & Osher 1988); each stage is an incremental projection
+  u* = a u^n + b (u_k + dt (N(u_k) + nu lap u_k - grad p)), direct forcing u** = u* +
+  chi (u_s - u*) on faces inside the body, then lap(phi) = div(u**) / (b dt), u = u** -
+  b dt grad(phi), p <- p + phi.
+* Boundaries (written here because jax-cfd 0.2.1 has no inflow/outflow and its
+  advection is periodic-only): inflow u = U_in(y), v = 0; far field u = 1, v = 0
+  (``freestream``) or no-slip walls (``channel``); convective outflow
+  du/dt + U_c du/dx = 0 with U_c = 1, shifted uniformly so that the outflow flux equals
+  the inflow flux (an outflow condition equivalent to the paper's d(u)/dx = 0 for the
+  mean flow that lets vortices leave without reflection). Pressure is Neumann everywhere
+  and solved by DCT (:mod:`jaxfml.cfd.poisson`).
+* Forces by momentum exchange (DESIGN.md decision 4): the force of the fluid on the body is
+  F = dM_b/dt - I/dt + Phi, with I the impulse the direct forcing gives the fluid over the
+  step (RK3 weights 1/6, 2/3, 1 on the stage corrections), M_b the momentum held on the
+  faces inside the body and Phi the momentum flux the jets carry out of it. C_D = 2 F_x,
+  C_L = 2 F_y.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax_cfd.base import grids
+
+from jaxfml.cfd import body as body_lib
+from jaxfml.cfd.config import QOI_DT, CylinderConfig
+from jaxfml.cfd.poisson import make_neumann_solver
+
+RK3_STAGES = ((0.0, 1.0), (0.75, 0.25), (1.0 / 3.0, 2.0 / 3.0))
+"""SSP-RK3 as (a, b): u_{k+1} = a u^n + b (u_k + dt L(u_k))."""
+RK3_IMPULSE_WEIGHTS = (1.0 / 6.0, 2.0 / 3.0, 1.0)
+"""Weight with which each stage's forcing correction reaches u^{n+1}."""
+OUTFLOW_SPEED = 1.0
+
+
+class FlowState(NamedTuple):
+    """Flow state; jax-cfd GridArrays carry the staggered offsets and the grid.
+
+    Attributes:
+      u: x-velocity on x-faces, data [nx, ny]; column nx-1 is the outflow boundary.
+      v: y-velocity on y-faces, data [nx, ny]; row ny-1 is the top boundary (v = 0).
+      p: pressure at cell centres, data [nx, ny].
+      time: simulated time, scalar.
+    """
+
+    u: grids.GridArray
+    v: grids.GridArray
+    p: grids.GridArray
+    time: jnp.ndarray
+
+
+class StepInfo(NamedTuple):
+    """Per-step diagnostics.
+
+    Attributes:
+      force: [2] force of the fluid on the cylinder (f_x, f_y).
+      max_div: max |div u| over the cells after the last projection.
+      cfl: max(|u| + |v|) dt / h.
+    """
+
+    force: jnp.ndarray
+    max_div: jnp.ndarray
+    cfl: jnp.ndarray
+
+
+class Sample(NamedTuple):
+    """QoI sample at the end of a 0.1 interval.
+
+    Attributes:
+      cd, cl: drag and lift coefficients 2 f_x, 2 f_y.
+      max_div: max over the interval's steps of max |div u|.
+      cfl: max over the interval's steps of the Courant number.
+      finite: whether the state stayed finite.
+    """
+
+    cd: jnp.ndarray
+    cl: jnp.ndarray
+    max_div: jnp.ndarray
+    cfl: jnp.ndarray
+    finite: jnp.ndarray
+
+
+def make_grid(cfg: CylinderConfig) -> grids.Grid:
+    """The jax-cfd grid of the physical domain."""
+    return grids.Grid(cfg.shape, domain=(tuple(cfg.x_range), tuple(cfg.y_range)))
+
+
+def inflow_profile(cfg: CylinderConfig) -> np.ndarray:
+    """Inflow u at the cell centres of the left boundary, [ny]; mean 1 in both geometries."""
+    ny = cfg.shape[1]
+    y0, y1 = cfg.y_range
+    yc = y0 + (np.arange(ny) + 0.5) * cfg.h
+    if cfg.geometry == "channel":
+        s = (yc - y0) / (y1 - y0)
+        return (6.0 * s * (1.0 - s)).astype(np.float32)
+    return np.ones(ny, np.float32)
+
+
+def initial_state(cfg: CylinderConfig, perturb: float = 0.0) -> FlowState:
+    """Sudden start: u = (1, 0) (channel: the inflow profile) everywhere.
+
+    Args:
+      cfg: solver config.
+      perturb: amplitude of a v-velocity blob exp(-((x - 1.5)^2 + y^2) / 0.25) placed
+        behind the cylinder to trigger shedding sooner (DESIGN.md decision 6); the first
+        projection removes its divergence.
+    """
+    grid = make_grid(cfg)
+    nx, ny = cfg.shape
+    u = np.broadcast_to(inflow_profile(cfg)[None, :], (nx, ny)).copy()
+    (_, _), (xv, yv), _ = body_lib.face_coordinates(cfg)
+    v = (perturb * np.exp(-((xv - 1.5) ** 2 + yv**2) / 0.25)).astype(np.float32)
+    v[:, -1] = 0.0
+    arr = lambda d, off: grids.GridArray(jnp.asarray(d, jnp.float32), off, grid)
+    return FlowState(arr(u, (1.0, 0.5)), arr(v, (0.5, 1.0)),
+                     arr(np.zeros((nx, ny), np.float32), (0.5, 0.5)), jnp.float32(0.0))
+
+
+def _quick(m1, c0, p1, p2, vel):
+    """QUICK value at the face between cells c0 and p1 given advecting velocity ``vel``."""
+    pos = 0.75 * c0 + 0.375 * p1 - 0.125 * m1
+    neg = 0.75 * p1 + 0.375 * c0 - 0.125 * p2
+    return jnp.where(vel >= 0, pos, neg)
+
+
+class _Ops(NamedTuple):
+    rhs: Callable
+    divergence: Callable
+    grad: Callable
+
+
+def _make_ops(cfg: CylinderConfig) -> _Ops:
+    """Builds the spatial operators for ``cfg``'s boundaries (pure functions of arrays)."""
+    nx, ny = cfg.shape
+    h = cfg.h
+    u_in = jnp.asarray(inflow_profile(cfg))
+    wall_u = 0.0 if cfg.geometry == "channel" else 1.0
+
+    def pad_u(u):
+        """[nx+5, ny+4]: x-face f at index f+3 (f = -1 is the inlet), y-cell j at j+2."""
+        left = jnp.broadcast_to(u_in[None, :], (3, ny))
+        right = jnp.broadcast_to(u[-1:, :], (2, ny))
+        ux = jnp.concatenate([left, u, right], axis=0)
+        bot = 2.0 * wall_u - ux[:, 1::-1]
+        top = 2.0 * wall_u - ux[:, :-3:-1]
+        return jnp.concatenate([bot, ux, top], axis=1)
+
+    def pad_v(v):
+        """[nx+4, ny+5]: x-cell i at index i+2, y-face k at k+3 (k = -1 the bottom wall)."""
+        vy = jnp.concatenate([-v[:, 1::-1], jnp.zeros((nx, 1), v.dtype), v,
+                              -v[:, -2:-4:-1]], axis=1)
+        return jnp.concatenate([-vy[1::-1, :], vy, vy[-1:, :], vy[-1:, :]], axis=0)
+
+    def rhs(u, v, nu):
+        """Convection + diffusion tendencies (du/dt, dv/dt), each [nx, ny]."""
+        up, vp = pad_u(u), pad_v(v)
+        # u momentum: x-fluxes at cell centres c = 0..nx-1.
+        a = up[:, 2:-2]
+        vel = 0.5 * (a[2:nx + 2] + a[3:nx + 3])
+        fx = vel * _quick(a[1:nx + 1], a[2:nx + 2], a[3:nx + 3], a[4:nx + 4], vel)
+        # y-fluxes at corners (face i, node j), j = 0..ny.
+        vc = 0.5 * (vp[2:nx + 2, 2:ny + 3] + vp[3:nx + 3, 2:ny + 3])
+        b = up[3:nx + 3]
+        fy = vc * _quick(b[:, 0:ny + 1], b[:, 1:ny + 2], b[:, 2:ny + 3], b[:, 3:ny + 4], vc)
+        conv_u = -(jnp.diff(fx, axis=0, append=fx[-1:]) + jnp.diff(fy, axis=1)) / h
+        c = up[3:nx + 3, 2:ny + 2]
+        lap_u = (up[4:nx + 4, 2:ny + 2] + up[2:nx + 2, 2:ny + 2] + up[3:nx + 3, 3:ny + 3]
+                 + up[3:nx + 3, 1:ny + 1] - 4.0 * c) / h**2
+        # v momentum: y-fluxes at cell centres c = 0..ny-1.
+        d = vp[2:nx + 2]
+        vel = 0.5 * (d[:, 2:ny + 2] + d[:, 3:ny + 3])
+        gy = vel * _quick(d[:, 1:ny + 1], d[:, 2:ny + 2], d[:, 3:ny + 3], d[:, 4:ny + 4], vel)
+        # x-fluxes at corners (node i, face k), i = 0..nx.
+        uc = 0.5 * (up[2:nx + 3, 2:ny + 2] + up[2:nx + 3, 3:ny + 3])
+        e = vp[:, 3:ny + 3]
+        gx = uc * _quick(e[0:nx + 1], e[1:nx + 2], e[2:nx + 3], e[3:nx + 4], uc)
+        conv_v = -(jnp.diff(gx, axis=0) + jnp.diff(gy, axis=1, append=gy[:, -1:])) / h
+        c = vp[2:nx + 2, 3:ny + 3]
+        lap_v = (vp[3:nx + 3, 3:ny + 3] + vp[1:nx + 1, 3:ny + 3] + vp[2:nx + 2, 4:ny + 4]
+                 + vp[2:nx + 2, 2:ny + 2] - 4.0 * c) / h**2
+        return conv_u + nu * lap_u, conv_v + nu * lap_v
+
+    def divergence(u, v):
+        """Cell divergence [nx, ny] with the inlet flux and the bottom wall included."""
+        uw = jnp.concatenate([u_in[None, :], u[:-1]], axis=0)
+        vs = jnp.concatenate([jnp.zeros((nx, 1), v.dtype), v[:, :-1]], axis=1)
+        return (u - uw + v - vs) / h
+
+    def grad(p):
+        """Pressure gradient on the interior faces; zero on boundary faces (Neumann)."""
+        gx = jnp.concatenate([jnp.diff(p, axis=0), jnp.zeros((1, ny), p.dtype)], axis=0) / h
+        gy = jnp.concatenate([jnp.diff(p, axis=1), jnp.zeros((nx, 1), p.dtype)], axis=1) / h
+        return gx, gy
+
+    return _Ops(rhs, divergence, grad)
+
+
+def make_step(cfg: CylinderConfig) -> Callable:
+    """Returns ``step(state, control, re) -> (state, StepInfo)`` advancing one dt.
+
+    ``control`` (jet u in [-1, 1]) and ``re`` are traced scalars, so the step can be
+    vmapped over either and differentiated with respect to the control.
+    """
+    nx, ny = cfg.shape
+    h, dt = cfg.h, cfg.dt
+    ops = _make_ops(cfg)
+    body = body_lib.make_body(cfg)
+    chi_u, chi_v = jnp.asarray(body.mask_u), jnp.asarray(body.mask_v)
+    jet_u, jet_v = jnp.asarray(body.jet_u), jnp.asarray(body.jet_v)
+    poisson = make_neumann_solver((nx, ny), (h, h))
+    inflow_flux = float(np.sum(inflow_profile(cfg)) * h)
+    height = cfg.y_range[1] - cfg.y_range[0]
+    top_row = jnp.ones((nx, ny), jnp.float32).at[:, -1].set(0.0)
+
+    def stage(u0, v0, uk, vk, p, nu, us, vs, a, b):
+        du, dv = ops.rhs(uk, vk, nu)
+        gx, gy = ops.grad(p)
+        u_star = a * u0 + b * (uk + dt * (du - gx))
+        v_star = (a * v0 + b * (vk + dt * (dv - gy))) * top_row
+        out0, outk = u0[-1], uk[-1]
+        u_out = a * out0 + b * (outk - dt * OUTFLOW_SPEED * (outk - uk[-2]) / h)
+        u_out = u_out + (inflow_flux - jnp.sum(u_out) * h) / height
+        u_star = u_star.at[-1].set(u_out)
+        corr_u, corr_v = chi_u * (us - u_star), chi_v * (vs - v_star)
+        u_ib, v_ib = u_star + corr_u, v_star + corr_v
+        phi = jax.named_call(poisson, name="pressure")(ops.divergence(u_ib, v_ib) / (b * dt))
+        px, py = ops.grad(phi)
+        impulse = jnp.stack([jnp.sum(corr_u), jnp.sum(corr_v)]) * h**2
+        return u_ib - b * dt * px, v_ib - b * dt * py, p + phi, impulse
+
+    def step(state: FlowState, control, re):
+        nu = 1.0 / re
+        us, vs = control * jet_u, control * jet_v
+        u0, v0, p = state.u.data, state.v.data, state.p.data
+        uk, vk = u0, v0
+        impulse = jnp.zeros(2, jnp.float32)
+        for (a, b), w in zip(RK3_STAGES, RK3_IMPULSE_WEIGHTS):
+            uk, vk, p, imp = stage(u0, v0, uk, vk, p, nu, us, vs, a, b)
+            impulse = impulse + w * imp
+        m_old = jnp.stack([jnp.sum(chi_u * u0), jnp.sum(chi_v * v0)]) * h**2
+        m_new = jnp.stack([jnp.sum(chi_u * uk), jnp.sum(chi_v * vk)]) * h**2
+        thrust = jnp.stack([0.0, body.jet_thrust_y * control**2])
+        force = (m_new - m_old - impulse) / dt + thrust
+        new = FlowState(state.u.__class__(uk, state.u.offset, state.u.grid),
+                        state.v.__class__(vk, state.v.offset, state.v.grid),
+                        state.p.__class__(p, state.p.offset, state.p.grid),
+                        state.time + dt)
+        info = StepInfo(force.astype(jnp.float32),
+                        jnp.max(jnp.abs(ops.divergence(uk, vk))),
+                        jnp.max(jnp.abs(uk) + jnp.abs(vk)) * dt / h)
+        return new, info
+
+    return step
+
+
+def make_interval(cfg: CylinderConfig) -> Callable:
+    """Returns ``interval(state, control, re) -> (state, Sample)`` advancing Delta t = 0.1
+    (``cfg.substeps`` solver steps, a ``lax.scan``) with the control held constant."""
+    step = make_step(cfg)
+
+    def interval(state, control, re):
+        def body(s, _):
+            s, info = step(s, control, re)
+            return s, info
+
+        state, infos = jax.lax.scan(body, state, None, length=cfg.substeps)
+        force = infos.force[-1]
+        finite = jnp.all(jnp.isfinite(state.u.data)) & jnp.all(jnp.isfinite(state.v.data))
+        return state, Sample(2.0 * force[0], 2.0 * force[1], jnp.max(infos.max_div),
+                             jnp.max(infos.cfl), finite)
+
+    return interval
+
+
+def make_trajectory(cfg: CylinderConfig) -> Callable:
+    """Returns ``trajectory(state, controls, re) -> (state, Sample)``: one interval per
+    entry of ``controls`` [T]; the Sample fields are [T] (vmap for batches)."""
+    interval = make_interval(cfg)
+
+    def trajectory(state, controls, re):
+        return jax.lax.scan(lambda s, c: interval(s, c, re), state, controls)
+
+    return trajectory
+
+
+@functools.lru_cache(maxsize=None)
+def jitted_trajectory(cfg: CylinderConfig, batched: bool = False) -> Callable:
+    """Cached ``jit`` of :func:`make_trajectory` (``vmap``-ed over a leading axis if
+    ``batched``), so repeated calls with one config compile once."""
+    fn = make_trajectory(cfg)
+    if batched:
+        fn = jax.vmap(fn)
+    return jax.jit(fn)
