@@ -32,15 +32,14 @@ class Body(NamedTuple):
       mask_v: [nx, ny] 1 on y-faces inside the cylinder, else 0.
       jet_u: [nx, ny] x-velocity of the jet field for unit control (Q_j = q_max).
       jet_v: [nx, ny] y-velocity of the jet field for unit control.
-      jet_thrust_y: momentum flux (per unit u^2) the two jets carry out of the body,
-        along y; the x component vanishes by symmetry.
+      jet_thrust: [2] momentum flux (per unit u^2) the jets carry out of the body.
     """
 
     mask_u: np.ndarray
     mask_v: np.ndarray
     jet_u: np.ndarray
     jet_v: np.ndarray
-    jet_thrust_y: float
+    jet_thrust: np.ndarray
 
 
 def face_coordinates(cfg: CylinderConfig):
@@ -95,17 +94,20 @@ def _stream_function(theta: np.ndarray, cfg: CylinderConfig) -> np.ndarray:
     return rise(top) - rise(bottom)
 
 
-def jet_thrust(cfg: CylinderConfig) -> float:
-    """y-momentum flux carried out by the two jets for unit control, per unit u^2.
+def jet_thrust(cfg: CylinderConfig) -> np.ndarray:
+    """Momentum flux Phi = closed-integral u (u . n) ds the jets carry out of the body, for
+    unit control, [2] (it scales with u^2).
 
-    Each jet contributes R int V^2 (e_r . e_y) dtheta; for V = A cos(pi phi/omega) this is
-    A^2 R sin(omega/2) b^2/(b^2 - 1) with b = 2 pi / omega (blowing at the top and suction
-    at the bottom both carry +y momentum out of the body).
+    A jet with V = A cos(pi phi / omega) contributes A^2 R sin(omega/2) b^2 / (b^2 - 1)
+    e_r(theta0), b = 2 pi / omega, whatever its sign (blowing exports momentum along e_r,
+    suction imports it along -e_r). For openings at 90 and 270 degrees the two cancel.
     """
     omega = math.radians(cfg.jet_width_deg)
     amp = math.pi * cfg.q_max / (2.0 * omega * RADIUS)
     b = 2 * math.pi / omega
-    return 2.0 * amp**2 * RADIUS * math.sin(omega / 2) * b**2 / (b**2 - 1)
+    per_jet = amp**2 * RADIUS * math.sin(omega / 2) * b**2 / (b**2 - 1)
+    angles = np.radians(np.asarray(cfg.jet_angles_deg))
+    return per_jet * np.array([np.cos(angles).sum(), np.sin(angles).sum()])
 
 
 def make_body(cfg: CylinderConfig) -> Body:

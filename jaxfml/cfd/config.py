@@ -49,7 +49,7 @@ class CylinderConfig:
     q_max: float = 0.06
     jet_width_deg: float = 18.0
     jet_angles_deg: tuple[float, float] = (90.0, 270.0)
-    cfl: float = 0.5
+    cfl: float = 0.35
     u_ref: float = 2.0
     re_min: float = 100.0
     re_max: float = 1000.0
@@ -138,8 +138,8 @@ def validate_config(cfg: CylinderConfig) -> None:
             f"resolution too coarse for Re = {cfg.re_max:g}: {cfg.cells_per_d} cells per "
             f"diameter, need at least {math.ceil(need)} ({cfg.min_cells_per_bl} cells across "
             "D/sqrt(Re)); raise cells_per_d or lower re_max")
-    # Explicit diffusion limit of SSP-RK3 (stable for dt nu 8/h^2 <= 2.5, margin 2).
-    if cfg.dt * 8.0 / (cfg.re_min * cfg.h**2) > 1.25:
+    # Explicit diffusion limit of AB2 (stable for dt nu 8/h^2 <= 1), with a 20% margin.
+    if cfg.dt * 8.0 / (cfg.re_min * cfg.h**2) > 0.8:
         raise ConfigError(f"dt = {cfg.dt:g} breaks the explicit diffusion limit at Re = "
                           f"{cfg.re_min:g}; raise re_min or lower cfl")
 

@@ -43,7 +43,8 @@ def dct2(x: jnp.ndarray, axis: int) -> jnp.ndarray:
     y = _move(x, axis)
     n = y.shape[-1]
     v = jnp.concatenate([y[..., ::2], y[..., 1::2][..., ::-1]], axis=-1)
-    z = jnp.fft.rfft(v, axis=-1) * _twiddle(n, -1.0, x.dtype)
+    spec = jnp.fft.rfft(v, axis=-1)
+    z = spec * _twiddle(n, -1.0, x.dtype).reshape((1,) * (y.ndim - 1) + (-1,))
     out = jnp.concatenate([2.0 * jnp.real(z), -2.0 * jnp.imag(z[..., 1:(n + 1) // 2][..., ::-1])],
                           axis=-1)
     return jnp.moveaxis(out.astype(x.dtype), -1, axis)
@@ -54,7 +55,8 @@ def idct2(coef: jnp.ndarray, axis: int) -> jnp.ndarray:
     y = _move(coef, axis)
     n = y.shape[-1]
     upper = jnp.concatenate([jnp.zeros_like(y[..., :1]), y[..., : n // 2 - 1 : -1]], axis=-1)
-    spec = 0.5 * _twiddle(n, 1.0, coef.dtype) * (y[..., : n // 2 + 1] - 1j * upper)
+    tw = _twiddle(n, 1.0, coef.dtype).reshape((1,) * (y.ndim - 1) + (-1,))
+    spec = 0.5 * tw * (y[..., : n // 2 + 1] - 1j * upper)
     v = jnp.fft.irfft(spec, n=n, axis=-1)
     x = jnp.stack([v[..., : n // 2], v[..., n // 2 :][..., ::-1]], axis=-1).reshape(y.shape)
     return jnp.moveaxis(x.astype(coef.dtype), -1, axis)

@@ -5,10 +5,12 @@ Discretisation (uniform staggered MAC grid, jax-cfd layout: u at offset (1, 1/2)
 
 * Convection in flux form, face values by QUICK (Leonard 1979), advecting velocities by
   linear interpolation; diffusion by the 5-point Laplacian. Both explicit.
-* Time: three-stage SSP-RK3 (Shu & Osher 1988); each stage is an incremental projection
-  u* = a u^n + b (u_k + dt (N(u_k) + nu lap u_k - grad p)), direct forcing u** = u* +
-  chi (u_s - u*) on faces inside the body, then lap(phi) = div(u**) / (b dt), u = u** -
-  b dt grad(phi), p <- p + phi.
+* Time: second-order Adams-Bashforth for convection and diffusion with one incremental
+  projection per step: u* = u^n + dt (3/2 R^n - 1/2 R^{n-1} - grad p^n) (explicit Euler
+  on the first step), direct forcing u** = u* + chi (u_s - u*) on faces inside the body,
+  then lap(phi) = div(u**) / dt, u^{n+1} = u** - dt grad(phi), p^{n+1} = p^n + phi. One
+  pressure solve per step (the DCT solve is most of the cost); QUICK's upwind dissipation
+  keeps AB2 stable at the Courant numbers the config allows.
 * Boundaries (written here because jax-cfd 0.2.1 has no inflow/outflow and its
   advection is periodic-only): inflow u = U_in(y), v = 0; far field u = 1, v = 0
   (``freestream``) or no-slip walls (``channel``); convective outflow
@@ -18,8 +20,8 @@ Discretisation (uniform staggered MAC grid, jax-cfd layout: u at offset (1, 1/2)
   and solved by DCT (:mod:`jaxfml.cfd.poisson`).
 * Forces by momentum exchange (DESIGN.md decision 4): the force of the fluid on the body is
   F = dM_b/dt - I/dt + Phi, with I the impulse the direct forcing gives the fluid over the
-  step (RK3 weights 1/6, 2/3, 1 on the stage corrections), M_b the momentum held on the
-  faces inside the body and Phi the momentum flux the jets carry out of it. C_D = 2 F_x,
+  step, M_b the momentum held on the faces inside the body and Phi the momentum flux the
+  jets carry out of it. C_D = 2 F_x,
   C_L = 2 F_y.
 """
 
@@ -34,13 +36,9 @@ import numpy as np
 from jax_cfd.base import grids
 
 from jaxfml.cfd import body as body_lib
-from jaxfml.cfd.config import QOI_DT, CylinderConfig
+from jaxfml.cfd.config import CylinderConfig
 from jaxfml.cfd.poisson import make_neumann_solver
 
-RK3_STAGES = ((0.0, 1.0), (0.75, 0.25), (1.0 / 3.0, 2.0 / 3.0))
-"""SSP-RK3 as (a, b): u_{k+1} = a u^n + b (u_k + dt L(u_k))."""
-RK3_IMPULSE_WEIGHTS = (1.0 / 6.0, 2.0 / 3.0, 1.0)
-"""Weight with which each stage's forcing correction reaches u^{n+1}."""
 OUTFLOW_SPEED = 1.0
 
 
@@ -51,13 +49,18 @@ class FlowState(NamedTuple):
       u: x-velocity on x-faces, data [nx, ny]; column nx-1 is the outflow boundary.
       v: y-velocity on y-faces, data [nx, ny]; row ny-1 is the top boundary (v = 0).
       p: pressure at cell centres, data [nx, ny].
+      rhs_u, rhs_v: convection + diffusion tendencies of the previous step [nx, ny] (AB2).
       time: simulated time, scalar.
+      started: 0 before the first step (which then uses explicit Euler), else 1.
     """
 
     u: grids.GridArray
     v: grids.GridArray
     p: grids.GridArray
+    rhs_u: jnp.ndarray
+    rhs_v: jnp.ndarray
     time: jnp.ndarray
+    started: jnp.ndarray
 
 
 class StepInfo(NamedTuple):
@@ -123,8 +126,9 @@ def initial_state(cfg: CylinderConfig, perturb: float = 0.0) -> FlowState:
     v = (perturb * np.exp(-((xv - 1.5) ** 2 + yv**2) / 0.25)).astype(np.float32)
     v[:, -1] = 0.0
     arr = lambda d, off: grids.GridArray(jnp.asarray(d, jnp.float32), off, grid)
-    return FlowState(arr(u, (1.0, 0.5)), arr(v, (0.5, 1.0)),
-                     arr(np.zeros((nx, ny), np.float32), (0.5, 0.5)), jnp.float32(0.0))
+    zeros = jnp.zeros((nx, ny), jnp.float32)
+    return FlowState(arr(u, (1.0, 0.5)), arr(v, (0.5, 1.0)), arr(zeros, (0.5, 0.5)),
+                     zeros, zeros, jnp.float32(0.0), jnp.float32(0.0))
 
 
 def _quick(m1, c0, p1, p2, vel):
@@ -223,42 +227,35 @@ def make_step(cfg: CylinderConfig) -> Callable:
     height = cfg.y_range[1] - cfg.y_range[0]
     top_row = jnp.ones((nx, ny), jnp.float32).at[:, -1].set(0.0)
 
-    def stage(u0, v0, uk, vk, p, nu, us, vs, a, b):
-        du, dv = ops.rhs(uk, vk, nu)
-        gx, gy = ops.grad(p)
-        u_star = a * u0 + b * (uk + dt * (du - gx))
-        v_star = (a * v0 + b * (vk + dt * (dv - gy))) * top_row
-        out0, outk = u0[-1], uk[-1]
-        u_out = a * out0 + b * (outk - dt * OUTFLOW_SPEED * (outk - uk[-2]) / h)
-        u_out = u_out + (inflow_flux - jnp.sum(u_out) * h) / height
-        u_star = u_star.at[-1].set(u_out)
-        corr_u, corr_v = chi_u * (us - u_star), chi_v * (vs - v_star)
-        u_ib, v_ib = u_star + corr_u, v_star + corr_v
-        phi = jax.named_call(poisson, name="pressure")(ops.divergence(u_ib, v_ib) / (b * dt))
-        px, py = ops.grad(phi)
-        impulse = jnp.stack([jnp.sum(corr_u), jnp.sum(corr_v)]) * h**2
-        return u_ib - b * dt * px, v_ib - b * dt * py, p + phi, impulse
-
     def step(state: FlowState, control, re):
         nu = 1.0 / re
-        us, vs = control * jet_u, control * jet_v
         u0, v0, p = state.u.data, state.v.data, state.p.data
-        uk, vk = u0, v0
-        impulse = jnp.zeros(2, jnp.float32)
-        for (a, b), w in zip(RK3_STAGES, RK3_IMPULSE_WEIGHTS):
-            uk, vk, p, imp = stage(u0, v0, uk, vk, p, nu, us, vs, a, b)
-            impulse = impulse + w * imp
+        ru, rv = ops.rhs(u0, v0, nu)
+        c_new = 1.0 + 0.5 * state.started
+        c_old = -0.5 * state.started
+        gx, gy = ops.grad(p)
+        u_star = u0 + dt * (c_new * ru + c_old * state.rhs_u - gx)
+        v_star = (v0 + dt * (c_new * rv + c_old * state.rhs_v - gy)) * top_row
+        u_out = u0[-1] - dt * OUTFLOW_SPEED * (u0[-1] - u0[-2]) / h
+        u_out = u_out + (inflow_flux - jnp.sum(u_out) * h) / height
+        u_star = u_star.at[-1].set(u_out)
+        corr_u = chi_u * (control * jet_u - u_star)
+        corr_v = chi_v * (control * jet_v - v_star)
+        u_ib, v_ib = u_star + corr_u, v_star + corr_v
+        phi = jax.named_call(poisson, name="pressure")(ops.divergence(u_ib, v_ib) / dt)
+        px, py = ops.grad(phi)
+        u1, v1 = u_ib - dt * px, v_ib - dt * py
+        impulse = jnp.stack([jnp.sum(corr_u), jnp.sum(corr_v)]) * h**2
         m_old = jnp.stack([jnp.sum(chi_u * u0), jnp.sum(chi_v * v0)]) * h**2
-        m_new = jnp.stack([jnp.sum(chi_u * uk), jnp.sum(chi_v * vk)]) * h**2
-        thrust = jnp.stack([0.0, body.jet_thrust_y * control**2])
+        m_new = jnp.stack([jnp.sum(chi_u * u1), jnp.sum(chi_v * v1)]) * h**2
+        thrust = jnp.asarray(body.jet_thrust, jnp.float32) * control**2
         force = (m_new - m_old - impulse) / dt + thrust
-        new = FlowState(state.u.__class__(uk, state.u.offset, state.u.grid),
-                        state.v.__class__(vk, state.v.offset, state.v.grid),
-                        state.p.__class__(p, state.p.offset, state.p.grid),
-                        state.time + dt)
+        wrap = lambda like, d: grids.GridArray(d, like.offset, like.grid)
+        new = FlowState(wrap(state.u, u1), wrap(state.v, v1), wrap(state.p, p + phi),
+                        ru, rv, state.time + dt, jnp.ones_like(state.started))
         info = StepInfo(force.astype(jnp.float32),
-                        jnp.max(jnp.abs(ops.divergence(uk, vk))),
-                        jnp.max(jnp.abs(uk) + jnp.abs(vk)) * dt / h)
+                        jnp.max(jnp.abs(ops.divergence(u1, v1))),
+                        jnp.max(jnp.abs(u1) + jnp.abs(v1)) * dt / h)
         return new, info
 
     return step

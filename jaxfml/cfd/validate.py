@@ -1,0 +1,72 @@
+"""Validation of the uncontrolled and actuated cylinder against reference ranges.
+
+``run_validation`` spins up each (resolution, Re) case to developed shedding (cached), then
+reports mean C_D, C_L amplitude and Strouhal number over the last five periods, the
+largest divergence and Courant number seen, and a grid-convergence table relative to the
+finest grid. Results go to ``report.json`` and ``report.md`` in the output folder.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from jaxfml.cfd import diagnostics
+from jaxfml.cfd.config import QOI_DT, CylinderConfig
+from jaxfml.cfd.developed import developed_states
+from jaxfml.io import atomic_write_json, atomic_write_text
+
+REFERENCE = {
+    100: {"cd": (1.31, 1.40), "cl_amp": (0.32, 0.34), "st": (0.163, 0.172)},
+    200: {"cd": (1.31, 1.36), "cl_amp": (0.65, 0.72), "st": (0.195, 0.200)},
+}
+"""Reference ranges from DESIGN.md (unbounded-cylinder literature plus this domain's
+blockage): Williamson (1996), Henderson (1995), Park et al. (1998)."""
+
+
+CHECKS = (("C_D", "cd_mean", "cd"), ("amp", "cl_amp", "cl_amp"), ("St", "strouhal", "st"))
+
+
+def case_stats(cfg: CylinderConfig, re: float, cache_dir) -> dict:
+    _, hist, dev = developed_states(cfg, [re], cache_dir=cache_dir)
+    h = hist[0]
+    st = diagnostics.shedding_stats(h[:, 0], h[:, 1], QOI_DT, 5)
+    return {"cells_per_d": cfg.cells_per_d, "re": re, "grid": list(cfg.shape),
+            "dt": cfg.dt, "t_end": h.shape[0] * QOI_DT, "developed": bool(dev[0]),
+            "cd_mean": st.cd_mean, "cl_amp": st.cl_amp, "strouhal": st.strouhal}
+
+
+def run_validation(out_dir, resolutions=(10, 20, 30), reynolds=(100, 200),
+                   cache_dir="runs/cache") -> dict:
+    """Runs every case and writes ``report.json`` / ``report.md``; returns the report."""
+    rows = []
+    for re in reynolds:
+        for n in resolutions:
+            cfg = CylinderConfig(cells_per_d=n, re_min=min(reynolds), re_max=max(reynolds))
+            rows.append(case_stats(cfg, float(re), cache_dir))
+            _write(out_dir, rows)
+    return _write(out_dir, rows)
+
+
+def _write(out_dir, rows) -> dict:
+    finest = {}
+    for r in rows:
+        if r["re"] not in finest or r["cells_per_d"] > finest[r["re"]]["cells_per_d"]:
+            finest[r["re"]] = r
+    lines = ["| Re | cells/D | grid | dt | C_D | C_L amp | St | dC_D vs finest | dSt vs finest "
+             "| in reference range |", "|" + "---|" * 10]
+    for r in rows:
+        f = finest[r["re"]]
+        ref = REFERENCE.get(int(r["re"]))
+        ok = "-" if ref is None else ", ".join(
+            name for name, key, rk in CHECKS if ref[rk][0] <= r[key] <= ref[rk][1])
+        r["dcd_vs_finest"] = r["cd_mean"] / f["cd_mean"] - 1
+        r["dst_vs_finest"] = r["strouhal"] / f["strouhal"] - 1
+        lines.append(f"| {r['re']:g} | {r['cells_per_d']} | {r['grid'][0]}x{r['grid'][1]} | "
+                     f"{r['dt']:.4g} | {r['cd_mean']:.4f} | {r['cl_amp']:.4f} | "
+                     f"{r['strouhal']:.4f} | {100 * r['dcd_vs_finest']:+.2f}% | "
+                     f"{100 * r['dst_vs_finest']:+.2f}% | {ok or 'none'} |")
+    report = {"rows": rows, "reference": {str(k): v for k, v in REFERENCE.items()}}
+    out = Path(out_dir)
+    atomic_write_json(out / "report.json", report)
+    atomic_write_text(out / "report.md", "\n".join(lines) + "\n")
+    return report

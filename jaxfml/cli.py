@@ -1,0 +1,91 @@
+"""Command-line interface: ``jaxfml <stage> ...``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+PRESETS = {
+    "quick": {"cells_per_d": 10, "re": 100.0, "re_max": 200.0},
+    "default": {"cells_per_d": 20, "re": 100.0, "re_max": 1000.0},
+}
+
+
+def _simulate(args) -> None:
+    import jax.numpy as jnp
+    import numpy as np
+
+    from jaxfml.cfd import QOI_DT, CylinderConfig
+    from jaxfml.cfd.config import check_control
+    from jaxfml.cfd.developed import developed_states
+    from jaxfml.cfd.solver import jitted_trajectory
+    from jaxfml.io import atomic_write_json
+    from jaxfml.plotting import plot_simulation
+
+    preset = PRESETS[args.preset]
+    cfg = CylinderConfig(cells_per_d=args.cells_per_d or preset["cells_per_d"],
+                         re_max=max(preset["re_max"], args.re or 0), q_max=args.q_max)
+    re = float(args.re or preset["re"])
+    check_control(args.jet)
+    out = Path(args.out)
+    state, _, developed = developed_states(cfg, [re], cache_dir=args.cache)
+    n = int(round(args.time / QOI_DT))
+    controls = jnp.concatenate([jnp.zeros((1, n)), jnp.full((1, n), args.jet)], axis=1)
+    traj = jitted_trajectory(cfg, batched=True)
+    state, samples = traj(state, controls, jnp.asarray([re], jnp.float32))
+    cd, cl = np.asarray(samples.cd[0]), np.asarray(samples.cl[0])
+    phases = {"uncontrolled": slice(0, n), f"jet u={args.jet:g}": slice(n, 2 * n)}
+    summary = {"config": cfg.to_dict(), "re": re, "developed_start": bool(developed[0]),
+               "max_div": float(np.max(samples.max_div)), "max_cfl": float(np.max(samples.cfl))}
+    print(f"Re = {re:g}, grid {cfg.shape[0]}x{cfg.shape[1]}, dt = {cfg.dt:.4g}")
+    for name, sl in phases.items():
+        row = {"cd_mean": float(cd[sl].mean()), "cl_mean": float(cl[sl].mean()),
+               "cl_rms": float(np.sqrt(np.mean(cl[sl] ** 2)))}
+        summary[name] = row
+        print(f"  {name:>14}: mean C_D {row['cd_mean']:.4f}  mean C_L {row['cl_mean']:+.4f}"
+              f"  C_L rms {row['cl_rms']:.4f}")
+    t = np.asarray(state.time[0]) - QOI_DT * (2 * n - 1 - np.arange(2 * n))
+    np.savez(out / "simulation.npz", t=t, cd=cd, cl=cl, u=np.asarray(controls[0]))
+    atomic_write_json(out / "simulation.json", summary)
+    fig = plot_simulation(t, cd, cl, np.asarray(controls[0]), cfg, state, out / "simulation.png")
+    print(f"wrote {out / 'simulation.json'} and {fig}")
+
+
+def _validate_cfd(args) -> None:
+    from jaxfml.cfd.validate import run_validation
+
+    res = tuple(int(x) for x in args.resolutions.split(","))
+    reyn = tuple(float(x) for x in args.reynolds.split(","))
+    report = run_validation(args.out, res, reyn, cache_dir=args.cache)
+    print((Path(args.out) / "report.md").read_text())
+    print(json.dumps({"cases": len(report["rows"])}))
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(prog="jaxfml", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("simulate", help="developed cylinder flow, then constant jets")
+    p.add_argument("--preset", choices=sorted(PRESETS), default="quick")
+    p.add_argument("--re", type=float, default=None)
+    p.add_argument("--cells-per-d", type=int, default=None)
+    p.add_argument("--q-max", type=float, default=0.06)
+    p.add_argument("--jet", type=float, default=1.0, help="control u in [-1, 1]")
+    p.add_argument("--time", type=float, default=20.0, help="duration of each phase")
+    p.add_argument("--out", default="runs/simulate")
+    p.add_argument("--cache", default="runs/cache")
+    p.set_defaults(func=_simulate)
+    p = sub.add_parser("validate-cfd", help="uncontrolled validation and grid convergence")
+    p.add_argument("--resolutions", default="10,20,30")
+    p.add_argument("--reynolds", default="100,200")
+    p.add_argument("--out", default="runs/validate_cfd")
+    p.add_argument("--cache", default="runs/cache")
+    p.set_defaults(func=_validate_cfd)
+    args = parser.parse_args(argv)
+    if hasattr(args, "out"):
+        Path(args.out).mkdir(parents=True, exist_ok=True)
+    args.func(args)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,64 @@
+import math
+
+import numpy as np
+
+from jaxfml.cfd import CylinderConfig
+from jaxfml.cfd.body import RADIUS, face_coordinates, jet_profile, jet_thrust, make_body
+
+
+def _divergence(cfg, fu, fv):
+    h = cfg.h
+    u = np.pad(fu, ((1, 0), (0, 0)))
+    v = np.pad(fv, ((0, 0), (1, 0)))
+    return np.diff(u, axis=0) / h + np.diff(v, axis=1) / h
+
+
+def test_jet_field_divergence_free_inside_and_zero_net_mass():
+    cfg = CylinderConfig(cells_per_d=20, re_max=300.0)
+    b = make_body(cfg)
+    div = _divergence(cfg, b.jet_u, b.jet_v)
+    mu, mv = np.pad(b.mask_u, ((1, 0), (0, 0))), np.pad(b.mask_v, ((0, 0), (1, 0)))
+    inside = (mu[1:] * mu[:-1] * mv[:, 1:] * mv[:, :-1]) > 0
+    assert np.abs(div[inside]).max() < 1e-4
+    # Flux leaving the forced faces: +q_max through the top jet, -q_max through the bottom.
+    flux = -div * cfg.h**2
+    ny = cfg.shape[1]
+    assert abs(flux.sum()) < 1e-6
+    np.testing.assert_allclose(flux[:, ny // 2:].sum(), cfg.q_max, rtol=1e-4)
+    np.testing.assert_allclose(flux[:, : ny // 2].sum(), -cfg.q_max, rtol=1e-4)
+
+
+def test_jet_profile_carries_flux_and_matches_formula():
+    cfg = CylinderConfig(cells_per_d=40, re_max=300.0, q_max=0.05)
+    theta = np.linspace(0, 2 * np.pi, 200001)[:-1]
+    v = jet_profile(theta, cfg.q_max, cfg)
+    dtheta = theta[1] - theta[0]
+    top = theta < np.pi
+    np.testing.assert_allclose(np.sum(v[top]) * RADIUS * dtheta, cfg.q_max, rtol=1e-4)
+    np.testing.assert_allclose(np.sum(v[~top]) * RADIUS * dtheta, -cfg.q_max, rtol=1e-4)
+    # The body field on faces just inside the surface equals V(theta) R / r e_r.
+    b = make_body(cfg)
+    (xu, yu), _, _ = face_coordinates(cfg)
+    r = np.hypot(xu, yu)
+    near = (b.mask_u > 0) & (r > RADIUS - 3 * cfg.h)
+    th = np.arctan2(yu[near], xu[near])
+    expect = jet_profile(th, cfg.q_max, cfg) * RADIUS / r[near] * np.cos(th)
+    peak = math.pi * cfg.q_max / (2 * math.radians(cfg.jet_width_deg) * RADIUS)
+    assert np.abs(b.jet_u[near] - expect).max() < 0.15 * peak
+
+
+def test_jet_thrust_closed_form_matches_quadrature():
+    theta = np.linspace(0, 2 * np.pi, 400001)[:-1]
+    for angles in ((90.0, 270.0), (60.0, 250.0)):
+        cfg = CylinderConfig(q_max=0.08, jet_angles_deg=angles)
+        v = jet_profile(theta, cfg.q_max, cfg)
+        quad = [np.sum(v**2 * f(theta)) * RADIUS * (theta[1] - theta[0]) for f in (np.cos, np.sin)]
+        np.testing.assert_allclose(jet_thrust(cfg), quad, rtol=1e-4, atol=1e-9)
+    # Blowing at 90 degrees exports +y momentum, suction at 270 imports +y: they cancel.
+    assert np.abs(jet_thrust(CylinderConfig())).max() < 1e-12
+
+
+def test_mask_area_is_cylinder_area():
+    cfg = CylinderConfig(cells_per_d=40, re_max=300.0)
+    b = make_body(cfg)
+    np.testing.assert_allclose(b.mask_u.sum() * cfg.h**2, math.pi * RADIUS**2, rtol=0.02)

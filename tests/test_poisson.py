@@ -1,0 +1,40 @@
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.fft
+
+from jaxfml.cfd.poisson import dct2, idct2, make_neumann_solver
+
+
+@pytest.mark.parametrize("axis", [0, 1])
+def test_dct2_matches_scipy_and_inverts(axis):
+    x = np.random.default_rng(0).standard_normal((8, 6)).astype(np.float32)
+    ours = np.asarray(dct2(jnp.asarray(x), axis))
+    np.testing.assert_allclose(ours, scipy.fft.dct(x, type=2, axis=axis), atol=1e-5)
+    back = np.asarray(idct2(jnp.asarray(ours), axis))
+    np.testing.assert_allclose(back, x, atol=1e-5)
+
+
+def test_neumann_solve_residual():
+    nx, ny, h = 40, 30, 0.1
+    rhs = np.random.default_rng(1).standard_normal((nx, ny))
+    rhs -= rhs.mean()
+    phi = np.asarray(make_neumann_solver((nx, ny), (h, h), jnp.float32)(
+        jnp.asarray(rhs, jnp.float32)), np.float64)
+    pad = np.pad(phi, 1, mode="edge")  # mirror ghost = homogeneous Neumann
+    lap = (pad[2:, 1:-1] + pad[:-2, 1:-1] + pad[1:-1, 2:] + pad[1:-1, :-2] - 4 * phi) / h**2
+    assert np.max(np.abs(lap - rhs)) < 1e-4 * np.max(np.abs(rhs)) * 10
+    assert abs(phi.mean()) < 1e-5
+
+
+def test_neumann_solve_manufactured():
+    """cos(pi x / Lx) cos(2 pi y / Ly) satisfies the Neumann condition; the discrete
+    eigenvalue is exact for the 5-point stencil."""
+    nx, ny, h = 32, 24, 1.0 / 8
+    x = (np.arange(nx) + 0.5) * h
+    y = (np.arange(ny) + 0.5) * h
+    lx, ly = nx * h, ny * h
+    phi = np.cos(np.pi * x / lx)[:, None] * np.cos(2 * np.pi * y / ly)[None, :]
+    lam = -(4 / h**2) * (np.sin(np.pi / (2 * nx)) ** 2 + np.sin(2 * np.pi / (2 * ny)) ** 2)
+    out = make_neumann_solver((nx, ny), (h, h))(jnp.asarray(lam * phi, jnp.float32))
+    np.testing.assert_allclose(np.asarray(out), phi, atol=2e-5)

@@ -1,0 +1,87 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxfml.cfd import CylinderConfig, initial_state, make_step, make_trajectory
+from jaxfml.cfd.solver import inflow_profile, jitted_trajectory
+
+
+@pytest.fixture(scope="module")
+def warm(small_cfg):
+    """Small-grid state 8 time units after a perturbed sudden start at Re = 100."""
+    traj = jitted_trajectory(small_cfg)
+    state, samples = traj(initial_state(small_cfg, perturb=0.3), jnp.zeros(80), 100.0)
+    assert bool(np.all(samples.finite))
+    return state
+
+
+def test_divergence_free_every_step(small_cfg):
+    step = jax.jit(make_step(small_cfg))
+    state = initial_state(small_cfg, perturb=0.3)
+    for k in range(40):
+        state, info = step(state, jnp.float32(0.8 if k > 10 else 0.0), jnp.float32(120.0))
+        assert float(info.max_div) < 1e-4, k
+    assert np.all(np.isfinite(np.asarray(info.force)))
+    # Global mass balance: the corrected outflow carries exactly the inflow (height 6).
+    np.testing.assert_allclose(float(jnp.sum(state.u.data[-1])) * small_cfg.h, 6.0, rtol=1e-5)
+
+
+def test_vmap_over_re_matches_loop(small_cfg, warm):
+    res = jnp.asarray([100.0, 115.0, 130.0, 150.0], jnp.float32)
+    traj = make_trajectory(small_cfg)
+    controls = jnp.full((5,), 0.3)
+    batched = jax.jit(jax.vmap(traj, in_axes=(None, None, 0)))(warm, controls, res)[1]
+    for i, re in enumerate(res):
+        one = jax.jit(traj)(warm, controls, re)[1]
+        np.testing.assert_allclose(np.asarray(batched.cd[i]), np.asarray(one.cd), rtol=1e-4)
+        np.testing.assert_allclose(np.asarray(batched.cl[i]), np.asarray(one.cl), atol=1e-4)
+
+
+def test_constant_jet_changes_forces_smoothly(small_cfg, warm):
+    traj = jax.jit(jax.vmap(make_trajectory(small_cfg), in_axes=(None, 0, None)))
+    levels = jnp.asarray([0.0, 0.5, 1.0, -1.0])
+    _, samples = traj(warm, jnp.repeat(levels[:, None], 30, axis=1), 100.0)
+    cl = np.asarray(samples.cl[:, -10:]).mean(axis=1)
+    cd = np.asarray(samples.cd[:, -10:]).mean(axis=1)
+    assert abs(cl[2] - cl[0]) > 0.02  # blowing up top / sucking at bottom moves C_L
+    assert np.sign(cl[2] - cl[0]) == -np.sign(cl[3] - cl[0])  # odd response in u
+    assert abs(cl[1] - 0.5 * (cl[0] + cl[2])) < 0.25 * abs(cl[2] - cl[0])  # smooth in u
+    assert np.all(np.isfinite(cd))
+
+
+def test_gradient_matches_finite_difference(small_cfg, warm):
+    traj = make_trajectory(small_cfg)
+
+    def mean_cd(u):
+        _, s = traj(warm, jnp.full((3,), u), jnp.float32(100.0))
+        return jnp.mean(s.cd)
+
+    g = float(jax.jit(jax.grad(mean_cd))(jnp.float32(0.2)))
+    f = jax.jit(mean_cd)
+    eps = 0.05
+    fd = (float(f(jnp.float32(0.2 + eps))) - float(f(jnp.float32(0.2 - eps)))) / (2 * eps)
+    assert abs(g) > 1e-4
+    assert abs(g - fd) < 0.05 * abs(fd) + 1e-3
+
+
+def test_second_call_does_not_recompile(small_cfg, warm):
+    traj = jitted_trajectory(small_cfg)
+    traj(warm, jnp.zeros(3, jnp.float32), jnp.float32(110.0))
+    before = traj._cache_size()
+    traj(warm, jnp.full((3,), 0.4, jnp.float32), jnp.float32(130.0))
+    assert traj._cache_size() == before
+
+
+def test_channel_geometry_runs_with_parabolic_inflow():
+    cfg = CylinderConfig(cells_per_d=10, geometry="channel", x_range=(-2.0, 6.0),
+                         y_range=(-2.0, 2.2), re_min=100.0, re_max=100.0)
+    state = initial_state(cfg)
+    state, samples = jax.jit(make_trajectory(cfg))(state, jnp.zeros(10), 100.0)
+    assert bool(np.all(samples.finite)) and float(np.max(samples.max_div)) < 1e-4
+    u = np.asarray(state.u.data)
+    # Mass conservation: outflow flux equals the (midpoint-rule) inflow flux, about 4.2.
+    inflow = inflow_profile(cfg).sum() * cfg.h
+    assert abs(inflow - 4.2) < 5e-3
+    np.testing.assert_allclose(u[-1].sum() * cfg.h, inflow, rtol=1e-5)
+    assert float(samples.cd[-1]) > 0
