@@ -7,9 +7,13 @@ import json
 from pathlib import Path
 
 PRESETS = {
-    "quick": {"cells_per_d": 10, "re": 100.0, "re_max": 200.0},
-    "default": {"cells_per_d": 20, "re": 100.0, "re_max": 1000.0},
+    "tiny": {"config": dict(cells_per_d=8, x_range=(-3.0, 6.0), y_range=(-3.0, 3.0),
+                            re_max=150.0), "re": 100.0, "spin_up": dict(t_min=0.0, t_max=5.0)},
+    "quick": {"config": dict(cells_per_d=10, re_max=200.0), "re": 100.0, "spin_up": {}},
+    "paper": {"config": dict(cells_per_d=20, re_max=1000.0), "re": 300.0, "spin_up": {}},
 }
+"""``tiny`` is a smoke test (small box, no developed shedding), ``quick`` runs on a laptop
+CPU in about a minute, ``paper`` uses the default resolution of the grid study."""
 
 
 def _simulate(args) -> None:
@@ -24,12 +28,15 @@ def _simulate(args) -> None:
     from jaxfml.plotting import plot_simulation
 
     preset = PRESETS[args.preset]
-    cfg = CylinderConfig(cells_per_d=args.cells_per_d or preset["cells_per_d"],
-                         re_max=max(preset["re_max"], args.re or 0), q_max=args.q_max)
+    kw = dict(preset["config"], q_max=args.q_max)
+    if args.cells_per_d:
+        kw["cells_per_d"] = args.cells_per_d
     re = float(args.re or preset["re"])
+    kw["re_max"] = max(kw["re_max"], re)
+    cfg = CylinderConfig(**kw)
     check_control(args.jet)
     out = Path(args.out)
-    state, _, developed = developed_states(cfg, [re], cache_dir=args.cache)
+    state, _, developed = developed_states(cfg, [re], cache_dir=args.cache, **preset["spin_up"])
     n = int(round(args.time / QOI_DT))
     controls = jnp.concatenate([jnp.zeros((1, n)), jnp.full((1, n), args.jet)], axis=1)
     traj = jitted_trajectory(cfg, batched=True)

@@ -69,7 +69,7 @@ def jet_profile(theta: np.ndarray, q_jet: float, cfg: CylinderConfig) -> np.ndar
     omega = math.radians(cfg.jet_width_deg)
     amp = math.pi * q_jet / (2.0 * omega * RADIUS)
     out = np.zeros_like(theta)
-    for sign, centre in zip((1.0, -1.0), cfg.jet_angles_deg):
+    for sign, centre in zip((1.0, -1.0), cfg.jet_angles_deg, strict=True):
         d = np.angle(np.exp(1j * (theta - math.radians(centre))))
         inside = np.abs(d) <= 0.5 * omega
         out = out + np.where(inside, sign * amp * np.cos(math.pi * d / omega), 0.0)

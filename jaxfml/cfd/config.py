@@ -130,7 +130,8 @@ def validate_config(cfg: CylinderConfig) -> None:
     if not (half < top and top + half < bottom - half and bottom + half < 360.0):
         raise ConfigError("jet_angles_deg must be (top, bottom) with non-overlapping openings "
                           f"inside (0, 360) degrees, got {cfg.jet_angles_deg}")
-    if not (0.0 < cfg.re_min <= cfg.re_max) or not all(map(math.isfinite, (cfg.re_min, cfg.re_max))):
+    finite = all(map(math.isfinite, (cfg.re_min, cfg.re_max)))
+    if not (0.0 < cfg.re_min <= cfg.re_max) or not finite:
         raise ConfigError(f"need 0 < re_min <= re_max, got {cfg.re_min}, {cfg.re_max}")
     need = min_cells_per_d(cfg.re_max, cfg.min_cells_per_bl)
     if cfg.cells_per_d < need:

@@ -208,6 +208,6 @@ def developed_states(cfg: CylinderConfig, re, cache_dir="runs/cache", progress=T
             one = jax.tree_util.tree_map(lambda x, j=j: x[j:j + 1], st)
             save_state(paths[i], cfg, one, re[i:i + 1], hist[j:j + 1], dev[j:j + 1])
         partial.unlink(missing_ok=True)
-    loaded = [load_state(p, cfg, r) for p, r in zip(paths, re)]
+    loaded = [load_state(p, cfg, r) for p, r in zip(paths, re, strict=True)]
     state = jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs), *[x[0] for x in loaded])
     return state, [x[2][0] for x in loaded], np.concatenate([x[3] for x in loaded])

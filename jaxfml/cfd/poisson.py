@@ -51,7 +51,10 @@ def dct2(x: jnp.ndarray, axis: int) -> jnp.ndarray:
 
 
 def idct2(coef: jnp.ndarray, axis: int) -> jnp.ndarray:
-    """Exact inverse of :func:`dct2` along ``axis`` (even length): V_k = W^-k (X_k - i X_{N-k}) / 2."""
+    """Exact inverse of :func:`dct2` along ``axis`` (even length).
+
+    V_k = W^-k (X_k - i X_{N-k}) / 2 for k <= N/2, v = IRFFT(V), then undo the reordering.
+    """
     y = _move(coef, axis)
     n = y.shape[-1]
     upper = jnp.concatenate([jnp.zeros_like(y[..., :1]), y[..., : n // 2 - 1 : -1]], axis=-1)

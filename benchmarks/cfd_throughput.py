@@ -1,0 +1,114 @@
+"""CFD throughput: our IB step (batched over Re) beside jax-cfd's stock periodic step.
+
+Prints ms per solver step, Mcell-steps/s and simulated time units per wall second for
+batch sizes 1, 4, 8 over Re at the default resolution (``--quick``: 10 cells/D), and the
+stock ``semi_implicit_navier_stokes`` (van Leer convection, FFT pressure, periodic) on the
+same grid. Compile time is reported apart; timings are the best of ``--repeats`` runs.
+
+    python benchmarks/cfd_throughput.py [--quick] [--json PATH]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import time
+
+import jax
+import jax.numpy as jnp
+import jax_cfd.base as jcfd
+import numpy as np
+
+from jaxfml.cfd import CylinderConfig, initial_state, make_trajectory
+
+BATCHES = (1, 4, 8)
+
+
+def _best(fn, repeats):
+    best = np.inf
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(fn())
+        best = min(best, time.perf_counter() - t)
+    return best
+
+
+def time_ours(cfg: CylinderConfig, batch: int, intervals: int, repeats: int) -> dict:
+    traj = jax.jit(jax.vmap(make_trajectory(cfg)))
+    s0 = initial_state(cfg, perturb=0.3)
+    state = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), s0)
+    controls = jnp.zeros((batch, intervals), jnp.float32)
+    re = jnp.linspace(cfg.re_min, min(500.0, cfg.re_max), batch).astype(jnp.float32)
+    t = time.perf_counter()
+    jax.block_until_ready(traj(state, controls, re))
+    compile_s = time.perf_counter() - t
+    wall = _best(lambda: traj(state, controls, re), repeats)
+    steps = intervals * cfg.substeps
+    return _row(f"jaxfml IB, batch {batch}", cfg.shape, batch, steps, wall, compile_s,
+                steps * cfg.dt)
+
+
+def time_stock(cfg: CylinderConfig, steps: int, repeats: int) -> dict:
+    grid = jcfd.grids.Grid(cfg.shape, domain=(cfg.x_range, cfg.y_range))
+    bc = jcfd.boundaries.periodic_boundary_conditions(2)
+    x, y = grid.mesh()
+    u0 = jcfd.grids.GridVariable(grid.eval_on_mesh(lambda x, y: 1 + 0.1 * jnp.sin(y), (1, .5)),
+                                 bc)
+    v0 = jcfd.grids.GridVariable(grid.eval_on_mesh(lambda x, y: 0.1 * jnp.sin(x), (.5, 1)), bc)
+    step = jcfd.equations.semi_implicit_navier_stokes(density=1.0, viscosity=1 / 300,
+                                                       dt=cfg.dt, grid=grid)
+    run = jax.jit(jcfd.funcutils.repeated(step, steps))
+    t = time.perf_counter()
+    jax.block_until_ready(run((u0, v0)))
+    compile_s = time.perf_counter() - t
+    wall = _best(lambda: run((u0, v0)), repeats)
+    return _row("jax-cfd stock periodic (van Leer, FFT)", cfg.shape, 1, steps, wall, compile_s,
+                steps * cfg.dt)
+
+
+def _row(name, shape, batch, steps, wall, compile_s, sim_time) -> dict:
+    cells = shape[0] * shape[1]
+    return {"name": name, "grid": f"{shape[0]}x{shape[1]}", "batch": batch,
+            "ms_per_step": 1e3 * wall / steps,
+            "mcell_steps_per_s": cells * batch * steps / wall / 1e6,
+            "sim_time_per_wall_s": batch * sim_time / wall, "compile_s": compile_s}
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="10 cells/D, fewer steps")
+    ap.add_argument("--json", default=None, help="write rows and summary here")
+    ap.add_argument("--repeats", type=int, default=3)
+    args = ap.parse_args(argv)
+    cfg = CylinderConfig(cells_per_d=10, re_max=250.0) if args.quick else CylinderConfig()
+    intervals = 2 if args.quick else 4
+    rows = [time_stock(cfg, intervals * cfg.substeps, args.repeats)]
+    rows += [time_ours(cfg, b, intervals, args.repeats) for b in BATCHES]
+    stock, ours = rows[0], {r["batch"]: r for r in rows[1:]}
+    summary = {
+        "ratio_vs_jaxcfd": ours[1]["mcell_steps_per_s"] / stock["mcell_steps_per_s"],
+        "t200_re300_seconds": ours[1]["ms_per_step"] * 1e-3 * round(200.0 / cfg.dt),
+        "t200_re300_method": f"extrapolated: batch-1 ms/step x 200/dt at {cfg.cells_per_d} "
+                             "cells/D (per-step cost does not depend on Re)",
+        "batch8_over_batch1": ours[8]["ms_per_step"] / ours[1]["ms_per_step"],
+        "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "device": jax.devices()[0].device_kind, "default_cells_per_d": cfg.cells_per_d,
+    }
+    hdr = f"{'case':40s} {'grid':>9s} {'B':>2s} {'ms/step':>8s} {'Mcell-st/s':>10s} " \
+          f"{'t/wall-s':>8s} {'compile':>8s}"
+    print(hdr)
+    for r in rows:
+        print(f"{r['name']:40s} {r['grid']:>9s} {r['batch']:2d} {r['ms_per_step']:8.2f} "
+              f"{r['mcell_steps_per_s']:10.1f} {r['sim_time_per_wall_s']:8.3f} "
+              f"{r['compile_s']:7.1f}s")
+    for k, v in summary.items():
+        print(f"{k}: {v:.3f}" if isinstance(v, float) else f"{k}: {v}")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"rows": rows, "summary": summary}, f, indent=2)
+    return summary
+
+
+if __name__ == "__main__":
+    main()
