@@ -79,10 +79,10 @@ def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="10 cells/D, fewer steps")
     ap.add_argument("--json", default=None, help="write rows and summary here")
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=5)
     args = ap.parse_args(argv)
     cfg = CylinderConfig(cells_per_d=10, re_max=250.0) if args.quick else CylinderConfig()
-    intervals = 2 if args.quick else 4
+    intervals = 2 if args.quick else 10
     rows = [time_stock(cfg, intervals * cfg.substeps, args.repeats)]
     rows += [time_ours(cfg, b, intervals, args.repeats) for b in BATCHES]
     stock, ours = rows[0], {r["batch"]: r for r in rows[1:]}

@@ -7,15 +7,6 @@ from jaxfml.cfd import CylinderConfig, initial_state, make_step, make_trajectory
 from jaxfml.cfd.solver import inflow_profile, jitted_trajectory
 
 
-@pytest.fixture(scope="module")
-def warm(small_cfg):
-    """Small-grid state 8 time units after a perturbed sudden start at Re = 100."""
-    traj = jitted_trajectory(small_cfg)
-    state, samples = traj(initial_state(small_cfg, perturb=0.3), jnp.zeros(80), 100.0)
-    assert bool(np.all(samples.finite))
-    return state
-
-
 def test_divergence_free_every_step(small_cfg):
     step = jax.jit(make_step(small_cfg))
     state = initial_state(small_cfg, perturb=0.3)
@@ -27,21 +18,21 @@ def test_divergence_free_every_step(small_cfg):
     np.testing.assert_allclose(float(jnp.sum(state.u.data[-1])) * small_cfg.h, 6.0, rtol=1e-5)
 
 
-def test_vmap_over_re_matches_loop(small_cfg, warm):
+def test_vmap_over_re_matches_loop(small_cfg, warm_state):
     res = jnp.asarray([100.0, 115.0, 130.0, 150.0], jnp.float32)
     traj = make_trajectory(small_cfg)
     controls = jnp.full((5,), 0.3)
-    batched = jax.jit(jax.vmap(traj, in_axes=(None, None, 0)))(warm, controls, res)[1]
+    batched = jax.jit(jax.vmap(traj, in_axes=(None, None, 0)))(warm_state, controls, res)[1]
     for i, re in enumerate(res):
-        one = jax.jit(traj)(warm, controls, re)[1]
+        one = jax.jit(traj)(warm_state, controls, re)[1]
         np.testing.assert_allclose(np.asarray(batched.cd[i]), np.asarray(one.cd), rtol=1e-4)
         np.testing.assert_allclose(np.asarray(batched.cl[i]), np.asarray(one.cl), atol=1e-4)
 
 
-def test_constant_jet_changes_forces_smoothly(small_cfg, warm):
+def test_constant_jet_changes_forces_smoothly(small_cfg, warm_state):
     traj = jax.jit(jax.vmap(make_trajectory(small_cfg), in_axes=(None, 0, None)))
     levels = jnp.asarray([0.0, 0.5, 1.0, -1.0])
-    _, samples = traj(warm, jnp.repeat(levels[:, None], 30, axis=1), 100.0)
+    _, samples = traj(warm_state, jnp.repeat(levels[:, None], 30, axis=1), 100.0)
     cl = np.asarray(samples.cl[:, -10:]).mean(axis=1)
     cd = np.asarray(samples.cd[:, -10:]).mean(axis=1)
     assert abs(cl[2] - cl[0]) > 0.02  # blowing up top / sucking at bottom moves C_L
@@ -50,11 +41,11 @@ def test_constant_jet_changes_forces_smoothly(small_cfg, warm):
     assert np.all(np.isfinite(cd))
 
 
-def test_gradient_matches_finite_difference(small_cfg, warm):
+def test_gradient_matches_finite_difference(small_cfg, warm_state):
     traj = make_trajectory(small_cfg)
 
     def mean_cd(u):
-        _, s = traj(warm, jnp.full((3,), u), jnp.float32(100.0))
+        _, s = traj(warm_state, jnp.full((3,), u), jnp.float32(100.0))
         return jnp.mean(s.cd)
 
     g = float(jax.jit(jax.grad(mean_cd))(jnp.float32(0.2)))
@@ -65,11 +56,11 @@ def test_gradient_matches_finite_difference(small_cfg, warm):
     assert abs(g - fd) < 0.05 * abs(fd) + 1e-3
 
 
-def test_second_call_does_not_recompile(small_cfg, warm):
+def test_second_call_does_not_recompile(small_cfg, warm_state):
     traj = jitted_trajectory(small_cfg)
-    traj(warm, jnp.zeros(3, jnp.float32), jnp.float32(110.0))
+    traj(warm_state, jnp.zeros(3, jnp.float32), jnp.float32(110.0))
     before = traj._cache_size()
-    traj(warm, jnp.full((3,), 0.4, jnp.float32), jnp.float32(130.0))
+    traj(warm_state, jnp.full((3,), 0.4, jnp.float32), jnp.float32(130.0))
     assert traj._cache_size() == before
 
 

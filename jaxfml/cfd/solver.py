@@ -82,7 +82,7 @@ class Sample(NamedTuple):
 
     Attributes:
       cd, cl: drag and lift coefficients 2 f_x, 2 f_y.
-      max_div: max over the interval's steps of max |div u|.
+      max_div: max |div u| after the interval's last step.
       cfl: max over the interval's steps of the Courant number.
       finite: whether the state stayed finite.
     """
@@ -210,11 +210,13 @@ def _make_ops(cfg: CylinderConfig) -> _Ops:
     return _Ops(rhs, divergence, grad)
 
 
-def make_step(cfg: CylinderConfig) -> Callable:
+def make_step(cfg: CylinderConfig, diagnostics: bool = True) -> Callable:
     """Returns ``step(state, control, re) -> (state, StepInfo)`` advancing one dt.
 
     ``control`` (jet u in [-1, 1]) and ``re`` are traced scalars, so the step can be
-    vmapped over either and differentiated with respect to the control.
+    vmapped over either and differentiated with respect to the control. With
+    ``diagnostics=False`` the step returns ``(state, cfl)`` and skips the force and
+    divergence reductions (used for all but the last step of an interval).
     """
     nx, ny = cfg.shape
     h, dt = cfg.h, cfg.dt
@@ -245,17 +247,19 @@ def make_step(cfg: CylinderConfig) -> Callable:
         phi = jax.named_call(poisson, name="pressure")(ops.divergence(u_ib, v_ib) / dt)
         px, py = ops.grad(phi)
         u1, v1 = u_ib - dt * px, v_ib - dt * py
+        wrap = lambda like, d: grids.GridArray(d, like.offset, like.grid)
+        new = FlowState(wrap(state.u, u1), wrap(state.v, v1), wrap(state.p, p + phi),
+                        ru, rv, state.time + dt, jnp.ones_like(state.started))
+        cfl = jnp.max(jnp.abs(u1) + jnp.abs(v1)) * dt / h
+        if not diagnostics:
+            return new, cfl
         impulse = jnp.stack([jnp.sum(corr_u), jnp.sum(corr_v)]) * h**2
         m_old = jnp.stack([jnp.sum(chi_u * u0), jnp.sum(chi_v * v0)]) * h**2
         m_new = jnp.stack([jnp.sum(chi_u * u1), jnp.sum(chi_v * v1)]) * h**2
         thrust = jnp.asarray(body.jet_thrust, jnp.float32) * control**2
         force = (m_new - m_old - impulse) / dt + thrust
-        wrap = lambda like, d: grids.GridArray(d, like.offset, like.grid)
-        new = FlowState(wrap(state.u, u1), wrap(state.v, v1), wrap(state.p, p + phi),
-                        ru, rv, state.time + dt, jnp.ones_like(state.started))
         info = StepInfo(force.astype(jnp.float32),
-                        jnp.max(jnp.abs(ops.divergence(u1, v1))),
-                        jnp.max(jnp.abs(u1) + jnp.abs(v1)) * dt / h)
+                        jnp.max(jnp.abs(ops.divergence(u1, v1))), cfl)
         return new, info
 
     return step
@@ -263,19 +267,26 @@ def make_step(cfg: CylinderConfig) -> Callable:
 
 def make_interval(cfg: CylinderConfig) -> Callable:
     """Returns ``interval(state, control, re) -> (state, Sample)`` advancing Delta t = 0.1
-    (``cfg.substeps`` solver steps, a ``lax.scan``) with the control held constant."""
-    step = make_step(cfg)
+    (``cfg.substeps`` solver steps, a ``lax.scan``) with the control held constant.
+
+    The Courant number is checked every step; forces and divergence are evaluated on the
+    interval's last step, where the QoIs are sampled.
+    """
+    light = make_step(cfg, diagnostics=False)
+    full = make_step(cfg)
 
     def interval(state, control, re):
-        def body(s, _):
-            s, info = step(s, control, re)
-            return s, info
+        def body(carry, _):
+            s, cfl = carry
+            s, c = light(s, control, re)
+            return (s, jnp.maximum(cfl, c)), None
 
-        state, infos = jax.lax.scan(body, state, None, length=cfg.substeps)
-        force = infos.force[-1]
+        (state, cfl), _ = jax.lax.scan(body, (state, jnp.float32(0.0)), None,
+                                       length=cfg.substeps - 1)
+        state, info = full(state, control, re)
         finite = jnp.all(jnp.isfinite(state.u.data)) & jnp.all(jnp.isfinite(state.v.data))
-        return state, Sample(2.0 * force[0], 2.0 * force[1], jnp.max(infos.max_div),
-                             jnp.max(infos.cfl), finite)
+        return state, Sample(2.0 * info.force[0], 2.0 * info.force[1], info.max_div,
+                             jnp.maximum(cfl, info.cfl), finite)
 
     return interval
 
