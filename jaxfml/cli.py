@@ -11,9 +11,13 @@ PRESETS = {
                             re_max=150.0), "re": 100.0, "spin_up": dict(t_min=0.0, t_max=5.0)},
     "quick": {"config": dict(cells_per_d=10, re_max=200.0), "re": 100.0, "spin_up": {}},
     "paper": {"config": dict(cells_per_d=20, re_max=1000.0), "re": 300.0, "spin_up": {}},
+    "channel": {"config": dict(cells_per_d=20, geometry="channel", x_range=(-2.0, 20.0),
+                               y_range=(-2.0, 2.1), re_max=100.0), "re": 100.0, "spin_up": {}},
 }
 """``tiny`` is a smoke test (small box, no developed shedding), ``quick`` runs on a laptop
-CPU in about a minute, ``paper`` uses the default resolution of the grid study."""
+CPU in about a minute, ``paper`` uses the default resolution of the grid study, ``channel``
+is the confined cylinder of Schaefer & Turek (1996) and Rabault et al. (2019) in units of D
+and the mean inflow speed (walls at y = -2 and 2.1, inlet 2 D upstream)."""
 
 
 def _simulate(args) -> None:
@@ -62,6 +66,13 @@ def _simulate(args) -> None:
 def _validate_cfd(args) -> None:
     from jaxfml.cfd.validate import run_validation
 
+    if args.stability:
+        from jaxfml.cfd.validate import run_stability
+
+        reyn = tuple(float(x) for x in args.stability.split(","))
+        run_stability(args.out, reyn, args.cells_per_d, args.t_end, cache_dir=args.cache)
+        print((Path(args.out) / "stability.md").read_text())
+        return
     res = tuple(int(x) for x in args.resolutions.split(","))
     reyn = tuple(float(x) for x in args.reynolds.split(","))
     report = run_validation(args.out, res, reyn, cache_dir=args.cache)
@@ -85,6 +96,10 @@ def main(argv=None) -> None:
     p = sub.add_parser("validate-cfd", help="uncontrolled validation and grid convergence")
     p.add_argument("--resolutions", default="10,20,30")
     p.add_argument("--reynolds", default="100,200")
+    p.add_argument("--stability", default=None, metavar="RE,RE,...",
+                   help="instead: run these Re from a sudden start to --t-end")
+    p.add_argument("--cells-per-d", type=int, default=20, help="resolution for --stability")
+    p.add_argument("--t-end", type=float, default=200.0)
     p.add_argument("--out", default="runs/validate_cfd")
     p.add_argument("--cache", default="runs/cache")
     p.set_defaults(func=_validate_cfd)

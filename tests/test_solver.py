@@ -1,7 +1,6 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
 
 from jaxfml.cfd import CylinderConfig, initial_state, make_step, make_trajectory
 from jaxfml.cfd.solver import inflow_profile, jitted_trajectory

@@ -128,7 +128,7 @@ def _batched_initial(cfg: CylinderConfig, b: int) -> FlowState:
 
 def spin_up(cfg: CylinderConfig, re, *, t_min: float = 60.0, t_max: float = 400.0,
             chunk_time: float = 10.0, n_periods: int = 5, tol: float = 0.01,
-            checkpoint=None, progress: bool = True):
+            checkpoint=None, progress: bool = True, return_extremes: bool = False):
     """Sudden start to developed shedding for a batch of Reynolds numbers (vmapped).
 
     Args:
@@ -140,9 +140,12 @@ def spin_up(cfg: CylinderConfig, re, *, t_min: float = 60.0, t_max: float = 400.
       n_periods, tol: the developed test (:func:`diagnostics.is_developed`).
       checkpoint: optional path; written after every healthy chunk and resumed from.
       progress: show a progress bar.
+      return_extremes: also return ([B] max Courant number, [B] max divergence) seen in
+        the chunks run by this call.
 
     Returns:
-      (state [B, ...], history [B, T, 2] of (C_D, C_L) every 0.1, developed [B]).
+      (state [B, ...], history [B, T, 2] of (C_D, C_L) every 0.1, developed [B]) and, if
+      asked, the extremes.
 
     Raises:
       DivergenceError: naming the interval where the run broke; the checkpoint keeps the
@@ -160,6 +163,7 @@ def spin_up(cfg: CylinderConfig, re, *, t_min: float = 60.0, t_max: float = 400.
     re_j = jnp.asarray(re, jnp.float32)
     controls = jnp.zeros((len(re), n_chunk), jnp.float32)
     developed = np.zeros(len(re), bool)
+    max_cfl, max_div = np.zeros(len(re)), np.zeros(len(re))
     bar = tqdm(total=t_max, initial=history.shape[1] * QOI_DT, unit="t", disable=not progress,
                desc=f"spin-up Re={np.array2string(re, precision=1)}")
     while history.shape[1] * QOI_DT < t_max - 1e-6:
@@ -172,6 +176,8 @@ def spin_up(cfg: CylinderConfig, re, *, t_min: float = 60.0, t_max: float = 400.
                                   Path(checkpoint) if checkpoint and Path(checkpoint).exists()
                                   else None) from None
         state = new_state
+        max_cfl = np.maximum(max_cfl, np.asarray(samples.cfl).max(axis=1))
+        max_div = np.maximum(max_div, np.asarray(samples.max_div).max(axis=1))
         history = np.concatenate(
             [history, np.stack([np.asarray(samples.cd), np.asarray(samples.cl)], -1)], axis=1)
         bar.update(n_chunk * QOI_DT)
@@ -182,6 +188,8 @@ def spin_up(cfg: CylinderConfig, re, *, t_min: float = 60.0, t_max: float = 400.
         if developed.all() and history.shape[1] * QOI_DT >= t_min - 1e-6:
             break
     bar.close()
+    if return_extremes:
+        return state, history, developed, (max_cfl, max_div)
     return state, history, developed
 
 

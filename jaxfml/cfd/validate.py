@@ -10,9 +10,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
+
 from jaxfml.cfd import diagnostics
 from jaxfml.cfd.config import QOI_DT, CylinderConfig
-from jaxfml.cfd.developed import developed_states
+from jaxfml.cfd.developed import developed_states, spin_up
 from jaxfml.io import atomic_write_json, atomic_write_text
 
 REFERENCE = {
@@ -70,3 +72,33 @@ def _write(out_dir, rows) -> dict:
     atomic_write_json(out / "report.json", report)
     atomic_write_text(out / "report.md", "\n".join(lines) + "\n")
     return report
+
+
+def run_stability(out_dir, reynolds=(300.0, 500.0, 1000.0), cells_per_d=20, t_end=200.0,
+                  cache_dir="runs/cache") -> dict:
+    """Sudden start to ``t_end`` for each Re (one vmapped batch) at ``cells_per_d``.
+
+    Reports the largest Courant number and divergence seen, and the shedding statistics
+    of the last five periods; writes ``stability.json`` / ``stability.md``.
+    """
+    reynolds = tuple(float(r) for r in reynolds)
+    cfg = CylinderConfig(cells_per_d=cells_per_d, re_min=min(reynolds), re_max=max(reynolds))
+    ck = Path(cache_dir) / f"stability_{cfg.key()}_{'_'.join(f'{r:g}' for r in reynolds)}.npz"
+    _, hist, _, extremes = spin_up(cfg, reynolds, t_min=t_end, t_max=t_end, checkpoint=ck,
+                                   return_extremes=True)
+    rows = []
+    for re, h, cfl, div in zip(reynolds, hist, extremes[0], extremes[1], strict=True):
+        st = diagnostics.shedding_stats(h[:, 0], h[:, 1], QOI_DT, 5)
+        rows.append({"re": re, "cells_per_d": cells_per_d, "grid": list(cfg.shape),
+                     "dt": cfg.dt, "t_end": h.shape[0] * QOI_DT, "max_cfl": float(cfl),
+                     "max_div": float(div), "finite": bool(np.all(np.isfinite(h))),
+                     "cd_mean": st.cd_mean, "cl_amp": st.cl_amp, "strouhal": st.strouhal})
+    lines = ["| Re | cells/D | dt | T | max CFL | max div | C_D (last 5 periods) | C_L amp | St |",
+             "|" + "---|" * 9]
+    lines += [f"| {r['re']:g} | {r['cells_per_d']} | {r['dt']:.4g} | {r['t_end']:.0f} | "
+              f"{r['max_cfl']:.2f} | {r['max_div']:.1e} | {r['cd_mean']:.3f} | "
+              f"{r['cl_amp']:.3f} | {r['strouhal']:.3f} |" for r in rows]
+    out = Path(out_dir)
+    atomic_write_json(out / "stability.json", {"rows": rows})
+    atomic_write_text(out / "stability.md", "\n".join(lines) + "\n")
+    return {"rows": rows}
