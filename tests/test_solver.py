@@ -2,7 +2,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxfml.cfd import CylinderConfig, initial_state, make_step, make_trajectory
+from jaxfml.cfd import (
+    CylinderConfig,
+    initial_state,
+    make_advance,
+    make_interval,
+    make_step,
+    make_trajectory,
+)
 from jaxfml.cfd.solver import inflow_profile, jitted_trajectory
 
 
@@ -75,3 +82,19 @@ def test_channel_geometry_runs_with_parabolic_inflow():
     assert abs(inflow - 4.2) < 5e-3
     np.testing.assert_allclose(u[-1].sum() * cfg.h, inflow, rtol=1e-5)
     assert float(samples.cd[-1]) > 0
+
+
+def test_advance_matches_interval_and_steps(small_cfg, warm_state):
+    n = small_cfg.substeps
+    adv = jax.jit(make_advance(small_cfg), static_argnums=3)
+    s_adv, info = adv(warm_state, jnp.float32(0.4), jnp.float32(100.0), n)
+    s_int, sample = jax.jit(make_interval(small_cfg))(warm_state, jnp.float32(0.4), 100.0)
+    step = jax.jit(make_step(small_cfg))
+    s_step = warm_state
+    for _ in range(n):
+        s_step, last = step(s_step, jnp.float32(0.4), jnp.float32(100.0))
+    np.testing.assert_allclose(np.asarray(s_adv.u.data), np.asarray(s_int.u.data), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(s_adv.u.data), np.asarray(s_step.u.data), atol=1e-5)
+    np.testing.assert_allclose(2 * float(info.force[0]), float(sample.cd), rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(info.force), np.asarray(last.force), rtol=1e-4,
+                               atol=1e-5)

@@ -6,6 +6,7 @@ from jaxfml.cfd.solver import (
                                Sample,
                                StepInfo,
                                initial_state,
+                               make_advance,
                                make_grid,
                                make_interval,
                                make_step,
@@ -13,4 +14,5 @@ from jaxfml.cfd.solver import (
 )
 
 __all__ = ["QOI_DT", "ConfigError", "CylinderConfig", "FlowState", "Sample", "StepInfo",
-           "initial_state", "make_grid", "make_interval", "make_step", "make_trajectory"]
+           "initial_state", "make_advance", "make_grid", "make_interval", "make_step",
+           "make_trajectory"]

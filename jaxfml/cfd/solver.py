@@ -21,8 +21,7 @@ Discretisation (uniform staggered MAC grid, jax-cfd layout: u at offset (1, 1/2)
 * Forces by momentum exchange (DESIGN.md decision 4): the force of the fluid on the body is
   F = dM_b/dt - I/dt + Phi, with I the impulse the direct forcing gives the fluid over the
   step, M_b the momentum held on the faces inside the body and Phi the momentum flux the
-  jets carry out of it. C_D = 2 F_x,
-  C_L = 2 F_y.
+  jets carry out of it. C_D = 2 F_x, C_L = 2 F_y.
 """
 
 from __future__ import annotations
@@ -263,6 +262,23 @@ def make_step(cfg: CylinderConfig, diagnostics: bool = True) -> Callable:
         return new, info
 
     return step
+
+
+def make_advance(cfg: CylinderConfig) -> Callable:
+    """Returns ``advance(state, control, re, n) -> (state, StepInfo)``: ``n`` solver steps
+    (static) with the control held, the info of the last step; jit with
+    ``static_argnums=3``."""
+    light = make_step(cfg, diagnostics=False)
+    full = make_step(cfg)
+
+    def advance(state, control, re, n: int):
+        if n < 1:
+            raise ValueError(f"advance needs n >= 1 steps, got {n}")
+        state, _ = jax.lax.scan(lambda s, _: (light(s, control, re)[0], None), state, None,
+                                length=n - 1)
+        return full(state, control, re)
+
+    return advance
 
 
 def make_interval(cfg: CylinderConfig) -> Callable:
