@@ -35,11 +35,16 @@ def _best(fn, repeats):
 
 
 def time_ours(cfg: CylinderConfig, batch: int, intervals: int, repeats: int) -> dict:
-    traj = jax.jit(jax.vmap(make_trajectory(cfg)))
-    s0 = initial_state(cfg, perturb=0.3)
-    state = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), s0)
-    controls = jnp.zeros((batch, intervals), jnp.float32)
-    re = jnp.linspace(cfg.re_min, min(500.0, cfg.re_max), batch).astype(jnp.float32)
+    """Batch 1 is the plain call; larger batches vmap the trajectory over Re."""
+    state = initial_state(cfg, perturb=0.3)
+    controls = jnp.zeros((intervals,), jnp.float32)
+    re = jnp.float32(300.0)
+    traj = jax.jit(make_trajectory(cfg))
+    if batch > 1:
+        traj = jax.jit(jax.vmap(make_trajectory(cfg)))
+        state = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), state)
+        controls = jnp.zeros((batch, intervals), jnp.float32)
+        re = jnp.linspace(cfg.re_min, min(500.0, cfg.re_max), batch).astype(jnp.float32)
     t = time.perf_counter()
     jax.block_until_ready(traj(state, controls, re))
     compile_s = time.perf_counter() - t

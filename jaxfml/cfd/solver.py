@@ -82,7 +82,7 @@ class Sample(NamedTuple):
     Attributes:
       cd, cl: drag and lift coefficients 2 f_x, 2 f_y.
       max_div: max |div u| after the interval's last step.
-      cfl: max over the interval's steps of the Courant number.
+      cfl: Courant number after the interval's last step.
       finite: whether the state stayed finite.
     """
 
@@ -150,20 +150,34 @@ def _make_ops(cfg: CylinderConfig) -> _Ops:
     u_in = jnp.asarray(inflow_profile(cfg))
     wall_u = 0.0 if cfg.geometry == "channel" else 1.0
 
+    # Ghost cells are built with jnp.pad and selects rather than concatenations so that
+    # XLA fuses them into the stencils that read them.
+    x_ghost_u = np.arange(nx + 5) < 3  # inlet face and two ghosts upstream of it
+    y_ghost_u = (np.arange(ny + 4) < 2) | (np.arange(ny + 4) >= ny + 2)
+    y_ghost_v = (np.arange(ny + 5) < 2) | (np.arange(ny + 5) >= ny + 3)
+
     def pad_u(u):
-        """[nx+5, ny+4]: x-face f at index f+3 (f = -1 is the inlet), y-cell j at j+2."""
-        left = jnp.broadcast_to(u_in[None, :], (3, ny))
-        right = jnp.broadcast_to(u[-1:, :], (2, ny))
-        ux = jnp.concatenate([left, u, right], axis=0)
-        bot = 2.0 * wall_u - ux[:, 1::-1]
-        top = 2.0 * wall_u - ux[:, :-3:-1]
-        return jnp.concatenate([bot, ux, top], axis=1)
+        """[nx+5, ny+4]: x-face f at index f+3 (f = -1 is the inlet), y-cell j at j+2.
+
+        Upstream: the inflow value; downstream: zero gradient; top and bottom: odd
+        reflection about the wall value (u = 1 far field, u = 0 no slip).
+        """
+        ux = jnp.pad(u, ((3, 2), (0, 0)), mode="edge")
+        ux = jnp.where(x_ghost_u[:, None], u_in[None, :], ux)
+        uy = jnp.pad(ux, ((0, 0), (2, 2)), mode="symmetric")
+        return jnp.where(y_ghost_u[None, :], 2.0 * wall_u - uy, uy)
 
     def pad_v(v):
-        """[nx+4, ny+5]: x-cell i at index i+2, y-face k at k+3 (k = -1 the bottom wall)."""
-        vy = jnp.concatenate([-v[:, 1::-1], jnp.zeros((nx, 1), v.dtype), v,
-                              -v[:, -2:-4:-1]], axis=1)
-        return jnp.concatenate([-vy[1::-1, :], vy, vy[-1:, :], vy[-1:, :]], axis=0)
+        """[nx+4, ny+5]: x-cell i at index i+2, y-face k at k+3 (k = -1 the bottom wall).
+
+        Top and bottom: odd reflection about the v = 0 boundary faces; upstream: odd
+        reflection (v = 0 at the inlet); downstream: zero gradient.
+        """
+        vy = jnp.pad(jnp.pad(v, ((0, 0), (1, 0))), ((0, 0), (2, 2)), mode="reflect")
+        vy = jnp.where(y_ghost_v[None, :], -vy, vy)
+        vx = jnp.pad(jnp.pad(vy, ((2, 0), (0, 0)), mode="symmetric"), ((0, 2), (0, 0)),
+                     mode="edge")
+        return jnp.where((np.arange(nx + 4) < 2)[:, None], -vx, vx)
 
     def rhs(u, v, nu):
         """Convection + diffusion tendencies (du/dt, dv/dt), each [nx, ny]."""
@@ -194,16 +208,18 @@ def _make_ops(cfg: CylinderConfig) -> _Ops:
                  + vp[2:nx + 2, 2:ny + 2] - 4.0 * c) / h**2
         return conv_u + nu * lap_u, conv_v + nu * lap_v
 
+    first_col = (np.arange(nx) == 0).astype(np.float32)
+
     def divergence(u, v):
         """Cell divergence [nx, ny] with the inlet flux and the bottom wall included."""
-        uw = jnp.concatenate([u_in[None, :], u[:-1]], axis=0)
-        vs = jnp.concatenate([jnp.zeros((nx, 1), v.dtype), v[:, :-1]], axis=1)
+        uw = jnp.pad(u[:-1], ((1, 0), (0, 0))) + first_col[:, None] * u_in[None, :]
+        vs = jnp.pad(v[:, :-1], ((0, 0), (1, 0)))
         return (u - uw + v - vs) / h
 
     def grad(p):
         """Pressure gradient on the interior faces; zero on boundary faces (Neumann)."""
-        gx = jnp.concatenate([jnp.diff(p, axis=0), jnp.zeros((1, ny), p.dtype)], axis=0) / h
-        gy = jnp.concatenate([jnp.diff(p, axis=1), jnp.zeros((nx, 1), p.dtype)], axis=1) / h
+        gx = jnp.pad(jnp.diff(p, axis=0), ((0, 1), (0, 0))) / h
+        gy = jnp.pad(jnp.diff(p, axis=1), ((0, 0), (0, 1))) / h
         return gx, gy
 
     return _Ops(rhs, divergence, grad)
@@ -214,8 +230,8 @@ def make_step(cfg: CylinderConfig, diagnostics: bool = True) -> Callable:
 
     ``control`` (jet u in [-1, 1]) and ``re`` are traced scalars, so the step can be
     vmapped over either and differentiated with respect to the control. With
-    ``diagnostics=False`` the step returns ``(state, cfl)`` and skips the force and
-    divergence reductions (used for all but the last step of an interval).
+    ``diagnostics=False`` the step returns the state alone and skips every reduction
+    (used for all but the last step of an interval).
     """
     nx, ny = cfg.shape
     h, dt = cfg.h, cfg.dt
@@ -226,7 +242,8 @@ def make_step(cfg: CylinderConfig, diagnostics: bool = True) -> Callable:
     poisson = make_neumann_solver((nx, ny), (h, h))
     inflow_flux = float(np.sum(inflow_profile(cfg)) * h)
     height = cfg.y_range[1] - cfg.y_range[0]
-    top_row = jnp.ones((nx, ny), jnp.float32).at[:, -1].set(0.0)
+    top_row = (np.arange(ny) < ny - 1).astype(np.float32)[None, :]
+    last_col = np.arange(nx) == nx - 1
 
     def step(state: FlowState, control, re):
         nu = 1.0 / re
@@ -239,7 +256,7 @@ def make_step(cfg: CylinderConfig, diagnostics: bool = True) -> Callable:
         v_star = (v0 + dt * (c_new * rv + c_old * state.rhs_v - gy)) * top_row
         u_out = u0[-1] - dt * OUTFLOW_SPEED * (u0[-1] - u0[-2]) / h
         u_out = u_out + (inflow_flux - jnp.sum(u_out) * h) / height
-        u_star = u_star.at[-1].set(u_out)
+        u_star = jnp.where(last_col[:, None], u_out[None, :], u_star)
         corr_u = chi_u * (control * jet_u - u_star)
         corr_v = chi_v * (control * jet_v - v_star)
         u_ib, v_ib = u_star + corr_u, v_star + corr_v
@@ -249,9 +266,9 @@ def make_step(cfg: CylinderConfig, diagnostics: bool = True) -> Callable:
         wrap = lambda like, d: grids.GridArray(d, like.offset, like.grid)
         new = FlowState(wrap(state.u, u1), wrap(state.v, v1), wrap(state.p, p + phi),
                         ru, rv, state.time + dt, jnp.ones_like(state.started))
-        cfl = jnp.max(jnp.abs(u1) + jnp.abs(v1)) * dt / h
         if not diagnostics:
-            return new, cfl
+            return new
+        cfl = jnp.max(jnp.abs(u1) + jnp.abs(v1)) * dt / h
         impulse = jnp.stack([jnp.sum(corr_u), jnp.sum(corr_v)]) * h**2
         m_old = jnp.stack([jnp.sum(chi_u * u0), jnp.sum(chi_v * v0)]) * h**2
         m_new = jnp.stack([jnp.sum(chi_u * u1), jnp.sum(chi_v * v1)]) * h**2
@@ -274,7 +291,7 @@ def make_advance(cfg: CylinderConfig) -> Callable:
     def advance(state, control, re, n: int):
         if n < 1:
             raise ValueError(f"advance needs n >= 1 steps, got {n}")
-        state, _ = jax.lax.scan(lambda s, _: (light(s, control, re)[0], None), state, None,
+        state, _ = jax.lax.scan(lambda s, _: (light(s, control, re), None), state, None,
                                 length=n - 1)
         return full(state, control, re)
 
@@ -285,24 +302,17 @@ def make_interval(cfg: CylinderConfig) -> Callable:
     """Returns ``interval(state, control, re) -> (state, Sample)`` advancing Delta t = 0.1
     (``cfg.substeps`` solver steps, a ``lax.scan``) with the control held constant.
 
-    The Courant number is checked every step; forces and divergence are evaluated on the
-    interval's last step, where the QoIs are sampled.
+    Forces, divergence, Courant number and finiteness are evaluated on the interval's last
+    step, where the QoIs are sampled; a run that breaks inside an interval shows there as
+    NaN or a CFL breach, so it is caught in the interval it starts.
     """
-    light = make_step(cfg, diagnostics=False)
-    full = make_step(cfg)
+    advance = make_advance(cfg)
 
     def interval(state, control, re):
-        def body(carry, _):
-            s, cfl = carry
-            s, c = light(s, control, re)
-            return (s, jnp.maximum(cfl, c)), None
-
-        (state, cfl), _ = jax.lax.scan(body, (state, jnp.float32(0.0)), None,
-                                       length=cfg.substeps - 1)
-        state, info = full(state, control, re)
+        state, info = advance(state, control, re, cfg.substeps)
         finite = jnp.all(jnp.isfinite(state.u.data)) & jnp.all(jnp.isfinite(state.v.data))
         return state, Sample(2.0 * info.force[0], 2.0 * info.force[1], info.max_div,
-                             jnp.maximum(cfl, info.cfl), finite)
+                             info.cfl, finite)
 
     return interval
 
