@@ -1,0 +1,82 @@
+"""Configuration of a training data set (paper section 3.2)."""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+
+from jaxfml.cfd.config import QOI_DT, ConfigError, CylinderConfig
+
+
+@dataclasses.dataclass(frozen=True)
+class DataConfig:
+    """N_sim trajectories of T_sim under i.i.d. U[-1, 1] control held for each 0.1.
+
+    Attributes:
+      cfd: solver config.
+      re_range: (lo, hi); lo == hi is a fixed Re (FML-1), else Re ~ U(lo, hi) per
+        trajectory (FML-2), each from its own developed state.
+      n_sim: number of trajectories.
+      t_sim: controlled duration of each trajectory (N_step = t_sim / 0.1).
+      seed: root seed; trajectory j uses fold_in(seed, j), so any chunking gives the
+        same data.
+      chunk: trajectories simulated together (one vmapped batch, one file).
+      phase_window: each trajectory first runs uncontrolled for a random 0..phase_window
+        time units, so that trajectories sharing a developed state start at different
+        shedding phases.
+      re_quantum: sampled Re are rounded to this step so developed states can be cached
+        and shared (0 disables rounding).
+      spin_up_t_min, spin_up_t_max: bounds of the sudden-start spin-up to developed
+        shedding (:func:`jaxfml.cfd.developed.spin_up`).
+    """
+
+    cfd: CylinderConfig
+    re_range: tuple[float, float] = (300.0, 300.0)
+    n_sim: int = 16
+    t_sim: float = 40.0
+    seed: int = 0
+    chunk: int = 8
+    phase_window: float = 6.0
+    re_quantum: float = 0.01
+    spin_up_t_min: float = 60.0
+    spin_up_t_max: float = 400.0
+
+    def __post_init__(self):
+        lo, hi = self.re_range
+        if not (self.cfd.re_min <= lo <= hi <= self.cfd.re_max):
+            raise ConfigError(f"re_range {self.re_range} outside the solver's "
+                              f"[{self.cfd.re_min:g}, {self.cfd.re_max:g}]")
+        if self.n_sim < 1 or self.chunk < 1:
+            raise ConfigError("n_sim and chunk must be >= 1")
+        if self.t_sim < 1.0 or abs(round(self.t_sim / QOI_DT) * QOI_DT - self.t_sim) > 1e-9:
+            raise ConfigError(f"t_sim must be a multiple of {QOI_DT} and >= 1, got {self.t_sim}")
+        if self.phase_window < 0:
+            raise ConfigError("phase_window must be >= 0")
+
+    @property
+    def n_step(self) -> int:
+        return int(round(self.t_sim / QOI_DT))
+
+    @property
+    def n_phase(self) -> int:
+        return int(round(self.phase_window / QOI_DT))
+
+    @property
+    def n_chunks(self) -> int:
+        return -(-self.n_sim // self.chunk)
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["cfd"] = self.cfd.to_dict()
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "DataConfig":
+        d = dict(d)
+        d["cfd"] = CylinderConfig.from_dict(d["cfd"])
+        d["re_range"] = tuple(d["re_range"])
+        return cls(**d)
+
+    def key(self) -> str:
+        return hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()[:12]

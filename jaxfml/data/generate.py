@@ -1,0 +1,122 @@
+"""Training-data generation (paper section 3.2), resumable chunk by chunk.
+
+For trajectory j: Re_j (fixed or ~ U(lo, hi)), a phase offset k_j ~ U{0..n_phase} and
+controls u_j ~ U[-1, 1]^N are drawn from jax.random keys derived from fold_in(seed, j).
+The flow starts from the developed uncontrolled state at Re_j, runs k_j uncontrolled
+intervals, then N controlled ones; we keep V_0..V_N and u_0..u_{N-1} from the start of
+control. Chunks of trajectories run as one vmapped batch (sharded over the batch axis when
+several devices exist) and are written whole, atomically; a rerun skips finished chunks,
+and a trajectory that diverges is reported and left out, never written as NaN.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+from tqdm.auto import tqdm
+
+import jaxfml
+from jaxfml.cfd.developed import developed_states
+from jaxfml.cfd.solver import jitted_trajectory
+from jaxfml.data.config import DataConfig
+from jaxfml.data.dataset import FORMAT, DatasetError, chunk_meta, read_chunk, read_config
+from jaxfml.io import atomic_save_npz, atomic_write_json
+
+log = logging.getLogger(__name__)
+
+SEGMENT = 100
+"""Intervals per jitted call (health is checked between calls)."""
+
+
+def plan(cfg: DataConfig, j: int):
+    """Re, phase offset and controls of trajectory ``j``.
+
+    Returns:
+      (re: float, k_phase: int, controls: float32 [N_step]).
+    """
+    key = jax.random.fold_in(jax.random.PRNGKey(cfg.seed), j)
+    re_key, phase_key, control_key = jax.random.split(key, 3)
+    lo, hi = cfg.re_range
+    re = float(jax.random.uniform(re_key, (), minval=lo, maxval=hi)) if hi > lo else lo
+    if cfg.re_quantum > 0 and hi > lo:
+        re = float(np.clip(np.round(re / cfg.re_quantum) * cfg.re_quantum, lo, hi))
+    k = int(jax.random.randint(phase_key, (), 0, cfg.n_phase + 1))
+    u = np.asarray(jax.random.uniform(control_key, (cfg.n_step,), minval=-1.0, maxval=1.0),
+                   np.float32)
+    return re, k, u
+
+
+def _shard(tree, batch: int):
+    """Places a batched pytree across devices along its leading axis, when possible."""
+    devices = jax.devices()
+    if len(devices) < 2 or batch % len(devices):
+        return tree
+    sharding = NamedSharding(Mesh(np.array(devices), ("batch",)), PartitionSpec("batch"))
+    return jax.tree_util.tree_map(lambda x: jax.device_put(x, sharding), tree)
+
+
+def run_chunk(cfg: DataConfig, members: list[int], cache_dir, progress: bool = False) -> dict:
+    """Simulates trajectories ``members`` together; returns the chunk's arrays."""
+    plans = [plan(cfg, j) for j in members]
+    res = np.array([p[0] for p in plans])
+    state, hist, _ = developed_states(cfg.cfd, res, cache_dir=cache_dir, progress=progress,
+                                      t_min=cfg.spin_up_t_min, t_max=cfg.spin_up_t_max)
+    b, n, kmax = len(members), cfg.n_step, cfg.n_phase
+    controls = np.zeros((b, kmax + n), np.float32)
+    for i, (_, k, u) in enumerate(plans):
+        controls[i, k:k + n] = u
+    traj = jitted_trajectory(cfg.cfd, batched=True)
+    state = _shard(state, b)
+    re_j = _shard(jnp.asarray(res, jnp.float32), b)
+    rec = [np.stack([h[-1] for h in hist])[:, None, :]]
+    bad = np.zeros(b, bool)
+    for s0 in range(0, kmax + n, SEGMENT):
+        seg = _shard(jnp.asarray(controls[:, s0:s0 + SEGMENT]), b)
+        state, samples = traj(state, seg, re_j)
+        cd, cl = np.asarray(samples.cd), np.asarray(samples.cl)
+        bad |= ~(np.all(np.asarray(samples.finite), axis=1) & np.all(np.isfinite(cd), axis=1)
+                 & np.all(np.asarray(samples.cfl) <= 1.0, axis=1))
+        rec.append(np.stack([cd, cl], axis=-1))
+    rec = np.concatenate(rec, axis=1)
+    keep = np.nonzero(~bad)[0]
+    for i in np.nonzero(bad)[0]:
+        log.warning("trajectory %d (Re = %.2f) diverged; left out of the data set",
+                    members[i], res[i])
+    V = np.stack([rec[i, plans[i][1]:plans[i][1] + n + 1] for i in keep]).reshape(-1, n + 1, 2)
+    u = np.stack([plans[i][2] for i in keep]).reshape(-1, n)
+    return {"V": V.astype(np.float32), "u": u, "re": res[keep],
+            "index": np.asarray(members, np.int64)[keep],
+            "failed": np.asarray(members, np.int64)[bad]}
+
+
+def generate(cfg: DataConfig, out_dir, cache_dir="runs/cache", progress: bool = True) -> Path:
+    """Generates (or finishes) the data set in ``out_dir``; returns the folder.
+
+    Raises:
+      DatasetError: ``out_dir`` already holds a data set made with another config.
+    """
+    out = Path(out_dir)
+    if (out / "config.json").exists():
+        if read_config(out).key() != cfg.key():
+            raise DatasetError(f"{out} holds a data set with another config; choose "
+                               "another folder")
+    else:
+        atomic_write_json(out / "config.json", {"format": FORMAT, "config": cfg.to_dict(),
+                                                "version": jaxfml.__version__})
+    bar = tqdm(range(cfg.n_chunks), desc=f"generate {out.name}", unit="chunk",
+               disable=not progress)
+    for c in bar:
+        path = out / f"chunk_{c:05d}.npz"
+        if path.exists():
+            read_chunk(path, cfg)
+            continue
+        members = list(range(c * cfg.chunk, min((c + 1) * cfg.chunk, cfg.n_sim)))
+        arrays = run_chunk(cfg, members, cache_dir)
+        atomic_save_npz(path, meta=np.array(json.dumps(chunk_meta(cfg))), **arrays)
+    return out
