@@ -80,6 +80,35 @@ def _validate_cfd(args) -> None:
     print(json.dumps({"cases": len(report["rows"])}))
 
 
+def _generate(args) -> None:
+    from jaxfml import presets
+    from jaxfml.data import generate, load_dataset
+
+    cfg = presets.data_config(args.preset, args.model, seed=args.seed)
+    out = Path(args.out or f"runs/data/{args.model}_{args.preset}")
+    generate(cfg, out, cache_dir=args.cache)
+    ds = load_dataset(out)
+    print(f"{out}: {len(ds.re)} trajectories of {cfg.n_step} steps, Re in "
+          f"[{ds.re.min():.2f}, {ds.re.max():.2f}], grid {cfg.cfd.shape[0]}x{cfg.cfd.shape[1]}")
+
+
+def _train_fml(args) -> None:
+    from jaxfml import presets
+    from jaxfml.data import load_dataset
+    from jaxfml.fml.fit import fit
+
+    data = load_dataset(args.data or f"runs/data/{args.model}_{args.preset}",
+                        expect=presets.data_config(args.preset, args.model, seed=args.seed))
+    train = presets.train_config(args.preset, args.model)
+    if args.steps:
+        import dataclasses
+
+        train = dataclasses.replace(train, steps=args.steps)
+    out = args.out or f"runs/fml/{args.model}_{args.preset}"
+    summary = fit(data, presets.fml_config(args.preset, args.model), train, out)
+    print(json.dumps(summary, indent=1))
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(prog="jaxfml", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -103,8 +132,20 @@ def main(argv=None) -> None:
     p.add_argument("--out", default="runs/validate_cfd")
     p.add_argument("--cache", default="runs/cache")
     p.set_defaults(func=_validate_cfd)
+    for name, func, helptext in (("generate", _generate, "training data (resumable)"),
+                                 ("train-fml", _train_fml, "train the flow map G")):
+        p = sub.add_parser(name, help=helptext)
+        p.add_argument("--preset", choices=("tiny", "quick", "paper"), default="quick")
+        p.add_argument("--model", choices=("fml1", "fml2"), default="fml1")
+        p.add_argument("--seed", type=int, default=0, help="data seed")
+        p.add_argument("--out", default=None)
+        p.add_argument("--cache", default="runs/cache")
+        if name == "train-fml":
+            p.add_argument("--data", default=None, help="data set folder")
+            p.add_argument("--steps", type=int, default=None, help="override the preset")
+        p.set_defaults(func=func)
     args = parser.parse_args(argv)
-    if hasattr(args, "out"):
+    if getattr(args, "out", None):
         Path(args.out).mkdir(parents=True, exist_ok=True)
     args.func(args)
 

@@ -68,6 +68,11 @@ FML1 = FMLConfig(n_m=20, hidden=(50, 50, 50, 50))
 FML2 = FMLConfig(n_m=30, hidden=(80, 80, 80, 80))
 
 
+def _lift(stat, x):
+    """Reshapes a [2] statistic to broadcast against x [..., 2] (explicit ranks)."""
+    return jnp.reshape(stat, (1,) * (jnp.ndim(x) - 1) + (2,))
+
+
 class Normalizer(NamedTuple):
     """Affine scalings from the training data (arrays, so they live in the pytree).
 
@@ -93,10 +98,10 @@ class Normalizer(NamedTuple):
                    f(np.mean(u)), f(np.std(u) + 1e-6), f(dv.std(0) + 1e-6))
 
     def encode_v(self, v):
-        return (v - self.v_mean) / self.v_std
+        return (v - _lift(self.v_mean, v)) / _lift(self.v_std, v)
 
     def decode_v(self, z):
-        return z * self.v_std + self.v_mean
+        return z * _lift(self.v_std, z) + _lift(self.v_mean, z)
 
     def encode_u(self, u):
         return (u - self.u_mean) / self.u_std
@@ -140,7 +145,7 @@ def make_model(cfg: FMLConfig) -> Model:
         x = jnp.concatenate([zv.reshape(zv.shape[:-2] + (-1,)), zu], axis=-1)
         out = net.apply(params, x)
         if cfg.residual:
-            return v_hist[..., -1, :] + out * norm.dv_std
+            return v_hist[..., -1, :] + out * _lift(norm.dv_std, out)
         return norm.decode_v(out)
 
     return Model(init, apply, cfg)

@@ -88,7 +88,7 @@ def make_segments(V, u, starts, n_l: int) -> Segments:
     """
     V, u = jnp.asarray(V), jnp.asarray(u)
     offs = jnp.arange(n_l)
-    idx = starts[..., None] + offs  # [N, n_B, n_L]
+    idx = starts[..., None] + offs[None, None, :]  # [N, n_B, n_L]
     traj = jnp.arange(V.shape[0])[:, None, None]
     v_seg = V[traj, idx]  # [N, n_B, n_L, 2]
     u_seg = u[traj, idx[..., :-1]]
@@ -102,7 +102,7 @@ def multistep_loss(model: Model, n_r: int) -> Callable:
 
     def one(params, norm, v, u):
         pred = rollout(params, norm, v[:n_m + 1], u[:n_m], u[n_m:n_m + n_r])
-        err = (pred - v[n_m + 1:n_m + 1 + n_r]) / norm.v_std
+        err = (pred - v[n_m + 1:n_m + 1 + n_r]) / norm.v_std[None, :]
         return jnp.mean(jnp.sum(err**2, axis=-1))
 
     def loss(params, norm, seg: Segments):

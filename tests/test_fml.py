@@ -1,0 +1,125 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxfml.fml.model import FMLConfig, Normalizer, make_model
+from jaxfml.fml.rollout import make_rollout
+from jaxfml.fml.train import (
+    Segments,
+    TrainConfig,
+    make_segments,
+    make_trainer,
+    multistep_loss,
+    sample_starts,
+)
+
+
+def _norm(v_std=(0.5, 2.0)):
+    return Normalizer(jnp.asarray([1.3, 0.0]), jnp.asarray(v_std, jnp.float32),
+                      jnp.float32(0.0), jnp.float32(0.5), jnp.asarray([0.1, 0.2]))
+
+
+def test_paper_layer_widths():
+    assert FMLConfig(n_m=20, hidden=(50,) * 4).layers == (63, 50, 50, 50, 50, 2)
+    assert FMLConfig(n_m=30, hidden=(80,) * 4).layers == (93, 80, 80, 80, 80, 2)
+
+
+def test_normalizer_round_trip_and_fit():
+    rng = np.random.default_rng(0)
+    V = rng.normal([1.4, 0.0], [0.05, 0.6], size=(5, 40, 2))
+    u = rng.uniform(-1, 1, size=(5, 39))
+    n = Normalizer.fit(V, u)
+    np.testing.assert_allclose(np.asarray(n.decode_v(n.encode_v(jnp.asarray(V)))), V,
+                               rtol=1e-5, atol=1e-5)
+    z = np.asarray(n.encode_v(jnp.asarray(V))).reshape(-1, 2)
+    np.testing.assert_allclose(z.mean(0), 0, atol=1e-4)
+    np.testing.assert_allclose(z.std(0), 1, atol=1e-3)
+
+
+def test_segment_sampling_indices_and_shapes():
+    key = jax.random.PRNGKey(3)
+    starts = sample_starts(key, n_traj=4, n_step=30, n_l=8, n_b=50)
+    assert starts.shape == (4, 50)
+    assert int(starts.min()) >= 0 and int(starts.max()) <= 30 - 8
+    assert len(np.unique(np.asarray(starts))) > 15  # really random over the range
+    V = np.arange(4 * 31 * 2, dtype=np.float32).reshape(4, 31, 2)
+    u = np.arange(4 * 30, dtype=np.float32).reshape(4, 30) + 1000
+    seg = make_segments(V, u, starts, 8)
+    assert seg.v.shape == (200, 8, 2) and seg.u.shape == (200, 7)
+    j, b = 2, 17  # segment (trajectory 2, draw 17) is row 2 * 50 + 17
+    n0 = int(starts[j, b])
+    np.testing.assert_array_equal(np.asarray(seg.v[j * 50 + b]), V[j, n0:n0 + 8])
+    np.testing.assert_array_equal(np.asarray(seg.u[j * 50 + b]), u[j, n0:n0 + 7])
+    with pytest.raises(ValueError, match="shorter than a segment"):
+        sample_starts(key, 1, 5, 8, 1)
+
+
+def test_multistep_loss_hand_worked():
+    """With a zero network the residual model is persistence, V~_{n+1} = V_n, so for
+    n_M = 1, n_R = 2 the loss is (1/2) sum_k ||(V_{1+k} - V_1) / s_V||^2."""
+    cfg = FMLConfig(n_m=1, hidden=(4,), residual=True)
+    model = make_model(cfg)
+    params = jax.tree_util.tree_map(jnp.zeros_like, model.init(jax.random.PRNGKey(0)))
+    v = jnp.asarray([[[1.0, 0.0], [1.2, 0.4], [1.7, -0.6], [0.7, 1.4]]])
+    u = jnp.zeros((1, 3))
+    loss = multistep_loss(model, n_r=2)(params, _norm(), Segments(v, u))
+    # k = 1: (1.7 - 1.2)/0.5 = 1.0, (-0.6 - 0.4)/2 = -0.5 -> 1.25
+    # k = 2: (0.7 - 1.2)/0.5 = -1.0, (1.4 - 0.4)/2 = 0.5 -> 1.25;  mean = 1.25
+    np.testing.assert_allclose(float(loss), 1.25, rtol=1e-6)
+
+
+def test_rollout_equals_stepwise_application():
+    cfg = FMLConfig(n_m=3, hidden=(8, 8))
+    model = make_model(cfg)
+    params = model.init(jax.random.PRNGKey(1))
+    norm = _norm()
+    rng = np.random.default_rng(2)
+    v_hist = jnp.asarray(rng.normal(size=(4, 2)), jnp.float32)
+    u_past = jnp.asarray(rng.uniform(-1, 1, 3), jnp.float32)
+    controls = jnp.asarray(rng.uniform(-1, 1, 6), jnp.float32)
+    out = jax.jit(make_rollout(model))(params, norm, v_hist, u_past, controls)
+    vh, uh = np.asarray(v_hist), np.asarray(u_past)
+    for k in range(6):
+        u_win = np.concatenate([uh, [float(controls[k])]])
+        nxt = np.asarray(model.apply(params, norm, jnp.asarray(vh), jnp.asarray(u_win)))
+        np.testing.assert_allclose(np.asarray(out[k]), nxt, rtol=1e-5, atol=1e-6)
+        vh, uh = np.concatenate([vh[1:], nxt[None]]), u_win[1:]
+
+
+def test_rollout_is_differentiable_and_does_not_recompile():
+    model = make_model(FMLConfig(n_m=2, hidden=(8,)))
+    params = model.init(jax.random.PRNGKey(0))
+    roll = make_rollout(model)
+    f = jax.jit(jax.grad(lambda c: jnp.sum(roll(params, _norm(), jnp.ones((3, 2)),
+                                                 jnp.zeros(2), c)[:, 0])))
+    g = f(jnp.zeros(5))
+    assert g.shape == (5,) and bool(jnp.all(jnp.isfinite(g))) and float(jnp.abs(g).sum()) > 0
+    size = f._cache_size()
+    f(jnp.ones(5))
+    assert f._cache_size() == size
+
+
+def test_training_learns_a_linear_system():
+    """V_{n+1} = A V_n + b u_n is learned: the multi-step loss falls by 20x."""
+    rng = np.random.default_rng(0)
+    A = np.array([[0.95, 0.1], [-0.1, 0.95]])
+    b = np.array([0.05, 0.3])
+    u = rng.uniform(-1, 1, size=(8, 200))
+    V = np.zeros((8, 201, 2))
+    V[:, 0] = rng.normal(size=(8, 2))
+    for n in range(200):
+        V[:, n + 1] = V[:, n] @ A.T + u[:, n, None] * b
+    cfg = FMLConfig(n_m=2, hidden=(32, 32))
+    tc = TrainConfig(steps=600, batch=256, n_b=100, steps_per_call=600, lr=3e-3)
+    model = make_model(cfg)
+    norm = Normalizer.fit(V, u)
+    seg = make_segments(V, u, sample_starts(jax.random.PRNGKey(0), 8, 200, 6, 100), 6)
+    seg = Segments(seg.v.astype(jnp.float32), seg.u.astype(jnp.float32))
+    init, run, evaluate = make_trainer(model, tc)
+    state = init(jax.random.PRNGKey(1), model.init(jax.random.PRNGKey(2)))
+    before = float(evaluate(state.params, norm, seg))
+    state, losses = run(state, norm, seg)
+    after = float(evaluate(state.params, norm, seg))
+    assert int(state.step) == 600 and losses.shape == (600,)
+    assert after < before / 20
