@@ -109,6 +109,19 @@ def _train_fml(args) -> None:
     print(json.dumps(summary, indent=1))
 
 
+def _validate_fml(args) -> None:
+    from jaxfml import presets
+    from jaxfml.fml.validate import validate
+
+    out = Path(args.out or "runs/validate_fml")
+    out.mkdir(parents=True, exist_ok=True)
+    validate(args.model_dir or f"runs/fml/{args.model}_{args.preset}",
+             presets.data_config(args.preset, args.model), args.model, out,
+             n_traj=args.runs, cache_dir=args.cache,
+             cases=presets.validation_cases(args.preset, args.model))
+    print((out / f"open_loop_{args.model}.md").read_text())
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(prog="jaxfml", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -133,13 +146,17 @@ def main(argv=None) -> None:
     p.add_argument("--cache", default="runs/cache")
     p.set_defaults(func=_validate_cfd)
     for name, func, helptext in (("generate", _generate, "training data (resumable)"),
-                                 ("train-fml", _train_fml, "train the flow map G")):
+                                 ("train-fml", _train_fml, "train the flow map G"),
+                                 ("validate-fml", _validate_fml, "open-loop validation")):
         p = sub.add_parser(name, help=helptext)
         p.add_argument("--preset", choices=("tiny", "quick", "paper"), default="quick")
         p.add_argument("--model", choices=("fml1", "fml2"), default="fml1")
         p.add_argument("--seed", type=int, default=0, help="data seed")
         p.add_argument("--out", default=None)
         p.add_argument("--cache", default="runs/cache")
+        if name == "validate-fml":
+            p.add_argument("--model-dir", default=None)
+            p.add_argument("--runs", type=int, default=4, help="CFD runs per Re")
         if name == "train-fml":
             p.add_argument("--data", default=None, help="data set folder")
             p.add_argument("--steps", type=int, default=None, help="override the preset")

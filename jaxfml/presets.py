@@ -61,3 +61,14 @@ def fml_config(preset: str, model: str) -> FMLConfig:
 def train_config(preset: str, model: str) -> TrainConfig:
     _check(preset, model)
     return TrainConfig(**_TRAIN[preset])
+
+
+def validation_cases(preset: str, model: str):
+    """(Reynolds numbers, horizon) of the open-loop checks: the paper's for ``quick`` and
+    ``paper``; Re inside the small solver range for ``tiny``."""
+    from jaxfml.fml.validate import CASES
+
+    _check(preset, model)
+    if preset == "tiny":
+        return ((120.0,), 2.0) if model == "fml1" else ((110.0, 140.0), 1.0)
+    return CASES[model]

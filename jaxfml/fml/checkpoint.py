@@ -120,5 +120,7 @@ def load_fml(run_dir, expect: FMLConfig | None = None):
 
 
 def model_meta(model_cfg: FMLConfig, train_cfg, data_key: str) -> dict:
-    return {"format": FORMAT, "fml": model_cfg.to_dict(), "train": train_cfg.to_dict(),
-            "data_key": data_key}
+    """What a resumed run must share with its checkpoint: everything but the step count,
+    so a finished run can be extended."""
+    train = {k: v for k, v in train_cfg.to_dict().items() if k != "steps"}
+    return {"format": FORMAT, "fml": model_cfg.to_dict(), "train": train, "data_key": data_key}

@@ -1,0 +1,106 @@
+"""Open-loop validation of G against fresh CFD runs (paper section 5.2, figs. 5-6).
+
+For each case, new random controls (a seed disjoint from the training data) drive the CFD
+from a developed state; G is marched from the same first n_M + 1 values of (C_D, C_L) and
+n_M controls over the horizon. Errors: relative L2 and max error of C_D (relative to the
+mean C_D) and L2 (rms) and max error of C_L relative to the C_L amplitude of the reference.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxfml.data.config import DataConfig
+from jaxfml.data.generate import run_chunk
+from jaxfml.fml.checkpoint import load_fml
+from jaxfml.fml.rollout import make_rollout
+from jaxfml.io import atomic_write_json, atomic_write_text
+
+CASES = {"fml1": ((300.0,), 20.0), "fml2": ((118.62, 303.10, 444.22), 2.0)}
+"""Per model: (Reynolds numbers, horizon T) of the paper's open-loop figures."""
+VALIDATION_SEED = 1_000_003
+
+
+def open_loop_errors(true: np.ndarray, pred: np.ndarray) -> dict:
+    """Error measures over a horizon; ``true`` and ``pred`` are [T, 2] (C_D, C_L)."""
+    d = pred - true
+    cd, cl = true[:, 0], true[:, 1]
+    amp = max(0.5 * (cl.max() - cl.min()), 1e-6)
+    return {"cd_rel_l2": float(np.linalg.norm(d[:, 0]) / np.linalg.norm(cd)),
+            "cd_max_rel": float(np.abs(d[:, 0]).max() / np.abs(cd).mean()),
+            "cl_rms_over_amp": float(np.sqrt(np.mean(d[:, 1] ** 2)) / amp),
+            "cl_max_over_amp": float(np.abs(d[:, 1]).max() / amp)}
+
+
+def reference_runs(data_cfg: DataConfig, re: float, n_m: int, horizon: float, n_traj: int,
+                   seed: int, cache_dir):
+    """Fresh CFD trajectories of n_M + horizon/0.1 controlled steps at ``re``."""
+    cfg = dataclasses.replace(data_cfg, re_range=(re, re), n_sim=n_traj, chunk=n_traj,
+                              t_sim=round((n_m + round(horizon / 0.1)) * 0.1, 10), seed=seed)
+    return run_chunk(cfg, list(range(n_traj)), cache_dir)
+
+
+def validate(model_dir, data_cfg: DataConfig, model_name: str, out_dir, n_traj: int = 4,
+             cache_dir="runs/cache", cases=None) -> dict:
+    """Runs the open-loop cases for ``model_name`` and writes table, json and figures."""
+    model, params, norm, _ = load_fml(model_dir)
+    n_m = model.config.n_m
+    roll = jax.jit(make_rollout(model))
+    res, horizon = cases or CASES[model_name]
+    n_h = round(horizon / 0.1)
+    out = Path(out_dir)
+    rows, curves = [], []
+    for c, re in enumerate(res):
+        ref = reference_runs(data_cfg, re, n_m, horizon, n_traj, VALIDATION_SEED + c, cache_dir)
+        errs = []
+        for V, u in zip(ref["V"], ref["u"], strict=True):
+            pred = np.asarray(roll(params, norm, jnp.asarray(V[:n_m + 1]), jnp.asarray(u[:n_m]),
+                                   jnp.asarray(u[n_m:n_m + n_h])))
+            errs.append(open_loop_errors(V[n_m + 1:n_m + 1 + n_h], pred))
+            if len(errs) == 1:
+                curves.append((re, V, pred))
+        row = {"re": re, "horizon": horizon, "n_traj": len(errs)}
+        for k in errs[0]:
+            row[k + "_mean"] = float(np.mean([e[k] for e in errs]))
+            row[k + "_worst"] = float(np.max([e[k] for e in errs]))
+        rows.append(row)
+    report = {"model": model_name, "model_dir": str(model_dir), "n_m": n_m, "rows": rows}
+    atomic_write_json(out / f"open_loop_{model_name}.json", report)
+    lines = ["| Re | T | runs | C_D rel. L2 | C_D max / mean C_D | C_L rms / amp | C_L max / amp |",
+             "|" + "---|" * 7]
+    for r in rows:
+        lines.append(f"| {r['re']:g} | {r['horizon']:g} | {r['n_traj']} | "
+                     f"{100 * r['cd_rel_l2_mean']:.2f}% (worst {100 * r['cd_rel_l2_worst']:.2f}%)"
+                     f" | {100 * r['cd_max_rel_mean']:.2f}% | "
+                     f"{100 * r['cl_rms_over_amp_mean']:.1f}% (worst "
+                     f"{100 * r['cl_rms_over_amp_worst']:.1f}%) | "
+                     f"{100 * r['cl_max_over_amp_mean']:.1f}% |")
+    atomic_write_text(out / f"open_loop_{model_name}.md", "\n".join(lines) + "\n")
+    _figure(curves, n_m, out / f"open_loop_{model_name}.png")
+    return report
+
+
+def _figure(curves, n_m: int, path) -> None:
+    from jaxfml.plotting import plt
+
+    fig, axes = plt.subplots(len(curves), 2, figsize=(11, 3.2 * len(curves)), squeeze=False)
+    for row, (re, V, pred) in zip(axes, curves, strict=True):
+        t = 0.1 * np.arange(V.shape[0])
+        tp = t[n_m + 1:n_m + 1 + len(pred)]
+        for ax, k, name in ((row[0], 0, "$C_D$"), (row[1], 1, "$C_L$")):
+            ax.plot(t, V[:, k], "k-", lw=1.2, label="CFD")
+            ax.plot(tp, pred[:, k], "r--", lw=1.2, label="FML")
+            ax.axvline(t[n_m], color="0.4", ls="--", lw=0.8)
+            ax.set_ylabel(name)
+            ax.set_title(f"Re = {re:g}")
+        row[0].legend(loc="best", fontsize=8)
+    for ax in axes[-1]:
+        ax.set_xlabel("t (from the start of the initial history)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
