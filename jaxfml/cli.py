@@ -122,6 +122,25 @@ def _validate_fml(args) -> None:
     print((out / f"open_loop_{args.model}.md").read_text())
 
 
+def _data_study(args) -> None:
+    import dataclasses
+
+    from jaxfml import presets
+    from jaxfml.data import load_dataset
+    from jaxfml.fml.study import data_size_study
+
+    data = load_dataset(args.data or f"runs/data/{args.model}_{args.preset}")
+    train = dataclasses.replace(presets.train_config(args.preset, args.model),
+                                steps=args.steps)
+    out = Path(args.out or f"runs/study/{args.model}_{args.preset}")
+    data_size_study(data, presets.fml_config(args.preset, args.model), train, args.model,
+                    [int(x) for x in args.sizes.split(",")],
+                    [float(x) for x in args.t_sims.split(",")], out,
+                    presets.validation_cases(args.preset, args.model), args.cache,
+                    n_traj=args.runs)
+    print((out / f"study_{args.model}.md").read_text())
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(prog="jaxfml", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -147,16 +166,23 @@ def main(argv=None) -> None:
     p.set_defaults(func=_validate_cfd)
     for name, func, helptext in (("generate", _generate, "training data (resumable)"),
                                  ("train-fml", _train_fml, "train the flow map G"),
-                                 ("validate-fml", _validate_fml, "open-loop validation")):
+                                 ("validate-fml", _validate_fml, "open-loop validation"),
+                                 ("data-study", _data_study, "open-loop error vs data size")):
         p = sub.add_parser(name, help=helptext)
         p.add_argument("--preset", choices=("tiny", "quick", "paper"), default="quick")
         p.add_argument("--model", choices=("fml1", "fml2"), default="fml1")
         p.add_argument("--seed", type=int, default=0, help="data seed")
         p.add_argument("--out", default=None)
         p.add_argument("--cache", default="runs/cache")
+        if name in ("validate-fml", "data-study"):
+            p.add_argument("--runs", type=int, default=4, help="CFD runs per Re")
         if name == "validate-fml":
             p.add_argument("--model-dir", default=None)
-            p.add_argument("--runs", type=int, default=4, help="CFD runs per Re")
+        if name == "data-study":
+            p.add_argument("--data", default=None)
+            p.add_argument("--sizes", default="4,8,16", help="N_sim values")
+            p.add_argument("--t-sims", default="20,40", help="T_sim values")
+            p.add_argument("--steps", type=int, default=5000)
         if name == "train-fml":
             p.add_argument("--data", default=None, help="data set folder")
             p.add_argument("--steps", type=int, default=None, help="override the preset")

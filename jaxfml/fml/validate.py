@@ -9,6 +9,7 @@ mean C_D) and L2 (rms) and max error of C_L relative to the C_L amplitude of the
 from __future__ import annotations
 
 import dataclasses
+import json
 from pathlib import Path
 
 import jax
@@ -16,10 +17,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxfml.data.config import DataConfig
+from jaxfml.data.dataset import DatasetError, chunk_meta, read_chunk
 from jaxfml.data.generate import run_chunk
 from jaxfml.fml.checkpoint import load_fml
 from jaxfml.fml.rollout import make_rollout
-from jaxfml.io import atomic_write_json, atomic_write_text
+from jaxfml.io import atomic_save_npz, atomic_write_json, atomic_write_text
 
 CASES = {"fml1": ((300.0,), 20.0), "fml2": ((118.62, 303.10, 444.22), 2.0)}
 """Per model: (Reynolds numbers, horizon T) of the paper's open-loop figures."""
@@ -39,10 +41,19 @@ def open_loop_errors(true: np.ndarray, pred: np.ndarray) -> dict:
 
 def reference_runs(data_cfg: DataConfig, re: float, n_m: int, horizon: float, n_traj: int,
                    seed: int, cache_dir):
-    """Fresh CFD trajectories of n_M + horizon/0.1 controlled steps at ``re``."""
+    """Fresh CFD trajectories of n_M + horizon/0.1 controlled steps at ``re`` (cached in
+    ``cache_dir`` by their data config, so several models are checked on the same runs)."""
     cfg = dataclasses.replace(data_cfg, re_range=(re, re), n_sim=n_traj, chunk=n_traj,
                               t_sim=round((n_m + round(horizon / 0.1)) * 0.1, 10), seed=seed)
-    return run_chunk(cfg, list(range(n_traj)), cache_dir)
+    path = Path(cache_dir) / f"openloop_{cfg.key()}.npz"
+    if path.exists():
+        try:
+            return read_chunk(path, cfg)
+        except DatasetError:
+            path.unlink()
+    arrays = run_chunk(cfg, list(range(n_traj)), cache_dir)
+    atomic_save_npz(path, meta=np.array(json.dumps(chunk_meta(cfg))), **arrays)
+    return arrays
 
 
 def validate(model_dir, data_cfg: DataConfig, model_name: str, out_dir, n_traj: int = 4,
