@@ -83,3 +83,22 @@ def test_developed_states_cache_is_reused(small_cfg, tmp_path):
     np.testing.assert_array_equal(np.asarray(s2.u.data[0]), np.asarray(s1.u.data[1]))
     assert jax.tree_util.tree_structure(s1) == jax.tree_util.tree_structure(s2)
     assert jnp.asarray(s1.time).shape == (2,)
+
+
+def test_repeated_re_spins_up_once(small_cfg, tmp_path, monkeypatch):
+    import jaxfml.cfd.developed as dev
+
+    seen = []
+    real = dev.spin_up
+
+    def spy(cfg, re, **kw):
+        seen.append(list(re))
+        return real(cfg, re, **kw)
+
+    monkeypatch.setattr(dev, "spin_up", spy)
+    state, hist, _ = developed_states(small_cfg, [110.0, 110.0, 125.0, 110.0],
+                                      cache_dir=tmp_path, progress=False, t_min=0.0,
+                                      t_max=0.5, chunk_time=0.5)
+    assert seen == [[110.0, 125.0]]
+    assert state.u.data.shape[0] == 4 and len(hist) == 4
+    np.testing.assert_array_equal(np.asarray(state.u.data[0]), np.asarray(state.u.data[3]))

@@ -207,7 +207,8 @@ def developed_states(cfg: CylinderConfig, re, cache_dir="runs/cache", progress=T
     re = np.atleast_1d(np.asarray(re, float))
     check_re(re, cfg)
     paths = [cache_path(cache_dir, cfg, r) for r in re]
-    missing = [i for i, p in enumerate(paths) if not p.exists()]
+    missing = list({p: i for i, p in reversed(list(enumerate(paths))) if not p.exists()}
+                   .values())  # one spin-up per distinct Re
     if missing:
         tag = hashlib.sha256(np.asarray(re[missing], np.float64).tobytes()).hexdigest()[:8]
         partial = Path(cache_dir) / f"spinup_{cfg.key()}_{tag}.npz"
