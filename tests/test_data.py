@@ -120,3 +120,27 @@ def test_sharded_generation_matches_single_device(tiny_cfg, tiny_data, tmp_path)
                    check=True, timeout=600)
     a, b = load_dataset(out), load_dataset(tiny_data[0])
     np.testing.assert_allclose(a.V, b.V, rtol=1e-5, atol=1e-5)
+
+
+def test_raising_n_sim_extends_the_data_set(tiny_cfg, tiny_data, tmp_path, monkeypatch):
+    import dataclasses
+    import shutil
+
+    out = tmp_path / "ds"
+    shutil.copytree(tiny_data[0], out)
+    bigger = dataclasses.replace(tiny_cfg, n_sim=6)
+    real = gen_mod.run_chunk
+    simulated = []
+
+    def spy(cfg, members, cache_dir, progress=False):
+        simulated.append(members)
+        return real(cfg, members, cache_dir, progress)
+
+    monkeypatch.setattr(gen_mod, "run_chunk", spy)
+    generate(bigger, out, cache_dir=tiny_data[1], progress=False)
+    assert simulated == [[4, 5]]  # only the new chunk ran
+    a, b = load_dataset(out, expect=bigger), load_dataset(tiny_data[0])
+    assert len(a.re) == 6
+    np.testing.assert_array_equal(a.V[:4], b.V)
+    with pytest.raises(DatasetError, match="another config"):
+        load_dataset(out, expect=tiny_cfg)

@@ -80,3 +80,10 @@ class DataConfig:
 
     def key(self) -> str:
         return hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()[:12]
+
+    def family_key(self) -> str:
+        """Key of everything but ``n_sim``: trajectory j is the same in every data set of
+        one family, so a data set can be extended with more trajectories."""
+        d = self.to_dict()
+        d.pop("n_sim")
+        return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:12]

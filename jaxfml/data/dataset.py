@@ -8,7 +8,11 @@ format tag) and one ``chunk_XXXXX.npz`` per batch of trajectories, each holding
 * ``re`` float64 [b]: Reynolds number (metadata only, never a model input),
 * ``index`` int64 [b]: trajectory number j (its seed is fold_in(seed, j)),
 * ``failed`` int64 [k]: trajectory numbers of this chunk that diverged and were left out,
-* ``meta``: JSON string with the format tag, config key, package version and grid.
+* ``meta``: JSON string with the format tag, family key (the config less ``n_sim``),
+  package version and grid.
+
+Trajectory j depends only on the family and j, so raising ``n_sim`` extends a data set:
+finished chunks are kept and only the new ones are simulated.
 """
 
 from __future__ import annotations
@@ -58,8 +62,13 @@ class Dataset(NamedTuple):
         return take(np.sort(order[n_val:])), take(np.sort(order[:n_val]))
 
 
+def chunk_members(cfg: DataConfig, c: int) -> list[int]:
+    """Trajectory numbers of chunk ``c``."""
+    return list(range(c * cfg.chunk, min((c + 1) * cfg.chunk, cfg.n_sim)))
+
+
 def chunk_meta(cfg: DataConfig) -> dict:
-    return {"format": FORMAT, "config_key": cfg.key(), "version": jaxfml.__version__,
+    return {"format": FORMAT, "family_key": cfg.family_key(), "version": jaxfml.__version__,
             "grid": list(cfg.cfd.shape), "cells_per_d": cfg.cfd.cells_per_d}
 
 
@@ -76,17 +85,21 @@ def read_config(folder) -> DataConfig:
         raise DatasetError(f"cannot read data set config {path}: {exc}") from exc
 
 
-def read_chunk(path, cfg: DataConfig) -> dict:
-    """Loads one chunk file, checking its format, config and array shapes."""
+def read_chunk(path, cfg: DataConfig, members: list[int] | None = None) -> dict:
+    """Loads one chunk file, checking its format, config family, members and shapes."""
     try:
         with np.load(path, allow_pickle=False) as f:
             out = {k: f[k] for k in ("V", "u", "re", "index", "failed")}
             meta = json.loads(str(f["meta"]))
     except Exception as exc:
         raise DatasetError(f"corrupted data chunk {path}: {exc}") from exc
-    if meta.get("format") != FORMAT or meta.get("config_key") != cfg.key():
+    if meta.get("format") != FORMAT or meta.get("family_key") != cfg.family_key():
         raise DatasetError(f"{path} was made with another data config "
-                           f"(key {meta.get('config_key')}, expected {cfg.key()})")
+                           f"(key {meta.get('family_key')}, expected {cfg.family_key()})")
+    if members is not None and sorted(np.concatenate([out["index"], out["failed"]]).tolist()) \
+            != sorted(members):
+        raise DatasetError(f"{path} holds trajectories {out['index'].tolist()}, expected "
+                           f"{members}: it belongs to a data set of another size; delete it")
     b = len(out["re"])
     if out["V"].shape != (b, cfg.n_step + 1, 2) or out["u"].shape != (b, cfg.n_step):
         raise DatasetError(f"{path}: arrays have the wrong shape for this config")
@@ -111,7 +124,7 @@ def load_dataset(folder, expect: DataConfig | None = None) -> Dataset:
         if not path.exists():
             raise DatasetError(f"{folder} is incomplete: {path.name} missing "
                                "(rerun the generate command to finish it)")
-        parts.append(read_chunk(path, cfg))
+        parts.append(read_chunk(path, cfg, chunk_members(cfg, i)))
     cat = lambda k: np.concatenate([p[k] for p in parts])
     if sum(len(p["re"]) for p in parts) == 0:
         raise DatasetError(f"{folder}: every trajectory diverged")

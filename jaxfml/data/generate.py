@@ -25,7 +25,14 @@ import jaxfml
 from jaxfml.cfd.developed import developed_states
 from jaxfml.cfd.solver import jitted_trajectory
 from jaxfml.data.config import DataConfig
-from jaxfml.data.dataset import FORMAT, DatasetError, chunk_meta, read_chunk, read_config
+from jaxfml.data.dataset import (
+    FORMAT,
+    DatasetError,
+    chunk_members,
+    chunk_meta,
+    read_chunk,
+    read_config,
+)
 from jaxfml.io import atomic_save_npz, atomic_write_json
 
 log = logging.getLogger(__name__)
@@ -103,20 +110,21 @@ def generate(cfg: DataConfig, out_dir, cache_dir="runs/cache", progress: bool = 
     """
     out = Path(out_dir)
     if (out / "config.json").exists():
-        if read_config(out).key() != cfg.key():
+        old = read_config(out)
+        if old.family_key() != cfg.family_key():
             raise DatasetError(f"{out} holds a data set with another config; choose "
                                "another folder")
-    else:
+    if not (out / "config.json").exists() or old.n_sim != cfg.n_sim:
         atomic_write_json(out / "config.json", {"format": FORMAT, "config": cfg.to_dict(),
                                                 "version": jaxfml.__version__})
     bar = tqdm(range(cfg.n_chunks), desc=f"generate {out.name}", unit="chunk",
                disable=not progress)
     for c in bar:
         path = out / f"chunk_{c:05d}.npz"
+        members = chunk_members(cfg, c)
         if path.exists():
-            read_chunk(path, cfg)
+            read_chunk(path, cfg, members)
             continue
-        members = list(range(c * cfg.chunk, min((c + 1) * cfg.chunk, cfg.n_sim)))
         arrays = run_chunk(cfg, members, cache_dir)
         atomic_save_npz(path, meta=np.array(json.dumps(chunk_meta(cfg))), **arrays)
     return out
