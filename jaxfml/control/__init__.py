@@ -1,0 +1,1 @@
+"""Control stage: controllers that see only the (C_D, C_L, u) history."""

@@ -1,0 +1,119 @@
+"""One environment protocol for the surrogate (here) and the CFD (closed loop).
+
+``reset(env_params, key) -> EnvState`` and ``step(env_params, state, action) -> (EnvState,
+reward, done)``; ``observe(state) -> s_n``. A controller sees only ``s_n`` (or the
+``EnvState``'s QoI history, for MPC), never a flow field, so it cannot tell which
+environment it drives.
+
+State (paper eq. 4.8): s_n = (V_n..V_{n-n_M}; u_{n-1}..u_{n-n_M}), 3 n_M + 2 numbers.
+Action smoothing (eq. 4.9): u_n = 0.5 u_{n-1} + 0.5 a_n, clipped to [-1, 1].
+Reward (eq. 4.10): -J(t_{n+1}), J over the last 50 samples.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxfml.cfd.config import ConfigError
+from jaxfml.control.cost import WINDOW, cost
+from jaxfml.fml.model import Model
+
+SMOOTHING = 0.5
+EPISODE = 200
+
+
+class EnvState(NamedTuple):
+    """QoI history of an episode.
+
+    Attributes:
+      v_window: [max(WINDOW, n_M + 1), 2] last (C_D, C_L) samples, oldest first.
+      u_window: [n_M] last controls u_{n-n_M}..u_{n-1}.
+      t: steps taken in this episode.
+    """
+
+    v_window: jnp.ndarray
+    u_window: jnp.ndarray
+    t: jnp.ndarray
+
+
+class SurrogateParams(NamedTuple):
+    """Arguments of the surrogate environment (never closed over).
+
+    Attributes:
+      fml_params, norm: the learned flow map.
+      histories: [H, L, 2] developed uncontrolled (C_D, C_L) histories (u = 0).
+    """
+
+    fml_params: dict
+    norm: tuple
+    histories: jnp.ndarray
+
+
+class Env(NamedTuple):
+    reset: Callable
+    step: Callable
+    observe: Callable
+    n_m: int
+    obs_size: int
+
+
+def window_length(n_m: int) -> int:
+    return max(WINDOW, n_m + 1)
+
+
+def observe(state: EnvState, n_m: int) -> jnp.ndarray:
+    """s_n = (V_n..V_{n-n_M}; u_{n-1}..u_{n-n_M}) flattened newest first, [3 n_M + 2]."""
+    v = state.v_window[-(n_m + 1):][::-1]
+    u = state.u_window[::-1]
+    return jnp.concatenate([v.reshape(-1), u])
+
+
+def smooth(u_prev, action):
+    """u_n = (1 - alpha) u_{n-1} + alpha a_n, alpha = 0.5, clipped to [-1, 1]."""
+    return jnp.clip((1 - SMOOTHING) * u_prev + SMOOTHING * jnp.clip(action, -1.0, 1.0),
+                    -1.0, 1.0)
+
+
+def initial_state(history: jnp.ndarray, n_m: int) -> EnvState:
+    """An episode start from the last samples of an uncontrolled history [L, 2]."""
+    w = window_length(n_m)
+    return EnvState(history[-w:], jnp.zeros((n_m,), history.dtype), jnp.int32(0))
+
+
+def check_history(v_window, u_window, n_m: int) -> None:
+    """Host-side validation of a QoI history handed to a controller."""
+    v, u = np.asarray(v_window), np.asarray(u_window)
+    if v.ndim != 2 or v.shape[1] != 2 or v.shape[0] < n_m + 1:
+        raise ConfigError(f"QoI history must be [>= {n_m + 1}, 2], got {v.shape}")
+    if u.shape != (n_m,):
+        raise ConfigError(f"control history must have n_M = {n_m} entries, got {u.shape}")
+    if not (np.all(np.isfinite(v)) and np.all(np.isfinite(u))):
+        raise ConfigError("QoI or control history contains NaN or inf")
+
+
+def make_surrogate_env(model: Model) -> Env:
+    """The FML surrogate as an environment (paper section 4.1)."""
+    n_m = model.config.n_m
+    w = window_length(n_m)
+
+    def reset(p: SurrogateParams, key) -> EnvState:
+        pick, offset = jax.random.split(key)
+        h = p.histories[jax.random.randint(pick, (), 0, p.histories.shape[0])]
+        start = jax.random.randint(offset, (), 0, h.shape[0] - w + 1)
+        return initial_state(jax.lax.dynamic_slice_in_dim(h, start, w), n_m)
+
+    def step(p: SurrogateParams, state: EnvState, action):
+        u_prev = state.u_window[-1] if n_m > 0 else jnp.float32(0.0)
+        u_now = smooth(u_prev, action)
+        u_in = jnp.concatenate([state.u_window, u_now[None]])
+        v_next = model.apply(p.fml_params, p.norm, state.v_window[-(n_m + 1):], u_in)
+        v_window = jnp.concatenate([state.v_window[1:], v_next[None]])
+        new = EnvState(v_window, u_in[1:], state.t + 1)
+        reward = -cost(v_window[-WINDOW:])
+        return new, reward, new.t >= EPISODE
+
+    return Env(reset, step, lambda s: observe(s, n_m), n_m, 3 * n_m + 2)

@@ -1,0 +1,115 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxfml.cfd import ConfigError
+from jaxfml.control.cost import WINDOW, cost
+from jaxfml.control.env import (
+    EPISODE,
+    SurrogateParams,
+    check_history,
+    make_surrogate_env,
+    observe,
+    smooth,
+)
+from jaxfml.control.mpc import MPCConfig, make_mpc
+from jaxfml.fml.model import FMLConfig, Normalizer, make_model
+
+
+@pytest.fixture(scope="module")
+def surrogate():
+    """A random but fixed G with n_M = 3 and plausible scalings; histories of a sine wake."""
+    model = make_model(FMLConfig(n_m=3, hidden=(16, 16)))
+    params = model.init(jax.random.PRNGKey(0))
+    norm = Normalizer(jnp.asarray([1.4, 0.0]), jnp.asarray([0.05, 0.7]), jnp.float32(0.0),
+                      jnp.float32(0.58), jnp.asarray([0.01, 0.3]))
+    t = 0.1 * np.arange(300)
+    hist = np.stack([1.4 + 0.03 * np.sin(2 * np.pi * 0.42 * t), 0.7 * np.sin(2 * np.pi * 0.21 * t)],
+                    -1)[None].astype(np.float32)
+    return model, SurrogateParams(params, norm, jnp.asarray(hist))
+
+
+def test_cost_matches_numpy():
+    rng = np.random.default_rng(0)
+    v = rng.normal([1.4, 0.1], [0.05, 0.6], size=(WINDOW, 2))
+    want = v[:, 0].mean() + 0.2 * abs(v[:, 1].mean())
+    np.testing.assert_allclose(float(cost(jnp.asarray(v))), want, rtol=1e-6)
+
+
+def test_smoothing_and_state_layout():
+    assert float(smooth(0.4, 1.0)) == pytest.approx(0.7)
+    assert float(smooth(-0.8, -3.0)) == pytest.approx(-0.9)  # a_n is clipped to [-1, 1]
+    from jaxfml.control.env import EnvState
+
+    v = jnp.arange(2 * 60, dtype=jnp.float32).reshape(60, 2)  # V_k = (2k, 2k + 1), k = n - 59..n
+    u = jnp.asarray([10.0, 11.0, 12.0])  # u_{n-3}, u_{n-2}, u_{n-1}
+    s = observe(EnvState(v, u, jnp.int32(0)), n_m=3)
+    # s_n = (V_n, V_{n-1}, V_{n-2}, V_{n-3}; u_{n-1}, u_{n-2}, u_{n-3}): 3 n_M + 2 numbers.
+    np.testing.assert_array_equal(np.asarray(s), [118, 119, 116, 117, 114, 115, 112, 113,
+                                                  12, 11, 10])
+
+
+def test_surrogate_env_step_reward_and_episode(surrogate):
+    model, p = surrogate
+    env = make_surrogate_env(model)
+    state = env.reset(p, jax.random.PRNGKey(3))
+    assert state.v_window.shape == (WINDOW, 2) and state.u_window.shape == (3,)
+    step = jax.jit(env.step)
+    new, reward, done = step(p, state, jnp.float32(0.6))
+    assert float(new.u_window[-1]) == pytest.approx(0.3)  # 0.5 * 0 + 0.5 * 0.6
+    v_next = model.apply(p.fml_params, p.norm, state.v_window[-4:],
+                         jnp.concatenate([state.u_window, jnp.asarray([0.3])]))
+    np.testing.assert_allclose(np.asarray(new.v_window[-1]), np.asarray(v_next), rtol=1e-6)
+    w = np.asarray(new.v_window[-WINDOW:], np.float64)
+    np.testing.assert_allclose(float(reward), -(w[:, 0].mean() + 0.2 * abs(w[:, 1].mean())),
+                               rtol=1e-5)
+    assert not bool(done)
+    s = state
+    for _ in range(EPISODE):
+        s, _, done = step(p, s, jnp.float32(0.0))
+    assert bool(done) and int(s.t) == EPISODE
+
+
+def test_mpc_lowers_predicted_cost_within_bounds_and_compiles_once(surrogate):
+    model, p = surrogate
+    mpc = jax.jit(make_mpc(model, MPCConfig(iters=30, lr=0.2)))
+    v = p.histories[0, -WINDOW:]
+    u_past = jnp.zeros(3)
+    plan = jnp.zeros(20)
+    u, plan2, info = mpc(p.fml_params, p.norm, v, u_past, plan)
+    assert float(info.cost_after) < float(info.cost_before) - 1e-4
+    assert -1.0 <= float(u) <= 1.0 and plan2.shape == (20,)
+    assert int(info.iterations) == 30
+    size = mpc._cache_size()
+    mpc(p.fml_params, p.norm, v + 0.01, u_past + 0.1, plan2)
+    assert mpc._cache_size() == size
+
+
+def test_mpc_early_stop():
+    model = make_model(FMLConfig(n_m=2, hidden=(8,)))
+    params = model.init(jax.random.PRNGKey(1))
+    norm = Normalizer.fit(np.random.default_rng(0).normal(size=(2, 60, 2)), np.zeros((2, 59)))
+    mpc = jax.jit(make_mpc(model, MPCConfig(iters=200, lr=0.05, tol=1e-3)))
+    *_, info = mpc(params, norm, jnp.ones((WINDOW, 2)), jnp.zeros(2), jnp.zeros(20))
+    assert 1 <= int(info.iterations) < 200
+
+
+@pytest.mark.parametrize("v_shape, u_shape, bad, match", [
+    ((3, 2), (3,), False, "QoI history"),
+    ((50, 2), (4,), False, "n_M = 3"),
+    ((50, 2), (3,), True, "NaN"),
+])
+def test_bad_histories_are_refused(v_shape, u_shape, bad, match):
+    v, u = np.ones(v_shape), np.zeros(u_shape)
+    if bad:
+        v[5, 1] = np.nan
+    with pytest.raises(ConfigError, match=match):
+        check_history(v, u, n_m=3)
+
+
+def test_mpc_config_validation():
+    with pytest.raises(ConfigError):
+        MPCConfig(horizon=0)
+    with pytest.raises(ConfigError):
+        MPCConfig(iters=0)
