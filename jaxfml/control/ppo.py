@@ -1,0 +1,253 @@
+"""Proximal policy optimisation (Schulman et al. 2017) on any environment of the protocol
+in :mod:`jaxfml.control.env`, written with optax; the whole training run is one jitted
+function (rollout, GAE, epochs and minibatches are ``lax.scan``s over vmapped envs).
+
+Policy: Gaussian with a state-independent log std, mean from an MLP with two hidden layers
+of 512 (paper section 4.1); a separate value MLP of the same size. Rewards enter as
+(r + j_ref) / j_scale, an affine map that leaves the optimal policy of the fixed-length
+episodes unchanged and keeps values of order one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from jaxfml.cfd.config import ConfigError
+from jaxfml.control.env import EPISODE, Env
+
+
+@dataclasses.dataclass(frozen=True)
+class PPOConfig:
+    """Attributes:
+      n_envs: environments stepped together (vmapped).
+      episodes: total episodes (paper: 5,000 x 200 steps = 10^6 samples).
+      gamma, gae_lambda: discount (0.99) and GAE parameter.
+      clip: PPO ratio clip epsilon.
+      ent_coef, vf_coef: entropy bonus and value-loss weights.
+      lr, max_grad_norm: Adam learning rate and global gradient-norm clip.
+      epochs, minibatches: passes and minibatches per update.
+      hidden: widths of the policy and value MLPs.
+      log_std_init: initial log standard deviation of the Gaussian policy.
+      j_ref, j_scale: reward map (r + j_ref) / j_scale.
+    """
+
+    n_envs: int = 50
+    episodes: int = 5000
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip: float = 0.2
+    ent_coef: float = 0.001
+    vf_coef: float = 0.5
+    lr: float = 3e-4
+    max_grad_norm: float = 0.5
+    epochs: int = 4
+    minibatches: int = 10
+    hidden: tuple[int, ...] = (512, 512)
+    log_std_init: float = -0.7
+    j_ref: float = 0.0
+    j_scale: float = 1.0
+
+    def __post_init__(self):
+        if self.n_envs < 1 or self.episodes < self.n_envs or self.episodes % self.n_envs:
+            raise ConfigError("episodes must be a positive multiple of n_envs")
+        if (self.n_envs * EPISODE) % self.minibatches:
+            raise ConfigError("n_envs * 200 must be divisible by minibatches")
+        if not (0 < self.gamma <= 1 and 0 <= self.gae_lambda <= 1 and self.j_scale > 0):
+            raise ConfigError("need 0 < gamma <= 1, 0 <= gae_lambda <= 1, j_scale > 0")
+
+    @property
+    def updates(self) -> int:
+        return self.episodes // self.n_envs
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "PPOConfig":
+        return cls(**{**d, "hidden": tuple(d["hidden"])})
+
+
+class ActorCritic(nn.Module):
+    hidden: tuple[int, ...]
+    log_std_init: float
+
+    @nn.compact
+    def __call__(self, obs):
+        x = obs
+        for w in self.hidden:
+            x = nn.tanh(nn.Dense(w)(x))
+        mean = nn.Dense(1, kernel_init=nn.initializers.orthogonal(0.01))(x)[..., 0]
+        y = obs
+        for w in self.hidden:
+            y = nn.tanh(nn.Dense(w)(y))
+        value = nn.Dense(1, kernel_init=nn.initializers.orthogonal(1.0))(y)[..., 0]
+        log_std = self.param("log_std", nn.initializers.constant(self.log_std_init), ())
+        return mean, log_std, value
+
+
+class Transition(NamedTuple):
+    """Rollout data, each [T, B]: obs [T, B, n_obs]."""
+
+    obs: jnp.ndarray
+    action: jnp.ndarray
+    log_prob: jnp.ndarray
+    value: jnp.ndarray
+    reward: jnp.ndarray
+    done: jnp.ndarray
+
+
+def gaussian_log_prob(x, mean, log_std):
+    return -0.5 * ((x - mean) / jnp.exp(log_std)) ** 2 - log_std - 0.5 * jnp.log(2 * jnp.pi)
+
+
+def compute_gae(reward, value, done, last_value, gamma: float, lam: float):
+    """Generalised advantage estimation by a reverse scan.
+
+    Args:
+      reward, value, done: [T, B]; done[t] = 1 if the episode ended after step t.
+      last_value: [B] value of the state after the last step.
+
+    Returns:
+      (advantages [T, B], returns = advantages + value [T, B]).
+    """
+
+    def back(carry, x):
+        gae, next_value = carry
+        r, v, d = x
+        delta = r + gamma * next_value * (1 - d) - v
+        gae = delta + gamma * lam * (1 - d) * gae
+        return (gae, v), gae
+
+    _, adv = jax.lax.scan(back, (jnp.zeros_like(last_value), last_value),
+                          (reward, value, done), reverse=True)
+    return adv, adv + value
+
+
+def ppo_loss(net: ActorCritic, cfg: PPOConfig):
+    """Returns ``loss(params, batch, adv, ret) -> (total, metrics)``: the clipped surrogate
+    -E[min(r A, clip(r, 1 - e, 1 + e) A)], the value MSE and the entropy bonus."""
+
+    def loss(params, tr: Transition, adv, ret):
+        mean, log_std, value = net.apply(params, tr.obs)
+        logp = gaussian_log_prob(tr.action, mean, log_std)
+        ratio = jnp.exp(logp - tr.log_prob)
+        adv_n = (adv - adv.mean()) / (adv.std() + 1e-8)
+        pg = -jnp.mean(jnp.minimum(ratio * adv_n,
+                                   jnp.clip(ratio, 1 - cfg.clip, 1 + cfg.clip) * adv_n))
+        vf = 0.5 * jnp.mean((value - ret) ** 2)
+        entropy = log_std + 0.5 * jnp.log(2 * jnp.pi * jnp.e)
+        total = pg + cfg.vf_coef * vf - cfg.ent_coef * entropy
+        return total, {"policy_loss": pg, "value_loss": vf, "entropy": entropy}
+
+    return loss
+
+
+class TrainOut(NamedTuple):
+    """params: trained network; returns: [updates] mean raw episode return per update."""
+
+    params: dict
+    returns: jnp.ndarray
+
+
+def _obs_normaliser(shift, scale):
+    shift, scale = jnp.asarray(shift), jnp.asarray(scale)
+
+    def norm(obs):
+        shape = (1,) * (obs.ndim - 1) + (-1,)
+        return (obs - shift.reshape(shape)) / scale.reshape(shape)
+
+    return norm
+
+
+def make_train(env: Env, cfg: PPOConfig, obs_shift, obs_scale):
+    """Returns ``train(key, env_params) -> TrainOut``, one jittable function.
+
+    ``obs_shift``, ``obs_scale`` [n_obs] normalise observations inside the networks (they
+    are stored with the policy for deployment).
+    """
+    net = ActorCritic(cfg.hidden, cfg.log_std_init)
+    opt = optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(cfg.lr))
+    loss_fn = ppo_loss(net, cfg)
+    norm_obs = _obs_normaliser(obs_shift, obs_scale)
+    batch = cfg.n_envs * EPISODE
+    mb = batch // cfg.minibatches
+
+    def train(key, env_params):
+        init_key, key = jax.random.split(key)
+        params = net.init(init_key, jnp.zeros((env.obs_size,)))
+        opt_state = opt.init(params)
+
+        def update(carry, _):
+            params, opt_state, key = carry
+            key, reset_key, act_key, perm_key = jax.random.split(key, 4)
+            states = jax.vmap(env.reset, in_axes=(None, 0))(
+                env_params, jax.random.split(reset_key, cfg.n_envs))
+
+            def act(c, k):
+                st = c
+                obs = norm_obs(jax.vmap(env.observe)(st))
+                mean, log_std, value = net.apply(params, obs)
+                a = mean + jnp.exp(log_std) * jax.random.normal(k, mean.shape)
+                st, r, d = jax.vmap(env.step, in_axes=(None, 0, 0))(env_params, st, a)
+                tr = Transition(obs, a, gaussian_log_prob(a, mean, log_std), value,
+                                (r + cfg.j_ref) / cfg.j_scale, d.astype(jnp.float32))
+                return st, (tr, r)
+
+            states, (traj, raw) = jax.lax.scan(act, states, jax.random.split(act_key, EPISODE))
+            adv, ret = compute_gae(traj.reward, traj.value, traj.done,
+                                   jnp.zeros(cfg.n_envs), cfg.gamma, cfg.gae_lambda)
+            flat = jax.tree_util.tree_map(lambda x: x.reshape((batch,) + x.shape[2:]),
+                                          (traj, adv, ret))
+
+            def epoch(c, k):
+                p, s = c
+                perm = jax.random.permutation(k, batch)
+                shuf = jax.tree_util.tree_map(lambda x: x[perm].reshape(
+                    (cfg.minibatches, mb) + x.shape[1:]), flat)
+
+                def minibatch(c2, b):
+                    p2, s2 = c2
+                    (tot, _), g = jax.value_and_grad(loss_fn, has_aux=True)(p2, *b)
+                    up, s2 = opt.update(g, s2, p2)
+                    return (optax.apply_updates(p2, up), s2), tot
+
+                (p, s), _ = jax.lax.scan(minibatch, (p, s), shuf)
+                return (p, s), None
+
+            (params, opt_state), _ = jax.lax.scan(epoch, (params, opt_state),
+                                                  jax.random.split(perm_key, cfg.epochs))
+            return (params, opt_state, key), raw.sum(0).mean()
+
+        (params, _, _), returns = jax.lax.scan(update, (params, opt_state, key), None,
+                                               length=cfg.updates)
+        return TrainOut(params, returns)
+
+    return train, net
+
+
+def make_policy(net: ActorCritic, obs_shift, obs_scale):
+    """Deterministic deployment policy ``policy(params, obs) -> a`` (the Gaussian mean,
+    clipped to [-1, 1])."""
+    norm_obs = _obs_normaliser(obs_shift, obs_scale)
+
+    def policy(params, obs):
+        mean, _, _ = net.apply(params, norm_obs(obs))
+        return jnp.clip(mean, -1.0, 1.0)
+
+    return policy
+
+
+def observation_scaling(norm, n_m: int):
+    """Shift and scale of s_n = (V_n..V_{n-n_M}; u_{n-1}..u_{n-n_M}) from an FML
+    normaliser, [3 n_M + 2] each."""
+    vm, vs = np.asarray(norm.v_mean), np.asarray(norm.v_std)
+    shift = np.concatenate([np.tile(vm, n_m + 1), np.full(n_m, float(norm.u_mean))])
+    scale = np.concatenate([np.tile(vs, n_m + 1), np.full(n_m, float(norm.u_std))])
+    return shift.astype(np.float32), scale.astype(np.float32)

@@ -1,0 +1,92 @@
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxfml.cfd import ConfigError
+from jaxfml.control.env import EPISODE, Env
+from jaxfml.control.ppo import (
+    ActorCritic,
+    PPOConfig,
+    Transition,
+    compute_gae,
+    gaussian_log_prob,
+    make_policy,
+    make_train,
+    ppo_loss,
+)
+
+
+def test_gae_hand_computed():
+    # gamma 0.9, lambda 0.8; the episode ends after t = 2, so last_value is ignored.
+    # t=2: delta = 2 - 1.0 = 1.0                     -> A = 1.0
+    # t=1: delta = 0 + 0.9 * 1.0 - 0.2 = 0.7         -> A = 0.7 + 0.72 * 1.0 = 1.42
+    # t=0: delta = 1 + 0.9 * 0.2 - 0.5 = 0.68        -> A = 0.68 + 0.72 * 1.42 = 1.7024
+    adv, ret = compute_gae(jnp.asarray([[1.0], [0.0], [2.0]]), jnp.asarray([[0.5], [0.2], [1.0]]),
+                           jnp.asarray([[0.0], [0.0], [1.0]]), jnp.asarray([9.0]), 0.9, 0.8)
+    np.testing.assert_allclose(np.asarray(adv[:, 0]), [1.7024, 1.42, 1.0], rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(ret[:, 0]), [2.2024, 1.62, 2.0], rtol=1e-6)
+
+
+def test_gae_bootstraps_when_not_done():
+    adv, _ = compute_gae(jnp.asarray([[1.0]]), jnp.asarray([[0.0]]), jnp.asarray([[0.0]]),
+                         jnp.asarray([2.0]), 0.5, 1.0)
+    assert float(adv[0, 0]) == pytest.approx(2.0)  # 1 + 0.5 * 2 - 0
+
+
+def test_ppo_loss_pieces_hand_values():
+    cfg = PPOConfig(n_envs=1, episodes=1, minibatches=1, hidden=(4,), log_std_init=0.0)
+    net = ActorCritic(cfg.hidden, 0.0)
+    params = net.init(jax.random.PRNGKey(0), jnp.zeros(3))
+    params = jax.tree_util.tree_map(jnp.zeros_like, params)  # mean 0, value 0, log_std 0
+    logp = float(gaussian_log_prob(1.0, 0.0, 0.0))  # -0.5 - log sqrt(2 pi) = -1.418939
+    assert logp == pytest.approx(-1.4189385, rel=1e-6)
+    tr = Transition(jnp.zeros((2, 3)), jnp.ones(2), jnp.full(2, logp - np.log(1.5)),
+                    jnp.zeros(2), jnp.zeros(2), jnp.zeros(2))
+    total, m = ppo_loss(net, cfg)(params, tr, jnp.asarray([1.0, -1.0]), jnp.asarray([2.0, 0.0]))
+    # ratio 1.5: A = +1 -> min(1.5, 1.2) = 1.2; A = -1 -> min(-1.5, -1.2) = -1.5
+    assert float(m["policy_loss"]) == pytest.approx(0.15, rel=1e-5)
+    assert float(m["value_loss"]) == pytest.approx(1.0, rel=1e-6)  # 0.5 * mean(4, 0)
+    assert float(m["entropy"]) == pytest.approx(1.4189385, rel=1e-6)
+    assert float(total) == pytest.approx(0.15 + 0.5 - 0.001 * 1.4189385, rel=1e-5)
+
+
+class _Toy(NamedTuple):
+    target: jnp.ndarray
+    t: jnp.ndarray
+
+
+def _toy_env() -> Env:
+    """Reward -(a - target)^2 with a random target in [-0.8, 0.8] per episode."""
+
+    def reset(_, key):
+        return _Toy(jax.random.uniform(key, (), minval=-0.8, maxval=0.8), jnp.int32(0))
+
+    def step(_, s, a):
+        s2 = _Toy(s.target, s.t + 1)
+        return s2, -(jnp.clip(a, -1, 1) - s.target) ** 2, s2.t >= EPISODE
+
+    return Env(reset, step, lambda s: jnp.stack([s.target, 1.0]), 0, 2)
+
+
+def test_ppo_learns_a_known_problem():
+    cfg = PPOConfig(n_envs=4, episodes=160, minibatches=4, epochs=4, lr=1e-3,
+                    hidden=(64, 64), gamma=0.9)
+    env = _toy_env()
+    train, net = make_train(env, cfg, np.zeros(2, np.float32), np.ones(2, np.float32))
+    out = jax.jit(train)(jax.random.PRNGKey(0), None)
+    first, last = float(out.returns[:3].mean()), float(out.returns[-3:].mean())
+    assert last > first + 0.5 * abs(first)  # episode reward clearly improves
+    policy = make_policy(net, np.zeros(2, np.float32), np.ones(2, np.float32))
+    for target in (-0.5, 0.0, 0.6):
+        a = float(policy(out.params, jnp.asarray([target, 1.0])))
+        assert abs(a - target) < 0.2
+
+
+def test_ppo_config_validation():
+    with pytest.raises(ConfigError):
+        PPOConfig(n_envs=3, episodes=10)
+    with pytest.raises(ConfigError):
+        PPOConfig(n_envs=7, episodes=7, minibatches=3)
