@@ -141,6 +141,25 @@ def _data_study(args) -> None:
     print((out / f"study_{args.model}.md").read_text())
 
 
+def _train_ppo(args) -> None:
+    import dataclasses
+
+    from jaxfml import presets
+    from jaxfml.control.train_ppo import train_ppo
+    from jaxfml.data.histories import uncontrolled_histories
+
+    cfg = presets.ppo_config(args.preset)
+    if args.episodes:
+        cfg = dataclasses.replace(cfg, episodes=args.episodes)
+    hist = uncontrolled_histories(presets.cfd_config(args.preset),
+                                  presets.control_reynolds(args.preset, args.model),
+                                  cache_dir=args.cache)
+    out = args.out or f"runs/ppo/{args.model}_{args.preset}"
+    summary = train_ppo(args.fml_dir or f"runs/fml/{args.model}_{args.preset}", hist, cfg,
+                        out, seed=args.seed, mpc_cfg=presets.mpc_config(args.preset))
+    print(json.dumps(summary, indent=1))
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(prog="jaxfml", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -167,7 +186,8 @@ def main(argv=None) -> None:
     for name, func, helptext in (("generate", _generate, "training data (resumable)"),
                                  ("train-fml", _train_fml, "train the flow map G"),
                                  ("validate-fml", _validate_fml, "open-loop validation"),
-                                 ("data-study", _data_study, "open-loop error vs data size")):
+                                 ("data-study", _data_study, "open-loop error vs data size"),
+                                 ("train-ppo", _train_ppo, "PPO on the FML surrogate")):
         p = sub.add_parser(name, help=helptext)
         p.add_argument("--preset", choices=("tiny", "quick", "paper"), default="quick")
         p.add_argument("--model", choices=("fml1", "fml2"), default="fml1")
@@ -183,6 +203,9 @@ def main(argv=None) -> None:
             p.add_argument("--sizes", default="4,8,16", help="N_sim values")
             p.add_argument("--t-sims", default="20,40", help="T_sim values")
             p.add_argument("--steps", type=int, default=5000)
+        if name == "train-ppo":
+            p.add_argument("--fml-dir", default=None)
+            p.add_argument("--episodes", type=int, default=None, help="override the preset")
         if name == "train-fml":
             p.add_argument("--data", default=None, help="data set folder")
             p.add_argument("--steps", type=int, default=None, help="override the preset")

@@ -72,3 +72,28 @@ def validation_cases(preset: str, model: str):
     if preset == "tiny":
         return ((120.0,), 2.0) if model == "fml1" else ((110.0, 140.0), 1.0)
     return CASES[model]
+
+
+def ppo_config(preset: str):
+    """PPO sizes: the paper's 5,000 episodes (10^6 samples) for ``paper``."""
+    from jaxfml.control.ppo import PPOConfig
+
+    _check(preset, "fml1")
+    return {"tiny": PPOConfig(n_envs=2, episodes=4, minibatches=2, hidden=(32, 32)),
+            "quick": PPOConfig(n_envs=50, episodes=1000),
+            "paper": PPOConfig(n_envs=50, episodes=5000)}[preset]
+
+
+def mpc_config(preset: str):
+    from jaxfml.control.mpc import MPCConfig
+
+    _check(preset, "fml1")
+    return MPCConfig(iters=5) if preset == "tiny" else MPCConfig()
+
+
+def control_reynolds(preset: str, model: str) -> tuple[float, ...]:
+    """Re of the developed histories control episodes start from: FML-1 its Re; FML-2 the
+    ends and middle of its range (Re stays hidden from the controllers)."""
+    _check(preset, model)
+    lo, hi = _RE[model][preset]
+    return (lo,) if lo == hi else (lo, 0.5 * (lo + hi), hi)

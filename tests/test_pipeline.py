@@ -78,3 +78,24 @@ def test_checkpoint_refuses_mismatch_and_resumes(tiny_run, tmp_path):
     with pytest.raises(CheckpointError, match="cannot read"):
         load_fml(tmp_path / "broken")
     assert np.isfinite(resumed["final_val_loss"])
+
+
+def test_ppo_and_mpc_on_the_tiny_surrogate(tiny_run, capsys):
+    from jaxfml.cfd import ConfigError
+    from jaxfml.control.train_ppo import load_policy
+
+    out = tiny_run / "ppo"
+    main(["train-ppo", "--preset", "tiny", "--model", "fml1", "--fml-dir", str(tiny_run / "fml"),
+          "--out", str(out), "--cache", str(tiny_run / "cache")])
+    assert "wall_s" in capsys.readouterr().out
+    summary = json.loads((out / "surrogate_eval.json").read_text())
+    for name in ("zero", "ppo", "mpc"):
+        assert np.isfinite(summary[name]["cd_mean"]) and len(summary[name]["u"]) == 200
+        assert max(abs(x) for x in summary[name]["u"]) <= 1.0
+    assert summary["zero"]["u_abs"] == 0.0
+    policy, params, info = load_policy(out, n_m=presets.fml_config("tiny", "fml1").n_m)
+    obs = jnp.zeros(3 * info["n_m"] + 2) + jnp.asarray(info["obs_shift"])
+    assert -1.0 <= float(policy(params, obs)) <= 1.0
+    with pytest.raises(ConfigError, match="n_M"):
+        load_policy(out, n_m=20)
+    assert (out / "learning_curve.png").exists()

@@ -54,11 +54,15 @@ class SurrogateParams(NamedTuple):
 
 
 class Env(NamedTuple):
+    """``step`` takes the raw action a_n and applies the smoothing; ``step_control`` applies
+    a control u_n as it is (MPC); both return (state, reward, done)."""
+
     reset: Callable
     step: Callable
     observe: Callable
     n_m: int
     obs_size: int
+    step_control: Callable | None = None
 
 
 def window_length(n_m: int) -> int:
@@ -106,14 +110,15 @@ def make_surrogate_env(model: Model) -> Env:
         start = jax.random.randint(offset, (), 0, h.shape[0] - w + 1)
         return initial_state(jax.lax.dynamic_slice_in_dim(h, start, w), n_m)
 
-    def step(p: SurrogateParams, state: EnvState, action):
-        u_prev = state.u_window[-1] if n_m > 0 else jnp.float32(0.0)
-        u_now = smooth(u_prev, action)
-        u_in = jnp.concatenate([state.u_window, u_now[None]])
+    def step_control(p: SurrogateParams, state: EnvState, u_now):
+        u_in = jnp.concatenate([state.u_window, jnp.clip(u_now, -1.0, 1.0)[None]])
         v_next = model.apply(p.fml_params, p.norm, state.v_window[-(n_m + 1):], u_in)
         v_window = jnp.concatenate([state.v_window[1:], v_next[None]])
         new = EnvState(v_window, u_in[1:], state.t + 1)
         reward = -cost(v_window[-WINDOW:])
         return new, reward, new.t >= EPISODE
 
-    return Env(reset, step, lambda s: observe(s, n_m), n_m, 3 * n_m + 2)
+    def step(p: SurrogateParams, state: EnvState, action):
+        return step_control(p, state, smooth(state.u_window[-1], action))
+
+    return Env(reset, step, lambda s: observe(s, n_m), n_m, 3 * n_m + 2, step_control)

@@ -55,7 +55,10 @@ class MPCInfo(NamedTuple):
     iterations: jnp.ndarray
 
 
-def make_mpc(model: Model, cfg: MPCConfig = MPCConfig()) -> Callable:
+DEFAULT = MPCConfig()
+
+
+def make_mpc(model: Model, cfg: MPCConfig = DEFAULT) -> Callable:
     """Returns ``mpc(fml_params, norm, v_window, u_window, plan) -> (u_n, plan, MPCInfo)``.
 
     Args (of the returned function):
