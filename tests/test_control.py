@@ -113,3 +113,22 @@ def test_mpc_config_validation():
         MPCConfig(horizon=0)
     with pytest.raises(ConfigError):
         MPCConfig(iters=0)
+
+
+def test_gym_wrapper_follows_the_api(surrogate):
+    from jaxfml.control.gym import SurrogateGymEnv
+
+    model, p = surrogate
+    env = SurrogateGymEnv(model, p.fml_params, p.norm, p.histories)
+    obs, info = env.reset(seed=1)
+    assert obs.shape == env.observation_space.shape == (11,) and info == {}
+    obs2, reward, terminated, truncated, info = env.step(np.array([0.5], np.float32))
+    assert obs2.shape == (11,) and np.isfinite(reward) and not terminated and not truncated
+    assert info["u"] == pytest.approx(0.25)
+    for _ in range(199):
+        *_, truncated, _ = env.step(env.action_space.sample())
+    assert truncated
+    with pytest.raises(ValueError, match="finite"):
+        env.step(np.array([np.nan]))
+    obs_again, _ = env.reset(seed=1)
+    np.testing.assert_array_equal(obs_again, obs)
