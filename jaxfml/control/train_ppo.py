@@ -70,6 +70,7 @@ def train_ppo(fml_dir, histories: np.ndarray, cfg: PPOConfig, out_dir, seed: int
     comp = surrogate_comparison(model, params, norm, histories, env, policy, result.params,
                                 mpc_cfg)
     atomic_write_json(out / "surrogate_eval.json", comp)
+    _plot_comparison(comp, out / "surrogate_eval.png")
     return {"wall_s": wall, **{k: {m: v[m] for m in ("cd_mean", "cl_rms", "u_abs")}
                                for k, v in comp.items()}}
 
@@ -104,6 +105,31 @@ def _plot_curve(curve, per_update: int, path) -> None:
     ax.plot(per_update * (1 + np.arange(len(curve))), np.asarray(curve) / 200, "b-")
     ax.set_xlabel("episodes")
     ax.set_ylabel("mean reward per step (-J)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _plot_comparison(comp: dict, path) -> None:
+    """C_D (and its 5.0 moving average), control and C_L over one surrogate episode."""
+    from jaxfml.plotting import plt
+
+    fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
+    colors = {"zero": "k", "ppo": "b", "mpc": "r"}
+    for name, r in comp.items():
+        t = 0.1 * (1 + np.arange(len(r["cd"])))
+        cd = np.asarray(r["cd"])
+        avg = np.convolve(cd, np.ones(WINDOW) / WINDOW, mode="valid")
+        axes[0].plot(t, cd, colors[name] + "--", lw=0.8)
+        axes[0].plot(t[WINDOW - 1:], avg, colors[name] + "-", lw=1.5,
+                     label=f"{name}: mean C_D {r['cd_mean']:.3f}")
+        axes[1].step(t, r["u"], colors[name] + "-", where="post", lw=1)
+        axes[2].plot(t, r["cl"], colors[name] + "-", lw=1)
+    axes[0].legend(fontsize=8)
+    axes[0].set_ylabel("$C_D$ (surrogate)")
+    axes[1].set_ylabel("u")
+    axes[2].set_ylabel("$C_L$")
+    axes[2].set_xlabel("t")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
