@@ -27,7 +27,7 @@ _DATA = {
 }
 _TRAIN = {
     "tiny": dict(steps=40, batch=64, n_b=8, steps_per_call=20, val_fraction=0.25),
-    "quick": dict(steps=10_000, batch=4096, n_b=400, steps_per_call=500),
+    "quick": dict(steps=20_000, batch=4096, n_b=400, steps_per_call=500),
     "paper": dict(steps=100_000, batch=4096, n_b=1000, steps_per_call=1000),
 }
 
