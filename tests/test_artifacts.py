@@ -1,0 +1,42 @@
+"""The committed quick-preset data sets, FML models and PPO policy load and agree."""
+
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxfml import presets
+from jaxfml.control.train_ppo import load_policy
+from jaxfml.data import load_dataset
+from jaxfml.fml.checkpoint import load_fml
+from jaxfml.fml.rollout import make_rollout
+
+ROOT = Path(__file__).resolve().parents[1] / "artifacts" / "quick"
+
+
+@pytest.mark.parametrize("name", ["fml1", "fml2"])
+def test_committed_models_predict_their_data(name):
+    data = load_dataset(ROOT / "data" / f"{name}_quick",
+                        expect=presets.data_config("quick", name))
+    model, params, norm, info = load_fml(ROOT / "fml" / f"{name}_quick",
+                                         expect=presets.fml_config("quick", name))
+    assert info["summary"]["data_key"] == data.config.key()
+    n_m = model.config.n_m
+    roll = jax.jit(make_rollout(model))
+    errs = []
+    for j in info["summary"]["val_index"]:  # held-out trajectories
+        i = int(np.nonzero(data.index == j)[0][0])
+        v, u = data.V[i], data.u[i]
+        pred = np.asarray(roll(params, norm, jnp.asarray(v[:n_m + 1]), jnp.asarray(u[:n_m]),
+                               jnp.asarray(u[n_m:n_m + 20])))
+        errs.append(np.abs(pred[:, 0] - v[n_m + 1:n_m + 21, 0]).max() / v[:, 0].mean())
+    assert max(errs) < 0.05  # 20 steps ahead, max C_D error under 5%
+
+
+def test_committed_policy_matches_its_model():
+    policy, params, info = load_policy(ROOT / "ppo" / "fml1_quick",
+                                       n_m=presets.fml_config("quick", "fml1").n_m)
+    a = policy(params, jnp.asarray(info["obs_shift"], jnp.float32))
+    assert -1.0 <= float(a) <= 1.0 and info["samples"] == 200_000
