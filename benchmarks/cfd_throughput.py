@@ -11,7 +11,6 @@ same grid. Compile time is reported apart; timings are the best of ``--repeats``
 from __future__ import annotations
 
 import argparse
-import json
 import resource
 import time
 
@@ -19,6 +18,7 @@ import jax
 import jax.numpy as jnp
 import jax_cfd.base as jcfd
 import numpy as np
+from _report import finish
 
 from jaxfml.cfd import CylinderConfig, initial_state, make_trajectory
 
@@ -107,12 +107,7 @@ def main(argv=None) -> dict:
         print(f"{r['name']:40s} {r['grid']:>9s} {r['batch']:2d} {r['ms_per_step']:8.2f} "
               f"{r['mcell_steps_per_s']:10.1f} {r['sim_time_per_wall_s']:8.3f} "
               f"{r['compile_s']:7.1f}s")
-    for k, v in summary.items():
-        print(f"{k}: {v:.3f}" if isinstance(v, float) else f"{k}: {v}")
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump({"rows": rows, "summary": summary}, f, indent=2)
-    return summary
+    return finish(rows, summary, args.json)
 
 
 if __name__ == "__main__":

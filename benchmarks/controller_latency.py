@@ -12,12 +12,12 @@ weights). The CFD time is one 0.1 interval (``substeps`` solver steps) at the de
 from __future__ import annotations
 
 import argparse
-import json
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from _report import finish
 
 from jaxfml.cfd import CylinderConfig, initial_state, make_interval
 from jaxfml.control.env import EnvState, observe
@@ -85,12 +85,7 @@ def main(argv=None) -> dict:
     print(f"{'controller':48s} {'p50 ms':>8s} {'p99 ms':>8s}")
     for r in rows:
         print(f"{r['name']:48s} {r['p50_ms']:8.3f} {r['p99_ms']:8.3f}")
-    for k, v in summary.items():
-        print(f"{k}: {v:.4f}" if isinstance(v, float) else f"{k}: {v}")
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump({"rows": rows, "summary": summary}, f, indent=2)
-    return summary
+    return finish(rows, summary, args.json, digits=4)
 
 
 if __name__ == "__main__":

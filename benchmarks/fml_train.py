@@ -9,12 +9,12 @@ latency of a jitted 20-step rollout (compilation excluded, best of many calls).
 from __future__ import annotations
 
 import argparse
-import json
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from _report import finish
 
 from jaxfml.fml.model import FML1, FML2, Normalizer, make_model
 from jaxfml.fml.rollout import make_rollout
@@ -82,12 +82,7 @@ def main(argv=None) -> dict:
                "rollout20_ms": rows[1]["rollout20_ms"],
                "paper_100k_steps_fml2_hours": 1e5 / rows[1]["train_steps_per_s"] / 3600,
                "device": jax.devices()[0].device_kind}
-    for k, v in summary.items():
-        print(f"{k}: {v:.3f}" if isinstance(v, float) else f"{k}: {v}")
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump({"rows": rows, "summary": summary}, f, indent=2)
-    return summary
+    return finish(rows, summary, args.json)
 
 
 if __name__ == "__main__":

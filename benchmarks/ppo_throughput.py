@@ -10,12 +10,12 @@ a new key. FML weights are a fresh initialisation of the paper's FML-1 size.
 from __future__ import annotations
 
 import argparse
-import json
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from _report import finish
 
 from jaxfml.control.env import SurrogateParams, make_surrogate_env
 from jaxfml.control.ppo import PPOConfig, make_train, observation_scaling
@@ -50,12 +50,7 @@ def main(argv=None) -> dict:
                "n_envs": cfg.n_envs, "device": jax.devices()[0].device_kind}
     print(f"{'episodes':>8s} {'samples':>9s} {'wall s':>8s} {'samples/s':>10s}")
     print(f"{episodes:8d} {samples:9d} {wall:8.2f} {samples / wall:10.0f}")
-    for k, v in summary.items():
-        print(f"{k}: {v:.2f}" if isinstance(v, float) else f"{k}: {v}")
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump({"rows": [summary], "summary": summary}, f, indent=2)
-    return summary
+    return finish([summary], summary, args.json, digits=2)
 
 
 if __name__ == "__main__":

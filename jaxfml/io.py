@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import tempfile
@@ -10,35 +11,35 @@ from pathlib import Path
 import numpy as np
 
 
-def atomic_save_npz(path: str | os.PathLike, **arrays) -> Path:
-    """Writes ``arrays`` to ``path`` (.npz) through a temp file and ``os.replace``."""
-    path = Path(path)
+@contextlib.contextmanager
+def _atomic(path: Path, mode: str):
+    """Yields a file in ``path``'s folder that replaces ``path`` only when the block ends
+    without an exception (temp file + ``os.replace``)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
     try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **arrays)
+        with os.fdopen(fd, mode) as f:
+            yield f
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def atomic_save_npz(path: str | os.PathLike, **arrays) -> Path:
+    """Writes ``arrays`` to ``path`` (.npz) atomically."""
+    path = Path(path)
+    with _atomic(path, "wb") as f:
+        np.savez(f, **arrays)
     return path
 
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
-    """Writes ``text`` to ``path`` through a temp file and ``os.replace``."""
+    """Writes ``text`` to ``path`` atomically."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with _atomic(path, "w") as f:
+        f.write(text)
     return path
 
 
