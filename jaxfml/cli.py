@@ -6,6 +6,8 @@ import argparse
 import json
 from pathlib import Path
 
+import numpy as np
+
 PRESETS = {
     "tiny": {"config": dict(cells_per_d=8, x_range=(-3.0, 6.0), y_range=(-3.0, 3.0),
                             re_max=150.0), "re": 100.0, "spin_up": dict(t_min=0.0, t_max=5.0)},
@@ -160,6 +162,46 @@ def _train_ppo(args) -> None:
     print(json.dumps(summary, indent=1))
 
 
+def _control(args) -> None:
+    from jaxfml import presets
+    from jaxfml.closed_loop import plot_type1, run_closed_loop, summarize
+    from jaxfml.control.controllers import mpc_controller, ppo_controller, zero_controller
+    from jaxfml.control.train_ppo import load_policy
+    from jaxfml.fml.checkpoint import load_fml
+    from jaxfml.io import atomic_write_json
+
+    cfd = presets.cfd_config(args.preset)
+    model, fml_params, norm, _ = load_fml(args.fml_dir or f"runs/fml/{args.model}_{args.preset}")
+    n_m = model.config.n_m
+    runs = {"baseline": (*zero_controller(), None)}
+    for name in args.controllers.split(","):
+        if name == "ppo":
+            policy, pparams, _ = load_policy(args.ppo_dir or f"runs/ppo/{args.model}_{args.preset}",
+                                             n_m=n_m)
+            runs["ppo"] = (*ppo_controller(policy, n_m), pparams)
+        elif name == "mpc":
+            runs["mpc"] = (*mpc_controller(model, presets.mpc_config(args.preset)),
+                           (fml_params, norm))
+    out = Path(args.out or f"runs/control/{args.model}_{args.preset}_re{args.re:g}")
+    out.mkdir(parents=True, exist_ok=True)
+    results, table = {}, {}
+    for name, (ctrl, plan0, cp) in runs.items():
+        results[name] = run_closed_loop(cfd, args.re, ctrl, cp, n_m, t_end=args.t_end,
+                                        plan0=plan0, cache_dir=args.cache)
+        table[name] = summarize(results[name], results.get("baseline"),
+                                last=min(100.0, args.t_end / 2))
+        np.savez(out / f"{name}.npz", **{k: v for k, v in results[name]._asdict().items()
+                                         if k != "snapshots"})
+        atomic_write_json(out / "results.json", {"re": args.re, "model": args.model,
+                                                 "preset": args.preset, "runs": table})
+    plot_type1(results, out / "type1.png")
+    for name, row in table.items():
+        print(f"{name:>8}: mean C_D {row['cd_mean']:.4f}  reduction "
+              f"{row.get('drag_reduction_pct', 0.0):+.1f}%  C_L rms {row['cl_rms']:.3f}  "
+              f"|u| {row['u_abs']:.3f}  controller {row['controller_p50_ms']:.2f} ms / CFD "
+              f"{row['cfd_interval_ms']:.1f} ms")
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(prog="jaxfml", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -187,7 +229,8 @@ def main(argv=None) -> None:
                                  ("train-fml", _train_fml, "train the flow map G"),
                                  ("validate-fml", _validate_fml, "open-loop validation"),
                                  ("data-study", _data_study, "open-loop error vs data size"),
-                                 ("train-ppo", _train_ppo, "PPO on the FML surrogate")):
+                                 ("train-ppo", _train_ppo, "PPO on the FML surrogate"),
+                                 ("control", _control, "closed loop on the CFD")):
         p = sub.add_parser(name, help=helptext)
         p.add_argument("--preset", choices=("tiny", "quick", "paper"), default="quick")
         p.add_argument("--model", choices=("fml1", "fml2"), default="fml1")
@@ -203,6 +246,12 @@ def main(argv=None) -> None:
             p.add_argument("--sizes", default="4,8,16", help="N_sim values")
             p.add_argument("--t-sims", default="20,40", help="T_sim values")
             p.add_argument("--steps", type=int, default=5000)
+        if name == "control":
+            p.add_argument("--re", type=float, default=300.0)
+            p.add_argument("--controllers", default="ppo,mpc")
+            p.add_argument("--t-end", type=float, default=200.0)
+            p.add_argument("--fml-dir", default=None)
+            p.add_argument("--ppo-dir", default=None)
         if name == "train-ppo":
             p.add_argument("--fml-dir", default=None)
             p.add_argument("--episodes", type=int, default=None, help="override the preset")

@@ -88,6 +88,13 @@ def initial_state(history: jnp.ndarray, n_m: int) -> EnvState:
     return EnvState(history[-w:], jnp.zeros((n_m,), history.dtype), jnp.int32(0))
 
 
+def push(state: EnvState, v_next, u_now) -> EnvState:
+    """Appends V_{n+1} and u_n to the QoI history (shared by the surrogate and the CFD)."""
+    return EnvState(jnp.concatenate([state.v_window[1:], v_next[None]]),
+                    jnp.concatenate([state.u_window[1:], jnp.reshape(u_now, (1,))]),
+                    state.t + 1)
+
+
 def check_history(v_window, u_window, n_m: int) -> None:
     """Host-side validation of a QoI history handed to a controller."""
     v, u = np.asarray(v_window), np.asarray(u_window)
@@ -111,12 +118,11 @@ def make_surrogate_env(model: Model) -> Env:
         return initial_state(jax.lax.dynamic_slice_in_dim(h, start, w), n_m)
 
     def step_control(p: SurrogateParams, state: EnvState, u_now):
-        u_in = jnp.concatenate([state.u_window, jnp.clip(u_now, -1.0, 1.0)[None]])
+        u_now = jnp.clip(u_now, -1.0, 1.0)
+        u_in = jnp.concatenate([state.u_window, u_now[None]])
         v_next = model.apply(p.fml_params, p.norm, state.v_window[-(n_m + 1):], u_in)
-        v_window = jnp.concatenate([state.v_window[1:], v_next[None]])
-        new = EnvState(v_window, u_in[1:], state.t + 1)
-        reward = -cost(v_window[-WINDOW:])
-        return new, reward, new.t >= EPISODE
+        new = push(state, v_next, u_now)
+        return new, -cost(new.v_window[-WINDOW:]), new.t >= EPISODE
 
     def step(p: SurrogateParams, state: EnvState, action):
         return step_control(p, state, smooth(state.u_window[-1], action))

@@ -8,16 +8,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxfml.control.env import EPISODE, Env, SurrogateParams, initial_state, smooth
-from jaxfml.control.mpc import make_mpc
+from jaxfml.control.controllers import mpc_controller, ppo_controller, zero_controller
+from jaxfml.control.env import EPISODE, Env, SurrogateParams, initial_state
 
 
-def make_episode(env: Env, controller: Callable, uses_plan: bool = False) -> Callable:
-    """Returns ``episode(env_params, state0, ctrl_params) -> (cd [200], cl [200], u [200])``.
-
-    ``controller(ctrl_params, state, plan) -> (u_n, plan)`` gives the control applied as it
-    is (``step_control``); the plan is carried when ``uses_plan`` (MPC's warm start).
-    """
+def make_episode(env: Env, controller: Callable) -> Callable:
+    """Returns ``episode(env_params, state0, ctrl_params, plan0) -> (cd, cl, u)``, each
+    [200]; ``controller(ctrl_params, state, plan) -> (u_n, plan)`` gives the control applied
+    as it is (``step_control``), the plan is carried (MPC's warm start)."""
 
     def episode(env_params, state0, ctrl_params, plan0):
         def body(c, _):
@@ -48,26 +46,15 @@ def surrogate_comparison(model, fml_params, norm, histories, env: Env, policy=No
     states = [initial_state(jnp.asarray(h[i % len(h), o:o + w]), n_m)
               for i, o in enumerate(offsets)]
     batch = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *states)
-    ctrls = {"zero": (lambda cp, st, plan: (jnp.float32(0.0), plan), None)}
+    ctrls = {"zero": (*zero_controller(), None)}
     if policy is not None:
-        def ppo(cp, st, plan):
-            a = policy(cp, env.observe(st))
-            return smooth(st.u_window[-1], a), plan
-
-        ctrls["ppo"] = (ppo, policy_params)
+        ctrls["ppo"] = (*ppo_controller(policy, n_m), policy_params)
     if mpc_cfg is not None:
-        mpc = make_mpc(model, mpc_cfg)
-
-        def mpc_ctrl(cp, st, plan):
-            u, plan, _ = mpc(cp[0], cp[1], st.v_window, st.u_window, plan)
-            return u, plan
-
-        ctrls["mpc"] = (mpc_ctrl, (fml_params, norm))
-    horizon = mpc_cfg.horizon if mpc_cfg is not None else 1
+        ctrls["mpc"] = (*mpc_controller(model, mpc_cfg), (fml_params, norm))
     out = {}
-    for name, (ctrl, cp) in ctrls.items():
+    for name, (ctrl, plan0, cp) in ctrls.items():
         ep = jax.jit(jax.vmap(make_episode(env, ctrl), in_axes=(None, 0, None, None)))
-        cd, cl, u = (np.asarray(x) for x in ep(p, batch, cp, jnp.zeros(horizon)))
+        cd, cl, u = (np.asarray(x) for x in ep(p, batch, cp, plan0))
         out[name] = {"cd_mean": float(cd.mean()), "cl_rms": float(np.sqrt((cl**2).mean())),
                      "u_abs": float(np.abs(u).mean()), "cd": cd[0].tolist(),
                      "cl": cl[0].tolist(), "u": u[0].tolist()}
