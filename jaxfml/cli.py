@@ -101,13 +101,16 @@ def _train_fml(args) -> None:
 
     data = load_dataset(args.data or f"runs/data/{args.model}_{args.preset}",
                         expect=presets.data_config(args.preset, args.model, seed=args.seed))
+    import dataclasses
+
     train = presets.train_config(args.preset, args.model)
     if args.steps:
-        import dataclasses
-
         train = dataclasses.replace(train, steps=args.steps)
     out = args.out or f"runs/fml/{args.model}_{args.preset}"
-    summary = fit(data, presets.fml_config(args.preset, args.model), train, out)
+    model_cfg = presets.fml_config(args.preset, args.model)
+    if args.no_residual:
+        model_cfg = dataclasses.replace(model_cfg, residual=False)
+    summary = fit(data, model_cfg, train, out)
     print(json.dumps(summary, indent=1))
 
 
@@ -258,6 +261,8 @@ def main(argv=None) -> None:
         if name == "train-fml":
             p.add_argument("--data", default=None, help="data set folder")
             p.add_argument("--steps", type=int, default=None, help="override the preset")
+            p.add_argument("--no-residual", action="store_true",
+                           help="predict V_{n+1} directly instead of the increment")
         p.set_defaults(func=func)
     args = parser.parse_args(argv)
     if getattr(args, "out", None):
