@@ -21,7 +21,7 @@ from jaxfml.cfd.config import QOI_DT, CylinderConfig, check_re
 from jaxfml.cfd.developed import check_health, developed_states
 from jaxfml.cfd.solver import make_interval
 from jaxfml.control.env import initial_state, push
-from jaxfml.plotting import vorticity
+from jaxfml.plotting import plot_control_runs, vorticity
 
 
 class LoopResult(NamedTuple):
@@ -107,25 +107,6 @@ def summarize(res: LoopResult, baseline: LoopResult | None, last: float = 100.0)
     return row
 
 
-def plot_type1(results: dict, path, window: int = 50) -> None:
-    """The paper's fig. 7: C_D (dashed instantaneous, solid 5.0 moving average), control
-    and C_L for every run in ``results`` ({name: LoopResult})."""
-    from jaxfml.plotting import plt
-
-    colors = {"baseline": "k", "ppo": "b", "mpc": "r"}
-    fig, axes = plt.subplots(3, 1, figsize=(10, 8), sharex=True)
-    for name, r in results.items():
-        c = colors.get(name, "g")
-        avg = np.convolve(r.cd, np.ones(window) / window, mode="valid")
-        axes[0].plot(r.t, r.cd, c + "--", lw=0.6)
-        axes[0].plot(r.t[window - 1:], avg, c + "-", lw=1.6, label=name)
-        axes[1].step(r.t, r.u, c + "-", where="post", lw=0.8)
-        axes[2].plot(r.t, r.cl, c + "-", lw=0.8)
-    axes[0].legend()
-    axes[0].set_ylabel("$C_D$")
-    axes[1].set_ylabel("control u")
-    axes[2].set_ylabel("$C_L$")
-    axes[2].set_xlabel("t (from the developed state)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+def plot_type1(results: dict, path) -> None:
+    """The paper's fig. 7 for every run in ``results`` ({name: LoopResult})."""
+    plot_control_runs({n: (r.t, r.cd, r.cl, r.u, n) for n, r in results.items()}, path)

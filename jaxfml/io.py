@@ -45,3 +45,25 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
 
 def atomic_write_json(path: str | os.PathLike, obj) -> Path:
     return atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True) + "\n")
+
+
+def read_tagged_json(path, fmt: str, parse, error: type[Exception]):
+    """Reads a JSON record whose ``format`` field must be ``fmt`` and parses it.
+
+    Returns:
+      (record, parse(record)).
+
+    Raises:
+      ``error``: unreadable file, another format, or a record ``parse`` rejects.
+    """
+    path = Path(path)
+    try:
+        info = json.loads(path.read_text())
+    except Exception as exc:
+        raise error(f"cannot read {path}: {exc}") from exc
+    if not isinstance(info, dict) or info.get("format") != fmt:
+        raise error(f"{path} is not a {fmt} record")
+    try:
+        return info, parse(info)
+    except Exception as exc:
+        raise error(f"cannot read {path}: {exc}") from exc

@@ -43,3 +43,32 @@ def plot_simulation(t, cd, cl, u, cfg, state, path) -> Path:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def plot_control_runs(runs: dict, path, cd_label: str = "$C_D$", window: int = 50) -> Path:
+    """The paper's fig. 7 layout: C_D (dashed instantaneous, solid moving average over
+    ``window`` samples = 5.0), control and C_L for each run.
+
+    Args:
+      runs: {name: (t [N], cd [N], cl [N], u [N], label)}.
+    """
+    colors = {"baseline": "k", "zero": "k", "ppo": "b", "mpc": "r"}
+    fig, axes = plt.subplots(3, 1, figsize=(10, 8), sharex=True)
+    for name, (t, cd, cl, u, label) in runs.items():
+        c = colors.get(name, "g")
+        cd = np.asarray(cd)
+        avg = np.convolve(cd, np.ones(window) / window, mode="valid")
+        axes[0].plot(t, cd, c + "--", lw=0.6)
+        axes[0].plot(np.asarray(t)[window - 1:], avg, c + "-", lw=1.6, label=label)
+        axes[1].step(t, u, c + "-", where="post", lw=0.8)
+        axes[2].plot(t, cl, c + "-", lw=0.8)
+    axes[0].legend(fontsize=8)
+    axes[0].set_ylabel(cd_label)
+    axes[1].set_ylabel("control u")
+    axes[2].set_ylabel("$C_L$")
+    axes[2].set_xlabel("t")
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import json
 import time
 from pathlib import Path
 
@@ -19,7 +18,8 @@ from jaxfml.control.evaluate import surrogate_comparison
 from jaxfml.control.mpc import MPCConfig
 from jaxfml.control.ppo import ActorCritic, PPOConfig, make_policy, make_train, observation_scaling
 from jaxfml.fml.checkpoint import load_fml
-from jaxfml.io import atomic_write_json
+from jaxfml.io import atomic_write_json, read_tagged_json
+from jaxfml.plotting import plot_control_runs
 
 FORMAT = "jaxfml.ppo.v1"
 
@@ -78,15 +78,8 @@ def train_ppo(fml_dir, histories: np.ndarray, cfg: PPOConfig, out_dir, seed: int
 def load_policy(policy_dir, n_m: int | None = None):
     """Returns (policy(params, obs) -> a, params, info); refuses an n_M mismatch."""
     d = Path(policy_dir).absolute()
-    try:
-        info = json.loads((d / "policy.json").read_text())
-        if info.get("format") != FORMAT:
-            raise ConfigError(f"{d} is not a {FORMAT} policy")
-        cfg = PPOConfig.from_dict(info["ppo"])
-    except ConfigError:
-        raise
-    except Exception as exc:
-        raise ConfigError(f"cannot read policy {d}: {exc}") from exc
+    info, cfg = read_tagged_json(d / "policy.json", FORMAT,
+                                 lambda i: PPOConfig.from_dict(i["ppo"]), ConfigError)
     if n_m is not None and info["n_m"] != n_m:
         raise ConfigError(f"policy {d} was trained for n_M = {info['n_m']}, the FML model "
                           f"has n_M = {n_m}")
@@ -111,25 +104,9 @@ def _plot_curve(curve, per_update: int, path) -> None:
 
 
 def _plot_comparison(comp: dict, path) -> None:
-    """C_D (and its 5.0 moving average), control and C_L over one surrogate episode."""
-    from jaxfml.plotting import plt
-
-    fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
-    colors = {"zero": "k", "ppo": "b", "mpc": "r"}
+    """C_D, control and C_L over one surrogate episode for each controller."""
+    runs = {}
     for name, r in comp.items():
         t = 0.1 * (1 + np.arange(len(r["cd"])))
-        cd = np.asarray(r["cd"])
-        avg = np.convolve(cd, np.ones(WINDOW) / WINDOW, mode="valid")
-        axes[0].plot(t, cd, colors[name] + "--", lw=0.8)
-        axes[0].plot(t[WINDOW - 1:], avg, colors[name] + "-", lw=1.5,
-                     label=f"{name}: mean C_D {r['cd_mean']:.3f}")
-        axes[1].step(t, r["u"], colors[name] + "-", where="post", lw=1)
-        axes[2].plot(t, r["cl"], colors[name] + "-", lw=1)
-    axes[0].legend(fontsize=8)
-    axes[0].set_ylabel("$C_D$ (surrogate)")
-    axes[1].set_ylabel("u")
-    axes[2].set_ylabel("$C_L$")
-    axes[2].set_xlabel("t")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+        runs[name] = (t, r["cd"], r["cl"], r["u"], f"{name}: mean C_D {r['cd_mean']:.3f}")
+    plot_control_runs(runs, path, cd_label="$C_D$ (surrogate)")

@@ -18,7 +18,7 @@ import orbax.checkpoint as ocp
 
 import jaxfml
 from jaxfml.fml.model import FMLConfig, Normalizer, make_model
-from jaxfml.io import atomic_write_json
+from jaxfml.io import atomic_write_json, read_tagged_json
 
 FORMAT = "jaxfml.fml.v1"
 
@@ -96,15 +96,8 @@ def load_fml(run_dir, expect: FMLConfig | None = None):
       CheckpointError: missing or corrupted files, or a config other than ``expect``.
     """
     run_dir = Path(run_dir).absolute()
-    try:
-        info = json.loads((run_dir / "model.json").read_text())
-        if info.get("format") != FORMAT:
-            raise CheckpointError(f"{run_dir}/model.json is not a {FORMAT} model")
-        cfg = FMLConfig.from_dict(info["fml"])
-    except CheckpointError:
-        raise
-    except Exception as exc:
-        raise CheckpointError(f"cannot read {run_dir}/model.json: {exc}") from exc
+    info, cfg = read_tagged_json(run_dir / "model.json", FORMAT,
+                                 lambda i: FMLConfig.from_dict(i["fml"]), CheckpointError)
     if expect is not None and cfg != expect:
         raise CheckpointError(f"{run_dir} holds an FML model with {cfg}, expected {expect}")
     model = make_model(cfg)
