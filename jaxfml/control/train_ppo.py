@@ -12,6 +12,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from jaxfml.cfd.config import ConfigError
+from jaxfml.control import mpc as mpc_lib
 from jaxfml.control.cost import W_LIFT, WINDOW
 from jaxfml.control.env import SurrogateParams, make_surrogate_env
 from jaxfml.control.evaluate import surrogate_comparison
@@ -24,9 +25,6 @@ from jaxfml.plotting import plot_control_runs
 FORMAT = "jaxfml.ppo.v1"
 
 
-DEFAULT_MPC = MPCConfig()
-
-
 def reward_map(histories: np.ndarray) -> tuple[float, float]:
     """(j_ref, j_scale): mean uncontrolled cost and the C_D standard deviation of the
     developed histories [H, L, 2], so that PPO sees rewards of order one around zero."""
@@ -37,7 +35,7 @@ def reward_map(histories: np.ndarray) -> tuple[float, float]:
 
 
 def train_ppo(fml_dir, histories: np.ndarray, cfg: PPOConfig, out_dir, seed: int = 0,
-              mpc_cfg: MPCConfig | None = DEFAULT_MPC) -> dict:
+              mpc_cfg: MPCConfig | None = mpc_lib.DEFAULT) -> dict:
     """Trains a policy on the surrogate in ``fml_dir`` and writes ``out_dir``.
 
     ``cfg.j_ref`` / ``cfg.j_scale`` left at 0 / 1 are replaced by :func:`reward_map`.
