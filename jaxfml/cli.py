@@ -6,8 +6,6 @@ import argparse
 import json
 from pathlib import Path
 
-import numpy as np
-
 PRESETS = {
     "tiny": {"config": dict(cells_per_d=8, x_range=(-3.0, 6.0), y_range=(-3.0, 3.0),
                             re_max=150.0), "re": 100.0, "spin_up": dict(t_min=0.0, t_max=5.0)},
@@ -82,12 +80,19 @@ def _validate_cfd(args) -> None:
     print(json.dumps({"cases": len(report["rows"])}))
 
 
+def _dir(kind: str, args) -> str:
+    """Default output folder of a stage: ``runs/<kind>/<model>_<preset>[_q<q_max>]``."""
+    from jaxfml.presets import run_name
+
+    return f"runs/{kind}/{run_name(args.preset, args.model, args.q_max)}"
+
+
 def _generate(args) -> None:
     from jaxfml import presets
     from jaxfml.data import generate, load_dataset
 
-    cfg = presets.data_config(args.preset, args.model, seed=args.seed)
-    out = Path(args.out or f"runs/data/{args.model}_{args.preset}")
+    cfg = presets.data_config(args.preset, args.model, seed=args.seed, q_max=args.q_max)
+    out = Path(args.out or _dir("data", args))
     generate(cfg, out, cache_dir=args.cache)
     ds = load_dataset(out)
     print(f"{out}: {len(ds.re)} trajectories of {cfg.n_step} steps, Re in "
@@ -99,14 +104,15 @@ def _train_fml(args) -> None:
     from jaxfml.data import load_dataset
     from jaxfml.fml.fit import fit
 
-    data = load_dataset(args.data or f"runs/data/{args.model}_{args.preset}",
-                        expect=presets.data_config(args.preset, args.model, seed=args.seed))
+    data = load_dataset(args.data or _dir("data", args),
+                        expect=presets.data_config(args.preset, args.model, seed=args.seed,
+                                                   q_max=args.q_max))
     import dataclasses
 
     train = presets.train_config(args.preset, args.model)
     if args.steps:
         train = dataclasses.replace(train, steps=args.steps)
-    out = args.out or f"runs/fml/{args.model}_{args.preset}"
+    out = args.out or _dir("fml", args)
     model_cfg = presets.fml_config(args.preset, args.model)
     if args.no_residual:
         model_cfg = dataclasses.replace(model_cfg, residual=False)
@@ -120,8 +126,8 @@ def _validate_fml(args) -> None:
 
     out = Path(args.out or "runs/validate_fml")
     out.mkdir(parents=True, exist_ok=True)
-    validate(args.model_dir or f"runs/fml/{args.model}_{args.preset}",
-             presets.data_config(args.preset, args.model), args.model, out,
+    validate(args.model_dir or _dir("fml", args),
+             presets.data_config(args.preset, args.model, q_max=args.q_max), args.model, out,
              n_traj=args.runs, cache_dir=args.cache,
              cases=presets.validation_cases(args.preset, args.model))
     print((out / f"open_loop_{args.model}.md").read_text())
@@ -134,10 +140,10 @@ def _data_study(args) -> None:
     from jaxfml.data import load_dataset
     from jaxfml.fml.study import data_size_study
 
-    data = load_dataset(args.data or f"runs/data/{args.model}_{args.preset}")
+    data = load_dataset(args.data or _dir("data", args))
     train = dataclasses.replace(presets.train_config(args.preset, args.model),
                                 steps=args.steps)
-    out = Path(args.out or f"runs/study/{args.model}_{args.preset}")
+    out = Path(args.out or _dir("study", args))
     data_size_study(data, presets.fml_config(args.preset, args.model), train, args.model,
                     [int(x) for x in args.sizes.split(",")],
                     [float(x) for x in args.t_sims.split(",")], out,
@@ -156,53 +162,126 @@ def _train_ppo(args) -> None:
     cfg = presets.ppo_config(args.preset)
     if args.episodes:
         cfg = dataclasses.replace(cfg, episodes=args.episodes)
-    hist = uncontrolled_histories(presets.cfd_config(args.preset),
+    hist = uncontrolled_histories(presets.cfd_config(args.preset, args.q_max),
                                   presets.control_reynolds(args.preset, args.model),
                                   cache_dir=args.cache)
-    out = args.out or f"runs/ppo/{args.model}_{args.preset}"
-    summary = train_ppo(args.fml_dir or f"runs/fml/{args.model}_{args.preset}", hist, cfg,
+    out = args.out or _dir("ppo", args)
+    summary = train_ppo(args.fml_dir or _dir("fml", args), hist, cfg,
                         out, seed=args.seed, mpc_cfg=presets.mpc_config(args.preset))
     print(json.dumps(summary, indent=1))
 
 
 def _control(args) -> None:
+    import dataclasses
+
     from jaxfml import presets
-    from jaxfml.closed_loop import plot_type1, run_closed_loop, summarize
-    from jaxfml.control.controllers import mpc_controller, ppo_controller, zero_controller
+    from jaxfml.closed_loop import run_comparison
+    from jaxfml.control.controllers import mpc_controller, ppo_controller
     from jaxfml.control.train_ppo import load_policy
     from jaxfml.fml.checkpoint import load_fml
+    from jaxfml.report import case_folder, write_report
+
+    fml_dir = args.fml_dir or _dir("fml", args)
+    model, fml_params, norm, _ = load_fml(fml_dir)
+    n_m = model.config.n_m
+    type1 = args.model == "fml1"
+    names = (args.controllers or ("ppo,mpc" if type1 else "mpc")).split(",")
+    controllers, info = {}, {"model": args.model, "preset": args.preset,
+                             "fml_dir": str(fml_dir)}
+    for name in names:
+        if name == "ppo":
+            info["ppo_dir"] = str(args.ppo_dir or _dir("ppo", args))
+            policy, pparams, _ = load_policy(info["ppo_dir"], n_m=n_m)
+            controllers["ppo"] = (*ppo_controller(policy, n_m), pparams)
+        elif name == "mpc":
+            controllers["mpc"] = (*mpc_controller(model, presets.mpc_config(args.preset)),
+                                  (fml_params, norm))
+        else:
+            raise SystemExit(f"unknown controller {name!r}; choose from ppo, mpc")
+    reynolds = ([float(x) for x in args.re.split(",")] if args.re else
+                [presets.type1_reynolds(args.preset)] if type1 else
+                list(presets.type2_reynolds(args.preset)))
+    t_end = args.t_end or presets.closed_loop_t_end(args.preset)
+    out = Path(args.out or _dir("control", args) + (f"_c{args.cells_per_d}"
+                                                     if args.cells_per_d else ""))
+    for re in reynolds:
+        cfd = presets.closed_loop_cfd(args.preset, re, args.q_max)
+        if args.cells_per_d:
+            cfd = dataclasses.replace(cfd, cells_per_d=args.cells_per_d)
+        table = run_comparison(cfd, re, controllers, n_m, case_folder(out, re), t_end=t_end,
+                               cache_dir=args.cache, spin_up=presets.spin_up_kwargs(args.preset),
+                               info=info)
+        for name, row in table.items():
+            print(f"Re {re:g} {name:>8}: mean C_D {row['cd_mean']:.4f}  reduction "
+                  f"{row.get('drag_reduction_pct', 0.0):+.1f}%  C_L rms {row['cl_rms']:.3f}  "
+                  f"|u| {row['u_abs']:.3f}  controller {row['controller_p50_ms']:.2f} ms / "
+                  f"CFD {row['cfd_interval_ms']:.1f} ms")
+    report = write_report(out, f"Closed loop: {args.model}, preset {args.preset}")
+    print(f"wrote {report}")
+
+
+def _figures(args) -> None:
+    from jaxfml.report import write_report
+
+    for root in args.runs:
+        print(write_report(root).read_text())
+
+
+def _demo(args) -> None:
+    """Type-I at Re = 300 with the shipped models: baseline, PPO and MPC."""
+    from jaxfml import presets
+    from jaxfml.io import read_tagged_json
+
+    assets = Path(args.assets) if args.assets else presets.assets("quick")
+    manifest, _ = read_tagged_json(assets / "manifest.json", "jaxfml.assets.v1",
+                                   lambda m: m["models"]["fml1"]["fml_dir"], SystemExit)
+    fml_dir = assets / manifest["models"]["fml1"]["fml_dir"]
+    ppo_dir = assets / manifest["policies"]["ppo_fml1"]["policy_dir"]
+    argv = ["control", "--preset", args.preset, "--model", "fml1", "--controllers", "ppo,mpc",
+            "--fml-dir", str(fml_dir), "--ppo-dir", str(ppo_dir), "--out", args.out,
+            "--cache", args.cache]
+    if args.re:
+        argv += ["--re", str(args.re)]
+    if args.t_end:
+        argv += ["--t-end", str(args.t_end)]
+    main(argv)
+
+
+def _reproduce(args) -> None:
+    """Every stage from nothing into one folder; each stage resumes or skips finished work."""
+    import dataclasses
+
+    from jaxfml import presets
     from jaxfml.io import atomic_write_json
 
-    cfd = presets.cfd_config(args.preset)
-    model, fml_params, norm, _ = load_fml(args.fml_dir or f"runs/fml/{args.model}_{args.preset}")
-    n_m = model.config.n_m
-    runs = {"baseline": (*zero_controller(), None)}
-    for name in args.controllers.split(","):
-        if name == "ppo":
-            policy, pparams, _ = load_policy(args.ppo_dir or f"runs/ppo/{args.model}_{args.preset}",
-                                             n_m=n_m)
-            runs["ppo"] = (*ppo_controller(policy, n_m), pparams)
-        elif name == "mpc":
-            runs["mpc"] = (*mpc_controller(model, presets.mpc_config(args.preset)),
-                           (fml_params, norm))
-    out = Path(args.out or f"runs/control/{args.model}_{args.preset}_re{args.re:g}")
-    out.mkdir(parents=True, exist_ok=True)
-    results, table = {}, {}
-    for name, (ctrl, plan0, cp) in runs.items():
-        results[name] = run_closed_loop(cfd, args.re, ctrl, cp, n_m, t_end=args.t_end,
-                                        plan0=plan0, cache_dir=args.cache)
-        table[name] = summarize(results[name], results.get("baseline"),
-                                last=min(100.0, args.t_end / 2))
-        np.savez(out / f"{name}.npz", **{k: v for k, v in results[name]._asdict().items()
-                                         if k != "snapshots"})
-        atomic_write_json(out / "results.json", {"re": args.re, "model": args.model,
-                                                 "preset": args.preset, "runs": table})
-    plot_type1(results, out / "type1.png")
-    for name, row in table.items():
-        print(f"{name:>8}: mean C_D {row['cd_mean']:.4f}  reduction "
-              f"{row.get('drag_reduction_pct', 0.0):+.1f}%  C_L rms {row['cl_rms']:.3f}  "
-              f"|u| {row['u_abs']:.3f}  controller {row['controller_p50_ms']:.2f} ms / CFD "
-              f"{row['cfd_interval_ms']:.1f} ms")
+    root = Path(args.out or f"runs/reproduce_{args.preset}")
+    common = ["--preset", args.preset, "--cache", args.cache]
+    atomic_write_json(root / "config.json", {
+        "preset": args.preset,
+        "data": {m: presets.data_config(args.preset, m).to_dict() for m in presets.MODELS},
+        "fml": {m: presets.fml_config(args.preset, m).to_dict() for m in presets.MODELS},
+        "train": presets.train_config(args.preset, "fml1").to_dict(),
+        "ppo": presets.ppo_config(args.preset).to_dict(),
+        "mpc": dataclasses.asdict(presets.mpc_config(args.preset)),
+        "type1_re": presets.type1_reynolds(args.preset),
+        "type2_re": list(presets.type2_reynolds(args.preset)),
+        "t_end": presets.closed_loop_t_end(args.preset)})
+    for m in presets.MODELS:
+        data, fml = root / "data" / m, root / "fml" / m
+        main(["generate", *common, "--model", m, "--out", str(data)])
+        main(["train-fml", *common, "--model", m, "--data", str(data), "--out", str(fml)])
+        if not (root / "validate_fml" / f"open_loop_{m}.json").exists():
+            main(["validate-fml", *common, "--model", m, "--model-dir", str(fml), "--out",
+                  str(root / "validate_fml")])
+    fml1 = str(root / "fml" / "fml1")
+    ppo = root / "ppo" / "fml1"
+    if not (ppo / "surrogate_eval.json").exists():
+        main(["train-ppo", *common, "--model", "fml1", "--fml-dir", fml1, "--out", str(ppo)])
+    main(["control", *common, "--model", "fml1", "--fml-dir", fml1, "--ppo-dir", str(ppo),
+          "--out", str(root / "control" / "type1")])
+    main(["control", *common, "--model", "fml2", "--fml-dir", str(root / "fml" / "fml2"),
+          "--out", str(root / "control" / "type2")])
+    print(f"reproduced preset {args.preset!r} in {root}")
 
 
 def main(argv=None) -> None:
@@ -249,10 +328,15 @@ def main(argv=None) -> None:
             p.add_argument("--sizes", default="4,8,16", help="N_sim values")
             p.add_argument("--t-sims", default="20,40", help="T_sim values")
             p.add_argument("--steps", type=int, default=5000)
+        p.add_argument("--q-max", type=float, default=None,
+                       help="jet strength (default: the config's 0.06); changes folder names")
         if name == "control":
-            p.add_argument("--re", type=float, default=300.0)
-            p.add_argument("--controllers", default="ppo,mpc")
-            p.add_argument("--t-end", type=float, default=200.0)
+            p.add_argument("--re", default=None, metavar="RE,RE,...",
+                           help="default: 300 for fml1 (Type-I), the six Type-II cases for fml2")
+            p.add_argument("--controllers", default=None, help="default: ppo,mpc (fml1), mpc")
+            p.add_argument("--t-end", type=float, default=None)
+            p.add_argument("--cells-per-d", type=int, default=None,
+                           help="override the per-Re grid choice")
             p.add_argument("--fml-dir", default=None)
             p.add_argument("--ppo-dir", default=None)
         if name == "train-ppo":
@@ -264,6 +348,23 @@ def main(argv=None) -> None:
             p.add_argument("--no-residual", action="store_true",
                            help="predict V_{n+1} directly instead of the increment")
         p.set_defaults(func=func)
+    p = sub.add_parser("figures", help="tables and figures from closed-loop run folders")
+    p.add_argument("runs", nargs="+", help="folders written by `jaxfml control`")
+    p.set_defaults(func=_figures)
+    p = sub.add_parser("demo", help="Re = 300 closed loop with the shipped models")
+    p.add_argument("--preset", choices=("tiny", "quick", "paper"), default="quick",
+                   help="CFD grid, Re and duration (the models are always the shipped ones)")
+    p.add_argument("--re", type=float, default=None)
+    p.add_argument("--t-end", type=float, default=None)
+    p.add_argument("--assets", default=None, help="folder with manifest.json (default: shipped)")
+    p.add_argument("--out", default="runs/demo")
+    p.add_argument("--cache", default="runs/cache")
+    p.set_defaults(func=_demo)
+    p = sub.add_parser("reproduce", help="the whole pipeline from nothing, into one folder")
+    p.add_argument("--preset", choices=("tiny", "quick", "paper"), default="quick")
+    p.add_argument("--out", default=None, help="default: runs/reproduce_<preset>")
+    p.add_argument("--cache", default="runs/cache")
+    p.set_defaults(func=_reproduce)
     args = parser.parse_args(argv)
     if getattr(args, "out", None):
         Path(args.out).mkdir(parents=True, exist_ok=True)

@@ -9,7 +9,9 @@ the loop is on the host so that each controller call is timed beside the CFD int
 
 from __future__ import annotations
 
+import json
 import time
+from pathlib import Path
 from typing import Callable, NamedTuple
 
 import jax
@@ -17,21 +19,24 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
-from jaxfml.cfd.config import QOI_DT, CylinderConfig, check_re
+from jaxfml.cfd.config import QOI_DT, ConfigError, CylinderConfig, check_re
 from jaxfml.cfd.developed import check_health, developed_states
 from jaxfml.cfd.solver import make_interval
+from jaxfml.control.controllers import zero_controller
 from jaxfml.control.env import initial_state, push
-from jaxfml.plotting import plot_control_runs, vorticity
+from jaxfml.io import atomic_save_npz, atomic_write_json
+from jaxfml.plotting import vorticity_window
 
 
 class LoopResult(NamedTuple):
-    """Histories every 0.1 and timings.
+    """Histories every 0.1, timings and vorticity snapshots of one closed-loop run.
 
     Attributes:
       t: [N] times after each interval (from the developed state).
       cd, cl, u: [N] coefficients after each interval and the control applied in it.
       controller_ms, cfd_ms: [N] wall time of each controller call and CFD interval.
-      snapshots: {time: vorticity [nx-1, ny-1]}.
+      snap_t: [S] snapshot times; snap_x [X], snap_y [Y]: cell-corner coordinates of the
+        near-wake window; snap_w: [S, X, Y] vorticity there.
     """
 
     t: np.ndarray
@@ -40,12 +45,16 @@ class LoopResult(NamedTuple):
     u: np.ndarray
     controller_ms: np.ndarray
     cfd_ms: np.ndarray
-    snapshots: dict
+    snap_t: np.ndarray
+    snap_x: np.ndarray
+    snap_y: np.ndarray
+    snap_w: np.ndarray
 
 
 def run_closed_loop(cfd: CylinderConfig, re: float, controller: Callable, ctrl_params,
                     n_m: int, t_end: float = 200.0, plan0=None, snapshot_times=(),
-                    cache_dir="runs/cache", progress: bool = True) -> LoopResult:
+                    cache_dir="runs/cache", progress: bool = True,
+                    spin_up: dict | None = None) -> LoopResult:
     """Runs the CFD for ``t_end`` from the developed state at ``re`` with ``controller``.
 
     Args:
@@ -54,22 +63,26 @@ def run_closed_loop(cfd: CylinderConfig, re: float, controller: Callable, ctrl_p
       n_m: memory of the controller's model (length of the control history it needs).
       plan0: initial controller carry (MPC warm start), or None.
       snapshot_times: times (from the developed state) at which vorticity is kept.
+      spin_up: keyword arguments of the spin-up to the developed state (``t_min``, ...).
 
     Raises:
       DivergenceError: naming the interval where the flow broke.
     """
     check_re(re, cfd)
-    flow, hist, _ = developed_states(cfd, [re], cache_dir=cache_dir, progress=progress)
+    flow, hist, _ = developed_states(cfd, [re], cache_dir=cache_dir, progress=progress,
+                                     **(spin_up or {}))
     flow = jax.tree_util.tree_map(lambda x: x[0], flow)
     qoi = initial_state(jnp.asarray(hist[0]), n_m)
-    interval = jax.jit(make_interval(cfd))
-    ctrl = jax.jit(controller)
     re_j = jnp.float32(re)
     plan = jnp.zeros(1) if plan0 is None else jnp.asarray(plan0)
-    ctrl(ctrl_params, qoi, plan)  # compile outside the timed loop
+    # Compiled ahead of the timed loop; a compiled executable refuses (rather than silently
+    # recompiles for) an argument of another shape or dtype, so every call below is warm.
+    ctrl = jax.jit(controller).lower(ctrl_params, qoi, plan).compile()
+    u_spec = jax.eval_shape(controller, ctrl_params, qoi, plan)[0]
+    interval = jax.jit(make_interval(cfd)).lower(flow, u_spec, re_j).compile()
     n = int(round(t_end / QOI_DT))
     out = {k: np.zeros(n) for k in ("cd", "cl", "u", "controller_ms", "cfd_ms")}
-    snaps, want = {}, {int(round(s / QOI_DT)) for s in snapshot_times}
+    snaps, want = [], {int(round(s / QOI_DT)) for s in snapshot_times}
     t0 = float(flow.time)
     for k in tqdm(range(n), desc=f"closed loop Re={re:g}", disable=not progress, unit="dt"):
         tic = time.perf_counter()
@@ -85,10 +98,12 @@ def run_closed_loop(cfd: CylinderConfig, re: float, controller: Callable, ctrl_p
         qoi = push(qoi, jnp.stack([sample.cd, sample.cl]), u)
         out["cd"][k], out["cl"][k], out["u"][k] = cd, float(sample.cl), float(u)
         if k + 1 in want:
-            snaps[round((k + 1) * QOI_DT, 6)] = vorticity(cfd, flow)
+            snaps.append(((k + 1) * QOI_DT, *vorticity_window(cfd, flow)))
+    x, y = (snaps[0][1], snaps[0][2]) if snaps else (np.zeros(0), np.zeros(0))
+    w = np.stack([s[3] for s in snaps]) if snaps else np.zeros((0, x.size, y.size))
     return LoopResult(QOI_DT * (1 + np.arange(n)), out["cd"], out["cl"], out["u"],
-                      out["controller_ms"], out["cfd_ms"], snaps)
-
+                      out["controller_ms"], out["cfd_ms"],
+                      np.asarray([s[0] for s in snaps]), x, y, w.astype(np.float32))
 
 
 def summarize(res: LoopResult, baseline: LoopResult | None, last: float = 100.0) -> dict:
@@ -98,15 +113,73 @@ def summarize(res: LoopResult, baseline: LoopResult | None, last: float = 100.0)
     cd = float(res.cd[-k:].mean())
     row = {"cd_mean": cd, "cl_rms": float(np.sqrt(np.mean(res.cl[-k:] ** 2))),
            "u_abs": float(np.abs(res.u[-k:]).mean()),
+           "u_saturated": float(np.mean(np.abs(res.u[-k:]) > 0.95)),
            "controller_p50_ms": float(np.median(res.controller_ms)),
            "controller_p99_ms": float(np.percentile(res.controller_ms, 99)),
-           "cfd_interval_ms": float(np.median(res.cfd_ms))}
+           "cfd_interval_ms": float(np.median(res.cfd_ms)), "last": last}
     row["latency_ratio"] = row["controller_p50_ms"] / row["cfd_interval_ms"]
     if baseline is not None:
         row["drag_reduction_pct"] = 100.0 * (1.0 - cd / float(baseline.cd[-k:].mean()))
     return row
 
 
-def plot_type1(results: dict, path) -> None:
-    """The paper's fig. 7 for every run in ``results`` ({name: LoopResult})."""
-    plot_control_runs({n: (r.t, r.cd, r.cl, r.u, n) for n, r in results.items()}, path)
+def save_run(path, res: LoopResult, setup: dict) -> Path:
+    """Writes one run (arrays + its ``setup`` as JSON) atomically."""
+    return atomic_save_npz(path, setup=np.asarray(json.dumps(setup, sort_keys=True)),
+                           **res._asdict())
+
+
+def load_run(path, setup: dict | None = None) -> LoopResult:
+    """Reads a run written by :func:`save_run`.
+
+    Raises:
+      ConfigError: unreadable file, or ``setup`` given and different from the stored one.
+    """
+    try:
+        with np.load(path) as z:
+            stored = json.loads(str(z["setup"]))
+            res = LoopResult(*(np.asarray(z[f]) for f in LoopResult._fields))
+    except Exception as exc:
+        raise ConfigError(f"cannot read closed-loop run {path}: {exc}") from exc
+    if setup is not None and stored != json.loads(json.dumps(setup, sort_keys=True)):
+        raise ConfigError(f"{path} was made with another setup: {stored} != {setup}")
+    return res
+
+
+def run_comparison(cfd: CylinderConfig, re: float, controllers: dict, n_m: int, out,
+                   t_end: float = 200.0, cache_dir="runs/cache", progress: bool = True,
+                   spin_up: dict | None = None, info: dict | None = None) -> dict:
+    """The uncontrolled baseline and each controller from the same developed state.
+
+    Args:
+      controllers: {name: (controller, plan0, ctrl_params)}; "baseline" is added first.
+      out: folder of ``<name>.npz`` per run and ``results.json``; a run already there with
+        the same setup is loaded instead of rerun, so an interrupted comparison resumes.
+      info: extra metadata for ``results.json`` (model folders, preset, ...).
+
+    Returns:
+      {name: summary row} (see :func:`summarize`, over the last min(100, t_end / 2)).
+    """
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    zero, zero_plan = zero_controller()
+    runs = {"baseline": (zero, zero_plan, None), **controllers}
+    last = min(100.0, t_end / 2)
+    results, table = {}, {}
+    for name, (ctrl, plan0, cp) in runs.items():
+        setup = {"re": float(re), "t_end": float(t_end), "cfd": cfd.key(), "run": name,
+                 "n_m": int(n_m), **(info or {})}
+        path = out / f"{name}.npz"
+        if path.exists():
+            results[name] = load_run(path, setup)
+        else:
+            results[name] = run_closed_loop(cfd, re, ctrl, cp, n_m, t_end=t_end, plan0=plan0,
+                                            snapshot_times=(t_end / 2, t_end),
+                                            cache_dir=cache_dir, progress=progress,
+                                            spin_up=spin_up)
+            save_run(path, results[name], setup)
+        table[name] = summarize(results[name], results["baseline"], last=last)
+    atomic_write_json(out / "results.json", {"re": float(re), "t_end": float(t_end),
+                                             "cfd": cfd.to_dict(), "runs": table,
+                                             **(info or {})})
+    return table

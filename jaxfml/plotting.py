@@ -18,6 +18,26 @@ def vorticity(cfg, state) -> np.ndarray:
     return (np.diff(v, axis=0)[:, :-1] - np.diff(u, axis=1)[:-1, :]) / cfg.h
 
 
+NEAR_WAKE = (-2.0, 10.0, -3.0, 3.0)
+"""(x0, x1, y0, y1) of the vorticity figures: the cylinder and its near wake."""
+
+
+def vorticity_window(cfg, state, box=NEAR_WAKE):
+    """Vorticity inside ``box``: (x [nx'], y [ny'], omega [nx', ny'])."""
+    w = vorticity(cfg, state)
+    x = cfg.x_range[0] + cfg.h * (1 + np.arange(w.shape[0]))
+    y = cfg.y_range[0] + cfg.h * (1 + np.arange(w.shape[1]))
+    keep_x, keep_y = (x > box[0]) & (x < box[1]), (y > box[2]) & (y < box[3])
+    return x[keep_x], y[keep_y], w[np.ix_(keep_x, keep_y)]
+
+
+def _vorticity_panel(ax, x, y, w, title: str, center=(0.0, 0.0)) -> None:
+    ax.pcolormesh(x, y, w.T, cmap="RdBu_r", vmin=-5, vmax=5, shading="auto")
+    ax.add_patch(plt.Circle(center, 0.5, color="0.6"))
+    ax.set_aspect("equal")
+    ax.set_title(title, fontsize=9)
+
+
 def plot_simulation(t, cd, cl, u, cfg, state, path) -> Path:
     """C_D, C_L, control against time, and the final vorticity near the cylinder."""
     fig, axes = plt.subplots(4, 1, figsize=(9, 11), gridspec_kw={"height_ratios": [1, 1, .6, 1.6]})
@@ -28,16 +48,9 @@ def plot_simulation(t, cd, cl, u, cfg, state, path) -> Path:
     axes[2].step(t, u, "r-", where="post", lw=1)
     axes[2].set_ylabel("jet $u$")
     axes[2].set_xlabel("t")
-    w = vorticity(cfg, state)
-    h = cfg.h
-    x = cfg.x_range[0] + h * (1 + np.arange(w.shape[0]))
-    y = cfg.y_range[0] + h * (1 + np.arange(w.shape[1]))
-    keep_x, keep_y = (x > -2) & (x < 10), (y > -3) & (y < 3)
-    axes[3].pcolormesh(x[keep_x], y[keep_y], w[np.ix_(keep_x, keep_y)].T, cmap="RdBu_r",
-                       vmin=-5, vmax=5, shading="auto")
-    axes[3].add_patch(plt.Circle(cfg.center, 0.5, color="0.6"))
-    axes[3].set_aspect("equal")
-    axes[3].set_title(f"vorticity at t = {float(np.ravel(np.asarray(state.time))[0]):.1f}")
+    t_now = float(np.ravel(np.asarray(state.time))[0])
+    _vorticity_panel(axes[3], *vorticity_window(cfg, state), f"vorticity at t = {t_now:.1f}",
+                     cfg.center)
     fig.tight_layout()
     path = Path(path)
     fig.savefig(path, dpi=110)
@@ -57,9 +70,10 @@ def plot_control_runs(runs: dict, path, cd_label: str = "$C_D$", window: int = 5
     for name, (t, cd, cl, u, label) in runs.items():
         c = colors.get(name, "g")
         cd = np.asarray(cd)
-        avg = np.convolve(cd, np.ones(window) / window, mode="valid")
+        w = min(window, cd.size)
+        avg = np.convolve(cd, np.ones(w) / w, mode="valid")
         axes[0].plot(t, cd, c + "--", lw=0.6)
-        axes[0].plot(np.asarray(t)[window - 1:], avg, c + "-", lw=1.6, label=label)
+        axes[0].plot(np.asarray(t)[w - 1:], avg, c + "-", lw=1.6, label=label)
         axes[1].step(t, u, c + "-", where="post", lw=0.8)
         axes[2].plot(t, cl, c + "-", lw=0.8)
     axes[0].legend(fontsize=8)
@@ -67,6 +81,57 @@ def plot_control_runs(runs: dict, path, cd_label: str = "$C_D$", window: int = 5
     axes[1].set_ylabel("control u")
     axes[2].set_ylabel("$C_L$")
     axes[2].set_xlabel("t")
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_vorticity_grid(panels: list, path, ncols: int = 2) -> Path:
+    """Vorticity panels side by side (baseline beside controlled).
+
+    Args:
+      panels: [(x [X], y [Y], omega [X, Y], title)], filled row by row.
+    """
+    nrows = -(-len(panels) // ncols)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(5.2 * ncols, 2.9 * nrows), squeeze=False)
+    for ax, (x, y, w, title) in zip(axes.flat, panels, strict=False):
+        _vorticity_panel(ax, x, y, w, title)
+    for ax in axes.flat[len(panels):]:
+        ax.set_visible(False)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_type2(cases: list, path, window: int = 50) -> Path:
+    """The paper's Type-II figure: one C_D panel per Reynolds number, baseline and
+    controlled (dashed instantaneous, solid moving average over ``window`` samples).
+
+    Args:
+      cases: [(title, t [N], {name: cd [N]})].
+    """
+    colors = {"baseline": "k", "ppo": "b", "mpc": "r"}
+    ncols = 3 if len(cases) > 4 else 2
+    nrows = -(-len(cases) // ncols)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(4.6 * ncols, 3.2 * nrows), squeeze=False)
+    for ax, (title, t, curves) in zip(axes.flat, cases, strict=False):
+        t = np.asarray(t)
+        for name, cd in curves.items():
+            c = colors.get(name, "g")
+            w = min(window, len(cd))
+            avg = np.convolve(np.asarray(cd), np.ones(w) / w, mode="valid")
+            ax.plot(t, cd, c + "--", lw=0.5)
+            ax.plot(t[w - 1:], avg, c + "-", lw=1.5, label=name)
+        ax.set_title(title, fontsize=9)
+        ax.set_xlabel("t")
+        ax.set_ylabel("$C_D$")
+    axes.flat[0].legend(fontsize=8)
+    for ax in axes.flat[len(cases):]:
+        ax.set_visible(False)
     fig.tight_layout()
     path = Path(path)
     fig.savefig(path, dpi=110)

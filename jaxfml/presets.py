@@ -3,7 +3,12 @@
 
 from __future__ import annotations
 
-from jaxfml.cfd.config import ConfigError, CylinderConfig
+import dataclasses
+import math
+from importlib import resources
+from pathlib import Path
+
+from jaxfml.cfd.config import ConfigError, CylinderConfig, min_cells_per_d
 from jaxfml.data.config import DataConfig
 from jaxfml.fml.model import FML1, FML2, FMLConfig
 from jaxfml.fml.train import TrainConfig
@@ -39,15 +44,89 @@ def _check(preset: str, model: str) -> None:
         raise ConfigError(f"unknown model {model!r}; choose from {MODELS}")
 
 
-def cfd_config(preset: str) -> CylinderConfig:
+_TYPE1_RE = {"tiny": 120.0, "quick": 300.0, "paper": 300.0}
+_TYPE2_RE = {"tiny": (110.0, 140.0), "quick": (100.0, 200.0, 300.0, 400.0, 500.0, 1000.0),
+             "paper": (100.0, 200.0, 300.0, 400.0, 500.0, 1000.0)}
+_T_END = {"tiny": 0.5, "quick": 200.0, "paper": 200.0}
+_FINER_GRIDS = (20, 30)
+"""Grids of the grid study a closed-loop run moves to when the preset's grid does not
+resolve its Re (the 20 cells/D default, then 30)."""
+
+
+def cfd_config(preset: str, q_max: float | None = None) -> CylinderConfig:
+    """The preset's CFD grid; ``q_max`` overrides the jet strength."""
     _check(preset, "fml1")
-    return CylinderConfig(**_CFD[preset])
+    kw = dict(_CFD[preset])
+    if q_max is not None:
+        kw["q_max"] = float(q_max)
+    return CylinderConfig(**kw)
 
 
-def data_config(preset: str, model: str, seed: int = 0) -> DataConfig:
+def run_name(preset: str, model: str, q_max: float | None = None) -> str:
+    """Folder name of a stage's output: ``fml1_quick``, or ``fml1_quick_q0.12`` when the
+    jet strength is not the default."""
     _check(preset, model)
-    return DataConfig(cfd=cfd_config(preset), re_range=_RE[model][preset], seed=seed,
+    return f"{model}_{preset}" + ("" if q_max is None else f"_q{float(q_max):g}")
+
+
+def data_config(preset: str, model: str, seed: int = 0,
+                q_max: float | None = None) -> DataConfig:
+    _check(preset, model)
+    return DataConfig(cfd=cfd_config(preset, q_max), re_range=_RE[model][preset], seed=seed,
                       **_DATA[preset])
+
+
+def closed_loop_cfd(preset: str, re: float, q_max: float | None = None) -> CylinderConfig:
+    """The CFD grid of a closed-loop run at ``re``: the preset's grid when it puts 0.6 cells
+    across D/sqrt(Re) (the config's resolution guard), otherwise the first of the grid
+    study's 20 and 30 cells/D grids that does; the Re range is widened to include ``re``.
+    ``quick`` (14 cells/D, resolved up to Re = 544) therefore runs Re = 1000 at 20 cells/D.
+    The controller only sees (C_D, C_L, u), so it runs unchanged on any grid."""
+    base = cfd_config(preset, q_max)
+    need = min_cells_per_d(re, base.min_cells_per_bl)
+    cells = next((c for c in (base.cells_per_d, *_FINER_GRIDS) if c >= need), None)
+    if cells is None:
+        cells = 2 * math.ceil(need / 2)
+    if cells == base.cells_per_d and re <= base.re_max:
+        return base
+    if preset == "tiny":
+        raise ConfigError(f"Re = {re:g} is beyond the tiny preset's grid")
+    return dataclasses.replace(base, cells_per_d=cells, re_max=max(base.re_max, float(re)))
+
+
+def spin_up_kwargs(preset: str) -> dict:
+    """Spin-up length of the preset's developed states (``tiny``: a few time units)."""
+    _check(preset, "fml1")
+    if preset == "tiny":
+        d = _DATA["tiny"]
+        return dict(t_min=d["spin_up_t_min"], t_max=d["spin_up_t_max"])
+    return {}
+
+
+def type1_reynolds(preset: str) -> float:
+    """Re of the Type-I closed loop (the FML-1 training Re)."""
+    _check(preset, "fml1")
+    return _TYPE1_RE[preset]
+
+
+def type2_reynolds(preset: str) -> tuple[float, ...]:
+    """The paper's Type-II test cases (inside the tiny preset's range for ``tiny``)."""
+    _check(preset, "fml2")
+    return _TYPE2_RE[preset]
+
+
+def closed_loop_t_end(preset: str) -> float:
+    _check(preset, "fml1")
+    return _T_END[preset]
+
+
+def assets(preset: str = "quick") -> Path:
+    """Folder of the models and policy shipped with the package (``manifest.json`` says
+    which commands made them)."""
+    path = Path(str(resources.files("jaxfml"))) / "assets" / preset
+    if not (path / "manifest.json").exists():
+        raise ConfigError(f"no shipped models for preset {preset!r} (looked in {path})")
+    return path
 
 
 def fml_config(preset: str, model: str) -> FMLConfig:

@@ -1,5 +1,7 @@
-"""The committed quick-preset data sets, FML models and PPO policy load and agree."""
+"""The committed quick-preset data sets, and the FML models and PPO policy shipped with the
+package, load and agree."""
 
+import json
 from pathlib import Path
 
 import jax
@@ -13,14 +15,15 @@ from jaxfml.data import load_dataset
 from jaxfml.fml.checkpoint import load_fml
 from jaxfml.fml.rollout import make_rollout
 
-ROOT = Path(__file__).resolve().parents[1] / "artifacts" / "quick"
+DATA = Path(__file__).resolve().parents[1] / "artifacts" / "quick" / "data"
+ASSETS = presets.assets("quick")
 
 
 @pytest.mark.parametrize("name", ["fml1", "fml2"])
 def test_committed_models_predict_their_data(name):
-    data = load_dataset(ROOT / "data" / f"{name}_quick",
+    data = load_dataset(DATA / f"{name}_quick",
                         expect=presets.data_config("quick", name))
-    model, params, norm, info = load_fml(ROOT / "fml" / f"{name}_quick",
+    model, params, norm, info = load_fml(ASSETS / "fml" / f"{name}_quick",
                                          expect=presets.fml_config("quick", name))
     assert info["summary"]["data_key"] == data.config.key()
     n_m = model.config.n_m
@@ -36,7 +39,17 @@ def test_committed_models_predict_their_data(name):
 
 
 def test_committed_policy_matches_its_model():
-    policy, params, info = load_policy(ROOT / "ppo" / "fml1_quick",
+    policy, params, info = load_policy(ASSETS / "ppo" / "fml1_quick",
                                        n_m=presets.fml_config("quick", "fml1").n_m)
     a = policy(params, jnp.asarray(info["obs_shift"], jnp.float32))
     assert -1.0 <= float(a) <= 1.0 and info["samples"] == 200_000
+
+
+def test_manifest_names_the_configs_that_made_the_models():
+    manifest = json.loads((ASSETS / "manifest.json").read_text())
+    for name, entry in manifest["models"].items():
+        info = json.loads((ASSETS / entry["fml_dir"] / "model.json").read_text())
+        cfg = presets.data_config("quick", name)
+        assert info["summary"]["data_key"] == cfg.key()
+        assert entry["data_config"] == json.loads(json.dumps(cfg.to_dict()))
+    assert any("train-ppo" in c for c in manifest["commands"])

@@ -27,3 +27,22 @@ def test_simulate_rejects_bad_control(tmp_path):
 
     with pytest.raises(ConfigError, match="|u| <= 1"):
         main(["simulate", "--preset", "tiny", "--jet", "1.5", "--out", str(tmp_path)])
+
+
+def test_demo_runs_end_to_end_with_the_shipped_models(tmp_path, capsys):
+    """The README's main command on tiny settings: baseline, PPO and MPC, table, figures."""
+    out = tmp_path / "demo"
+    main(["demo", "--preset", "tiny", "--out", str(out), "--cache", str(tmp_path / "cache")])
+    assert "mean C_D" in capsys.readouterr().out
+    res = json.loads((out / "re120" / "results.json").read_text())
+    assert set(res["runs"]) == {"baseline", "ppo", "mpc"}
+    assert res["fml_dir"].endswith("fml1_quick") and res["cfd"]["cells_per_d"] == 8
+    for name, row in res["runs"].items():
+        assert 1.0 < row["cd_mean"] < 2.0 and row["u_abs"] <= 1.0, name
+    assert res["runs"]["baseline"]["u_abs"] == 0.0
+    table = (out / "results.md").read_text()
+    assert table.count("| 120 | 8 |") == 3
+    for fig in ("closed_loop.png", "vorticity.png"):
+        assert (out / "re120" / fig).stat().st_size > 10_000
+    main(["figures", str(out)])  # redrawn from the stored runs alone
+    assert "| 120 | 8 | mpc |" in capsys.readouterr().out

@@ -1,9 +1,11 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from jaxfml import presets
-from jaxfml.closed_loop import run_closed_loop, summarize
+from jaxfml.cfd import ConfigError
+from jaxfml.closed_loop import load_run, run_closed_loop, run_comparison, summarize
 from jaxfml.control.controllers import mpc_controller, ppo_controller, zero_controller
 from jaxfml.control.env import EnvState
 from jaxfml.control.mpc import MPCConfig
@@ -11,7 +13,7 @@ from jaxfml.control.ppo import ActorCritic, make_policy
 from jaxfml.fml.model import FMLConfig, Normalizer, make_model
 
 CFD = presets.cfd_config("tiny")
-KW = dict(t_end=0.5, cache_dir=None, progress=False)
+KW = dict(t_end=0.5, cache_dir=None, progress=False, spin_up=presets.spin_up_kwargs("tiny"))
 
 
 def _model():
@@ -53,3 +55,44 @@ def test_controller_sees_only_the_qoi_history(tmp_path):
     shapes = {x.shape for q in seen for x in jax.tree_util.tree_leaves(q)}
     assert shapes <= {(50, 2), (3,), ()}
     assert CFD.shape not in shapes
+
+
+def test_comparison_resumes_and_refuses_another_setup(tmp_path):
+    """A finished run is loaded, not rerun; a stored run of another setup is refused."""
+    model, params, norm = _model()
+    ctrl, plan = mpc_controller(model, MPCConfig(iters=3))
+    kw = dict(t_end=0.4, cache_dir=tmp_path, progress=False, spin_up=presets.spin_up_kwargs("tiny"))
+    out = tmp_path / "cmp"
+    first = run_comparison(CFD, 120.0, {"mpc": (ctrl, plan, (params, norm))}, 3, out, **kw)
+    stamp = (out / "mpc.npz").stat().st_mtime_ns
+    again = run_comparison(CFD, 120.0, {"mpc": (ctrl, plan, (params, norm))}, 3, out, **kw)
+    assert (out / "mpc.npz").stat().st_mtime_ns == stamp and again == first
+    res = load_run(out / "baseline.npz")
+    assert res.snap_t.tolist() == pytest.approx([0.2, 0.4])
+    assert res.snap_w.shape == (2, res.snap_x.size, res.snap_y.size)
+    # Vorticity of the developed wake: antisymmetric shear layers of order 1/h at the body.
+    assert np.abs(res.snap_w).max() > 1.0 and np.all(np.isfinite(res.snap_w))
+    with pytest.raises(ConfigError, match="another setup"):
+        run_comparison(CFD, 120.0, {"mpc": (ctrl, plan, (params, norm))}, 3, out,
+                       **dict(kw, t_end=0.3))
+    (out / "mpc.npz").write_bytes(b"truncated")
+    with pytest.raises(ConfigError, match="cannot read"):
+        load_run(out / "mpc.npz")
+
+
+def test_report_tables_and_figures_from_the_run_folder(tmp_path):
+    from jaxfml.report import case_folder, write_report
+
+    model, params, norm = _model()
+    ctrl, plan = mpc_controller(model, MPCConfig(iters=3))
+    kw = dict(t_end=0.4, cache_dir=tmp_path, progress=False, spin_up=presets.spin_up_kwargs("tiny"))
+    for re in (110.0, 140.0):
+        run_comparison(CFD, re, {"mpc": (ctrl, plan, (params, norm))}, 3,
+                       case_folder(tmp_path / "runs", re), **kw)
+    text = write_report(tmp_path / "runs").read_text()
+    rows = [line for line in text.splitlines() if line.startswith("| 1")]
+    assert len(rows) == 4 and all("| 8 |" in r for r in rows)
+    for name in ("type2.png", "re110/closed_loop.png", "re140/vorticity.png"):
+        assert (tmp_path / "runs" / name).stat().st_size > 10_000
+    with pytest.raises(ConfigError, match="no closed-loop results"):
+        write_report(tmp_path / "empty")

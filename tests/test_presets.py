@@ -1,0 +1,36 @@
+import pytest
+
+from jaxfml import presets
+from jaxfml.cfd import ConfigError
+from jaxfml.cfd.config import min_cells_per_d
+
+
+@pytest.mark.parametrize("re", presets.type2_reynolds("quick"))
+def test_closed_loop_grid_resolves_each_type2_re(re):
+    cfg = presets.closed_loop_cfd("quick", re)
+    assert cfg.cells_per_d >= min_cells_per_d(re) and cfg.re_min <= re <= cfg.re_max
+    # The preset's own grid (14 cells/D, resolved to Re = 544) wherever it suffices.
+    assert cfg.cells_per_d == (14 if re <= 500 else 20)
+
+
+def test_closed_loop_grid_of_re_1000_is_the_paper_grid():
+    assert presets.closed_loop_cfd("quick", 1000.0) == presets.cfd_config("paper")
+    assert presets.closed_loop_cfd("paper", 300.0) == presets.cfd_config("paper")
+    with pytest.raises(ConfigError, match="tiny"):
+        presets.closed_loop_cfd("tiny", 1000.0)
+
+
+def test_q_max_changes_config_key_and_folder_name():
+    base, strong = presets.data_config("quick", "fml1"), presets.data_config("quick", "fml1",
+                                                                             q_max=0.12)
+    assert strong.cfd.q_max == 0.12 and strong.key() != base.key()
+    assert presets.run_name("quick", "fml1") == "fml1_quick"
+    assert presets.run_name("quick", "fml1", 0.12) == "fml1_quick_q0.12"
+    with pytest.raises(ConfigError, match="q_max"):
+        presets.cfd_config("quick", q_max=0.9)
+
+
+def test_shipped_assets_are_found():
+    assert (presets.assets("quick") / "fml" / "fml1_quick" / "model.json").exists()
+    with pytest.raises(ConfigError, match="no shipped models"):
+        presets.assets("paper")
