@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import matplotlib
 
-matplotlib.use("Agg")
+if not os.environ.get("MPLBACKEND"):  # Jupyter sets its inline backend here; keep it
+    matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
@@ -67,8 +69,8 @@ def plot_control_runs(runs: dict, path, cd_label: str = "$C_D$", window: int = 5
     """
     colors = {"baseline": "k", "zero": "k", "ppo": "b", "mpc": "r"}
     fig, axes = plt.subplots(3, 1, figsize=(10, 8), sharex=True)
-    for name, (t, cd, cl, u, label) in runs.items():
-        c = colors.get(name, "g")
+    for i, (name, (t, cd, cl, u, label)) in enumerate(runs.items()):
+        c = colors.get(name, "gmcy"[i % 4])
         cd = np.asarray(cd)
         w = min(window, cd.size)
         avg = np.convolve(cd, np.ones(w) / w, mode="valid")

@@ -1,8 +1,7 @@
-"""The committed quick-preset data sets, and the FML models and PPO policy shipped with the
-package, load and agree."""
+"""The quick-preset data sets, FML models and PPO policy shipped with the package load and
+agree."""
 
 import json
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -15,8 +14,8 @@ from jaxfml.data import load_dataset
 from jaxfml.fml.checkpoint import load_fml
 from jaxfml.fml.rollout import make_rollout
 
-DATA = Path(__file__).resolve().parents[1] / "artifacts" / "quick" / "data"
 ASSETS = presets.assets("quick")
+DATA = ASSETS / "data"
 
 
 @pytest.mark.parametrize("name", ["fml1", "fml2"])
@@ -51,5 +50,6 @@ def test_manifest_names_the_configs_that_made_the_models():
         info = json.loads((ASSETS / entry["fml_dir"] / "model.json").read_text())
         cfg = presets.data_config("quick", name)
         assert info["summary"]["data_key"] == cfg.key()
+        assert load_dataset(ASSETS / entry["data_dir"], expect=cfg).config == cfg
         assert entry["data_config"] == json.loads(json.dumps(cfg.to_dict()))
     assert any("train-ppo" in c for c in manifest["commands"])

@@ -1,4 +1,5 @@
-"""Tiny end to end: CFD data -> FML training -> checkpoint -> rollout -> open-loop check."""
+"""Tiny end to end with `jaxfml reproduce`: CFD data -> FML training -> checkpoint ->
+rollout -> open-loop check -> PPO and MPC on the surrogate -> closed loop on the CFD."""
 
 import json
 
@@ -20,19 +21,17 @@ from jaxfml.fml.train import TrainConfig
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
     root = tmp_path_factory.mktemp("pipe")
-    common = ["--preset", "tiny", "--model", "fml1", "--cache", str(root / "cache")]
-    main(["generate", *common, "--out", str(root / "data")])
-    main(["train-fml", *common, "--data", str(root / "data"), "--out", str(root / "fml")])
+    main(["reproduce", "--preset", "tiny", "--out", str(root), "--cache", str(root / "cache")])
     return root
 
 
 def test_cli_pipeline_produces_a_usable_model(tiny_run):
-    model, params, norm, info = load_fml(tiny_run / "fml",
+    model, params, norm, info = load_fml(tiny_run / "fml" / "fml1",
                                          expect=presets.fml_config("tiny", "fml1"))
     assert info["summary"]["steps"] == presets.train_config("tiny", "fml1").steps
-    history = json.loads((tiny_run / "fml" / "history.json").read_text())
+    history = json.loads((tiny_run / "fml" / "fml1" / "history.json").read_text())
     assert history["train_loss"][-1] < history["train_loss"][0]
-    ds = load_dataset(tiny_run / "data")
+    ds = load_dataset(tiny_run / "data" / "fml1")
     n_m = model.config.n_m
     pred = jax.jit(make_rollout(model))(params, norm, jnp.asarray(ds.V[0, :n_m + 1]),
                                         jnp.asarray(ds.u[0, :n_m]),
@@ -42,22 +41,20 @@ def test_cli_pipeline_produces_a_usable_model(tiny_run):
     assert abs(float(pred[:, 0].mean()) / float(ds.V[:, :, 0].mean()) - 1) < 0.1
 
 
-def test_validate_fml_writes_table_and_figure(tiny_run, capsys):
-    out = tiny_run / "val"
-    main(["validate-fml", "--preset", "tiny", "--model", "fml1", "--model-dir",
-          str(tiny_run / "fml"), "--runs", "2", "--out", str(out), "--cache",
-          str(tiny_run / "cache")])
+def test_validate_fml_writes_table_and_figure(tiny_run):
+    out = tiny_run / "validate_fml"
     report = json.loads((out / "open_loop_fml1.json").read_text())
-    assert report["rows"][0]["n_traj"] == 2 and report["rows"][0]["re"] == 120.0
+    assert report["rows"][0]["n_traj"] == 4 and report["rows"][0]["re"] == 120.0
     assert report["rows"][0]["cd_rel_l2_mean"] < 0.1
     assert (out / "open_loop_fml1.png").stat().st_size > 10_000
-    assert "C_D rel. L2" in capsys.readouterr().out
+    fml2 = json.loads((out / "open_loop_fml2.json").read_text())
+    assert [r["re"] for r in fml2["rows"]] == [110.0, 140.0]
 
 
 def test_checkpoint_refuses_mismatch_and_resumes(tiny_run, tmp_path):
     with pytest.raises(CheckpointError, match="expected"):
-        load_fml(tiny_run / "fml", expect=FMLConfig(n_m=20))
-    ds = load_dataset(tiny_run / "data")
+        load_fml(tiny_run / "fml" / "fml1", expect=FMLConfig(n_m=20))
+    ds = load_dataset(tiny_run / "data" / "fml1")
     cfg = presets.fml_config("tiny", "fml1")
     tc = presets.train_config("tiny", "fml1")
     run = tmp_path / "run"
@@ -80,22 +77,26 @@ def test_checkpoint_refuses_mismatch_and_resumes(tiny_run, tmp_path):
     assert np.isfinite(resumed["final_val_loss"])
 
 
-def test_ppo_and_mpc_on_the_tiny_surrogate(tiny_run, capsys):
-    from jaxfml.cfd import ConfigError
-    from jaxfml.control.train_ppo import load_policy
-
-    out = tiny_run / "ppo"
-    main(["train-ppo", "--preset", "tiny", "--model", "fml1", "--fml-dir", str(tiny_run / "fml"),
-          "--out", str(out), "--cache", str(tiny_run / "cache")])
-    assert "wall_s" in capsys.readouterr().out
-    summary = json.loads((out / "surrogate_eval.json").read_text())
+def test_ppo_and_mpc_on_the_tiny_surrogate(tiny_run):
+    summary = json.loads((tiny_run / "ppo" / "fml1" / "surrogate_eval.json").read_text())
     for name in ("zero", "ppo", "mpc"):
         assert np.isfinite(summary[name]["cd_mean"]) and len(summary[name]["u"]) == 200
         assert max(abs(x) for x in summary[name]["u"]) <= 1.0
     assert summary["zero"]["u_abs"] == 0.0
-    policy, params, info = load_policy(out, n_m=presets.fml_config("tiny", "fml1").n_m)
-    obs = jnp.zeros(3 * info["n_m"] + 2) + jnp.asarray(info["obs_shift"])
-    assert -1.0 <= float(policy(params, obs)) <= 1.0
-    with pytest.raises(ConfigError, match="n_M"):
-        load_policy(out, n_m=20)
-    assert (out / "learning_curve.png").exists()
+
+
+def test_reproduce_runs_type1_and_type2_and_resumes(tiny_run, capsys):
+    type1 = json.loads((tiny_run / "control" / "type1" / "re120" / "results.json").read_text())
+    assert set(type1["runs"]) == {"baseline", "ppo", "mpc"}
+    type2 = json.loads((tiny_run / "control" / "type2" / "summary.json").read_text())
+    assert set(type2) == {"110", "140"} and all(set(r) == {"baseline", "mpc"}
+                                                for r in type2.values())
+    assert (tiny_run / "control" / "type2" / "type2.png").stat().st_size > 10_000
+    config = json.loads((tiny_run / "config.json").read_text())
+    assert config["type2_re"] == [110.0, 140.0]
+    runs = sorted((tiny_run / "control").glob("*/re*/*.npz"))
+    stamps = [p.stat().st_mtime_ns for p in runs]
+    main(["reproduce", "--preset", "tiny", "--out", str(tiny_run), "--cache",
+          str(tiny_run / "cache")])
+    assert [p.stat().st_mtime_ns for p in runs] == stamps  # nothing recomputed
+    assert "reproduced preset 'tiny'" in capsys.readouterr().out
