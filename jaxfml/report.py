@@ -11,13 +11,18 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from jaxfml.cfd.config import ConfigError
+import numpy as np
+
+from jaxfml.cfd.config import QOI_DT, ConfigError
 from jaxfml.closed_loop import load_run
 from jaxfml.io import atomic_write_json, atomic_write_text
 from jaxfml.plotting import plot_control_runs, plot_type2, plot_vorticity_grid
 
 COLUMNS = ("Re", "cells/D", "run", "mean C_D", "drag reduction", "C_L rms", "mean abs u",
-           "saturated", "controller p50 / p99", "CFD per interval", "ratio")
+           "saturated", "FML error C_D / C_L (T = 2)", "controller p50 / p99",
+           "CFD per interval", "ratio")
+HORIZON = 20
+"""Steps of the surrogate-error windows (T = 2, the MPC horizon and FML-2's check)."""
 
 
 def case_folder(root, re: float) -> Path:
@@ -37,21 +42,47 @@ def load_cases(root) -> list[tuple[Path, dict]]:
     return sorted(found, key=lambda c: c[1]["re"])
 
 
-def _row(res: dict, name: str, row: dict) -> str:
+def surrogate_errors(res: dict, runs: dict) -> dict:
+    """Error of the run's FML model along each run over its last ``last`` time units (windows
+    of T = 2 every 1.0), against the recorded CFD; {} when the model cannot be loaded."""
+    from jaxfml.fml.checkpoint import CheckpointError, load_fml
+    from jaxfml.fml.validate import windowed_errors
+
+    try:
+        model, params, norm, _ = load_fml(res["fml_dir"])
+    except (KeyError, CheckpointError):
+        return {}
+    base = runs["baseline"]
+    k = int(round(res["runs"]["baseline"]["last"] / QOI_DT))
+    amp = 0.5 * float(base.cl[-k:].max() - base.cl[-k:].min())
+    n = len(base.cd)
+    starts = np.arange(max(n - k, model.config.n_m), n - HORIZON - 1, 10)
+    if starts.size == 0:
+        return {}
+    return {name: windowed_errors(model, params, norm, np.stack([r.cd, r.cl], -1), r.u[1:],
+                                  HORIZON, starts, max(amp, 1e-6))
+            for name, r in runs.items()}
+
+
+def _row(res: dict, name: str, row: dict, err: dict | None) -> str:
     red = "-" if name == "baseline" else f"{row['drag_reduction_pct']:.1f}%"
     lat = "-" if name == "baseline" else (f"{row['controller_p50_ms']:.2f} / "
                                           f"{row['controller_p99_ms']:.2f} ms")
     ratio = "-" if name == "baseline" else f"{100 * row['latency_ratio']:.1f}%"
     cells = [f"{res['re']:g}", str(res["cfd"]["cells_per_d"]), name, f"{row['cd_mean']:.3f}",
              red, f"{row['cl_rms']:.3f}", f"{row['u_abs']:.3f}",
-             f"{100 * row['u_saturated']:.0f}%", lat, f"{row['cfd_interval_ms']:.1f} ms", ratio]
+             f"{100 * row['u_saturated']:.0f}%",
+             "-" if not err else (f"{100 * err['cd_rel_l2']:.2f}% / "
+                                  f"{100 * err['cl_rms_over_amp']:.1f}%"),
+             lat, f"{row['cfd_interval_ms']:.1f} ms", ratio]
     return "| " + " | ".join(cells) + " |"
 
 
 def write_report(root, title: str = "Closed loop") -> Path:
     """Writes ``root/results.md``, ``root/summary.json``, per Re ``closed_loop.png`` (C_D,
     control, C_L) and ``vorticity.png`` (baseline beside controlled at t_end / 2 and t_end),
-    and ``root/type2.png`` (one C_D panel per Re) when there are several Re."""
+    and ``root/type2.png`` (one C_D panel per Re) when there are several Re. The FML error
+    column is the run's own surrogate predicting each recorded run (:func:`surrogate_errors`)."""
     root = Path(root)
     cases = load_cases(root)
     lines = [f"# {title}", "", "Means over the last "
@@ -61,7 +92,8 @@ def write_report(root, title: str = "Closed loop") -> Path:
     panels2, summary = [], {}
     for folder, res in cases:
         runs = {n: load_run(folder / f"{n}.npz") for n in res["runs"]}
-        lines += [_row(res, n, row) for n, row in res["runs"].items()]
+        errs = surrogate_errors(res, runs)
+        lines += [_row(res, n, row, errs.get(n)) for n, row in res["runs"].items()]
         plot_control_runs({n: (r.t, r.cd, r.cl, r.u, n) for n, r in runs.items()},
                           folder / "closed_loop.png")
         panels = [(r.snap_x, r.snap_y, r.snap_w[i], f"{n}, Re = {res['re']:g}, t = {t:g}")
@@ -73,7 +105,8 @@ def write_report(root, title: str = "Closed loop") -> Path:
                          for n, row in res["runs"].items() if n != "baseline")
         panels2.append((f"Re = {res['re']:g} ({res['cfd']['cells_per_d']} cells/D): {reds}",
                         runs["baseline"].t, {n: r.cd for n, r in runs.items()}))
-        summary[f"{res['re']:g}"] = res["runs"]
+        summary[f"{res['re']:g}"] = {n: {**row, **({"fml_error": errs[n]} if n in errs else {})}
+                                     for n, row in res["runs"].items()}
     if len(cases) > 1:
         plot_type2(panels2, root / "type2.png")
     atomic_write_json(root / "summary.json", summary)

@@ -123,3 +123,22 @@ def test_training_learns_a_linear_system():
     after = float(evaluate(state.params, norm, seg))
     assert int(state.step) == 600 and losses.shape == (600,)
     assert after < before / 20
+
+
+def test_windowed_errors_vanish_on_the_models_own_trajectory():
+    """A record made by G itself is predicted exactly; a 1% C_D offset shows as ~1%."""
+    from jaxfml.fml.validate import windowed_errors
+
+    model = make_model(FMLConfig(n_m=3, hidden=(8,)))
+    params, norm = model.init(jax.random.PRNGKey(0)), _norm()
+    u = jax.random.uniform(jax.random.PRNGKey(1), (60,), minval=-1.0, maxval=1.0)
+    v0 = jnp.stack([jnp.full(4, 1.4), 0.3 * jnp.sin(jnp.arange(4.0))], -1)
+    v = np.concatenate([v0, make_rollout(model)(params, norm, v0, u[:3], u[3:59])])
+    err = windowed_errors(model, params, norm, v, u[:59], 10, [3, 20, 40], cl_amp=0.3)
+    assert err["cd_rel_l2"] < 1e-5 and err["cl_rms_over_amp"] < 1e-4
+    shifted = v.copy()
+    shifted[21:31, 0] *= 1.01  # the record after its history is 1% above what G predicts
+    err = windowed_errors(model, params, norm, shifted, u[:59], 10, [20], cl_amp=0.3)
+    assert err["cd_rel_l2"] == pytest.approx(0.01 / 1.01, rel=0.2)
+    with pytest.raises(ValueError, match="n_M"):
+        windowed_errors(model, params, norm, v, u[:59], 10, [1], cl_amp=0.3)

@@ -39,6 +39,39 @@ def open_loop_errors(true: np.ndarray, pred: np.ndarray) -> dict:
             "cl_max_over_amp": float(np.abs(d[:, 1]).max() / amp)}
 
 
+def windowed_errors(model, params, norm, v: np.ndarray, u: np.ndarray, horizon: int,
+                    starts, cl_amp: float) -> dict:
+    """The surrogate along a recorded trajectory (a closed-loop run, say): from each start n
+    (n >= n_M) G is marched ``horizon`` steps with the recorded controls and compared with
+    the record.
+
+    Args:
+      v: [N, 2] recorded (C_D, C_L); u: [N - 1] controls, u[j] takes v[j] to v[j + 1].
+      starts: [S] window starts; cl_amp: C_L amplitude the C_L error is divided by.
+
+    Returns:
+      mean over windows of the C_D relative L2 error and of the C_L rms error / ``cl_amp``.
+    """
+    n_m = model.config.n_m
+    starts = np.asarray(starts)
+    if starts.min() < n_m or starts.max() + horizon >= len(v):
+        raise ValueError(f"windows must start at >= n_M = {n_m} and end inside the record")
+    rollout = make_rollout(model)
+    v, u = jnp.asarray(v, jnp.float32), jnp.asarray(u, jnp.float32)
+
+    def one(n):
+        pred = rollout(params, norm, jax.lax.dynamic_slice_in_dim(v, n - n_m, n_m + 1),
+                       jax.lax.dynamic_slice_in_dim(u, n - n_m, n_m),
+                       jax.lax.dynamic_slice_in_dim(u, n, horizon))
+        ref = jax.lax.dynamic_slice_in_dim(v, n + 1, horizon)
+        d = pred - ref
+        return (jnp.linalg.norm(d[:, 0]) / jnp.linalg.norm(ref[:, 0]),
+                jnp.sqrt(jnp.mean(d[:, 1] ** 2)))
+
+    cd_err, cl_err = jax.jit(jax.vmap(one))(jnp.asarray(starts))
+    return {"cd_rel_l2": float(cd_err.mean()), "cl_rms_over_amp": float(cl_err.mean()) / cl_amp}
+
+
 def reference_runs(data_cfg: DataConfig, re: float, n_m: int, horizon: float, n_traj: int,
                    seed: int, cache_dir):
     """Fresh CFD trajectories of n_M + horizon/0.1 controlled steps at ``re`` (cached in
