@@ -21,6 +21,7 @@ from jaxfml.plotting import plot_control_runs, plot_type2, plot_vorticity_grid
 COLUMNS = ("Re", "cells/D", "run", "mean C_D", "drag reduction", "C_L rms", "mean abs u",
            "saturated", "FML error C_D / C_L (T = 2)", "controller p50 / p99",
            "CFD per interval", "ratio")
+ORDER = ("baseline", "ppo", "mpc")
 HORIZON = 20
 """Steps of the surrogate-error windows (T = 2, the MPC horizon and FML-2's check)."""
 
@@ -91,7 +92,9 @@ def write_report(root, title: str = "Closed loop") -> Path:
              "|" + "---|" * len(COLUMNS)]
     panels2, summary = [], {}
     for folder, res in cases:
-        runs = {n: load_run(folder / f"{n}.npz") for n in res["runs"]}
+        names = sorted(res["runs"], key=lambda n: (ORDER.index(n) if n in ORDER else 9, n))
+        res = {**res, "runs": {n: res["runs"][n] for n in names}}
+        runs = {n: load_run(folder / f"{n}.npz") for n in names}
         errs = surrogate_errors(res, runs)
         lines += [_row(res, n, row, errs.get(n)) for n, row in res["runs"].items()]
         plot_control_runs({n: (r.t, r.cd, r.cl, r.u, n) for n, r in runs.items()},
