@@ -81,17 +81,18 @@ def _validate_cfd(args) -> None:
 
 
 def _dir(kind: str, args) -> str:
-    """Default output folder of a stage: ``runs/<kind>/<model>_<preset>[_q<q_max>]``."""
+    """Default output folder of a stage: ``runs/<kind>/<model>_<preset>[_c<cells>][_q<q>]``."""
     from jaxfml.presets import run_name
 
-    return f"runs/{kind}/{run_name(args.preset, args.model, args.q_max)}"
+    return f"runs/{kind}/{run_name(args.preset, args.model, args.q_max, args.cells_per_d)}"
 
 
 def _generate(args) -> None:
     from jaxfml import presets
     from jaxfml.data import generate, load_dataset
 
-    cfg = presets.data_config(args.preset, args.model, seed=args.seed, q_max=args.q_max)
+    cfg = presets.data_config(args.preset, args.model, seed=args.seed, q_max=args.q_max,
+                              cells_per_d=args.cells_per_d)
     out = Path(args.out or _dir("data", args))
     generate(cfg, out, cache_dir=args.cache)
     ds = load_dataset(out)
@@ -106,7 +107,8 @@ def _train_fml(args) -> None:
 
     data = load_dataset(args.data or _dir("data", args),
                         expect=presets.data_config(args.preset, args.model, seed=args.seed,
-                                                   q_max=args.q_max))
+                                                   q_max=args.q_max,
+                                                   cells_per_d=args.cells_per_d))
     import dataclasses
 
     train = presets.train_config(args.preset, args.model)
@@ -127,7 +129,8 @@ def _validate_fml(args) -> None:
     out = Path(args.out or "runs/validate_fml")
     out.mkdir(parents=True, exist_ok=True)
     validate(args.model_dir or _dir("fml", args),
-             presets.data_config(args.preset, args.model, q_max=args.q_max), args.model, out,
+             presets.data_config(args.preset, args.model, q_max=args.q_max,
+                                 cells_per_d=args.cells_per_d), args.model, out,
              n_traj=args.runs, cache_dir=args.cache,
              cases=presets.validation_cases(args.preset, args.model))
     print((out / f"open_loop_{args.model}.md").read_text())
@@ -162,7 +165,7 @@ def _train_ppo(args) -> None:
     cfg = presets.ppo_config(args.preset)
     if args.episodes:
         cfg = dataclasses.replace(cfg, episodes=args.episodes)
-    hist = uncontrolled_histories(presets.cfd_config(args.preset, args.q_max),
+    hist = uncontrolled_histories(presets.cfd_config(args.preset, args.q_max, args.cells_per_d),
                                   presets.control_reynolds(args.preset, args.model),
                                   cache_dir=args.cache)
     out = args.out or _dir("ppo", args)
@@ -172,7 +175,6 @@ def _train_ppo(args) -> None:
 
 
 def _control(args) -> None:
-    import dataclasses
 
     from jaxfml import presets
     from jaxfml.closed_loop import run_comparison
@@ -202,12 +204,9 @@ def _control(args) -> None:
                 [presets.type1_reynolds(args.preset)] if type1 else
                 list(presets.type2_reynolds(args.preset)))
     t_end = args.t_end or presets.closed_loop_t_end(args.preset)
-    out = Path(args.out or _dir("control", args) + (f"_c{args.cells_per_d}"
-                                                     if args.cells_per_d else ""))
+    out = Path(args.out or _dir("control", args))
     for re in reynolds:
-        cfd = presets.closed_loop_cfd(args.preset, re, args.q_max)
-        if args.cells_per_d:
-            cfd = dataclasses.replace(cfd, cells_per_d=args.cells_per_d)
+        cfd = presets.closed_loop_cfd(args.preset, re, args.q_max, args.cells_per_d)
         table = run_comparison(cfd, re, controllers, n_m, case_folder(out, re), t_end=t_end,
                                cache_dir=args.cache, spin_up=presets.spin_up_kwargs(args.preset),
                                info=info)
@@ -330,13 +329,13 @@ def main(argv=None) -> None:
             p.add_argument("--steps", type=int, default=5000)
         p.add_argument("--q-max", type=float, default=None,
                        help="jet strength (default: the config's 0.06); changes folder names")
+        p.add_argument("--cells-per-d", type=int, default=None,
+                       help="grid resolution instead of the preset's; changes folder names")
         if name == "control":
             p.add_argument("--re", default=None, metavar="RE,RE,...",
                            help="default: 300 for fml1 (Type-I), the six Type-II cases for fml2")
             p.add_argument("--controllers", default=None, help="default: ppo,mpc (fml1), mpc")
             p.add_argument("--t-end", type=float, default=None)
-            p.add_argument("--cells-per-d", type=int, default=None,
-                           help="override the per-Re grid choice")
             p.add_argument("--fml-dir", default=None)
             p.add_argument("--ppo-dir", default=None)
         if name == "train-ppo":

@@ -53,38 +53,50 @@ _FINER_GRIDS = (20, 30)
 resolve its Re (the 20 cells/D default, then 30)."""
 
 
-def cfd_config(preset: str, q_max: float | None = None) -> CylinderConfig:
-    """The preset's CFD grid; ``q_max`` overrides the jet strength."""
+def cfd_config(preset: str, q_max: float | None = None,
+               cells_per_d: int | None = None) -> CylinderConfig:
+    """The preset's CFD grid; ``q_max`` overrides the jet strength, ``cells_per_d`` the
+    resolution."""
     _check(preset, "fml1")
     kw = dict(_CFD[preset])
     if q_max is not None:
         kw["q_max"] = float(q_max)
+    if cells_per_d is not None:
+        kw["cells_per_d"] = int(cells_per_d)
     return CylinderConfig(**kw)
 
 
-def run_name(preset: str, model: str, q_max: float | None = None) -> str:
-    """Folder name of a stage's output: ``fml1_quick``, or ``fml1_quick_q0.12`` when the
-    jet strength is not the default."""
+def run_name(preset: str, model: str, q_max: float | None = None,
+             cells_per_d: int | None = None) -> str:
+    """Folder name of a stage's output: ``fml1_quick``, with ``_c20`` for another
+    resolution and ``_q0.12`` for another jet strength."""
     _check(preset, model)
-    return f"{model}_{preset}" + ("" if q_max is None else f"_q{float(q_max):g}")
+    return (f"{model}_{preset}" + ("" if cells_per_d is None else f"_c{int(cells_per_d)}")
+            + ("" if q_max is None else f"_q{float(q_max):g}"))
 
 
-def data_config(preset: str, model: str, seed: int = 0,
-                q_max: float | None = None) -> DataConfig:
+def data_config(preset: str, model: str, seed: int = 0, q_max: float | None = None,
+                cells_per_d: int | None = None) -> DataConfig:
     _check(preset, model)
-    return DataConfig(cfd=cfd_config(preset, q_max), re_range=_RE[model][preset], seed=seed,
-                      **_DATA[preset])
+    return DataConfig(cfd=cfd_config(preset, q_max, cells_per_d), re_range=_RE[model][preset],
+                      seed=seed, **_DATA[preset])
 
 
-def closed_loop_cfd(preset: str, re: float, q_max: float | None = None) -> CylinderConfig:
+def closed_loop_cfd(preset: str, re: float, q_max: float | None = None,
+                    cells_per_d: int | None = None) -> CylinderConfig:
     """The CFD grid of a closed-loop run at ``re``: the preset's grid when it puts 0.6 cells
     across D/sqrt(Re) (the config's resolution guard), otherwise the first of the grid
     study's 20 and 30 cells/D grids that does; the Re range is widened to include ``re``.
     ``quick`` (14 cells/D, resolved up to Re = 544) therefore runs Re = 1000 at 20 cells/D.
-    The controller only sees (C_D, C_L, u), so it runs unchanged on any grid."""
-    base = cfd_config(preset, q_max)
+    The controller only sees (C_D, C_L, u), so it runs unchanged on any grid. A given
+    ``cells_per_d`` is used at every Re (and refused where it does not resolve Re)."""
+    base = cfd_config(preset, q_max, cells_per_d)
     need = min_cells_per_d(re, base.min_cells_per_bl)
-    cells = next((c for c in (base.cells_per_d, *_FINER_GRIDS) if c >= need), None)
+    finer = () if cells_per_d is not None else _FINER_GRIDS
+    cells = next((c for c in (base.cells_per_d, *finer) if c >= need), None)
+    if cells is None and cells_per_d is not None:
+        raise ConfigError(f"{cells_per_d} cells/D does not resolve Re = {re:g} (needs "
+                          f"{math.ceil(need)})")
     if cells is None:
         cells = 2 * math.ceil(need / 2)
     if cells == base.cells_per_d and re <= base.re_max:

@@ -34,3 +34,10 @@ def test_shipped_assets_are_found():
     assert (presets.assets("quick") / "fml" / "fml1_quick" / "model.json").exists()
     with pytest.raises(ConfigError, match="no shipped models"):
         presets.assets("paper")
+
+
+def test_resolution_override_is_used_at_every_re_or_refused():
+    assert presets.closed_loop_cfd("quick", 300.0, cells_per_d=20).cells_per_d == 20
+    assert presets.run_name("quick", "fml1", 0.12, 20) == "fml1_quick_c20_q0.12"
+    with pytest.raises(ConfigError, match="does not resolve"):
+        presets.closed_loop_cfd("quick", 1000.0, cells_per_d=14)
