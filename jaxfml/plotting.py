@@ -13,6 +13,16 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 
+def save(fig, path) -> Path:
+    """Saves ``fig`` to ``path`` (creating its folder) and closes it."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def vorticity(cfg, state) -> np.ndarray:
     """Vorticity dv/dx - du/dy at the interior cell corners [nx-1, ny-1] (first member)."""
     u = np.asarray(state.u.data).reshape((-1,) + cfg.shape)[0]
@@ -53,11 +63,7 @@ def plot_simulation(t, cd, cl, u, cfg, state, path) -> Path:
     t_now = float(np.ravel(np.asarray(state.time))[0])
     _vorticity_panel(axes[3], *vorticity_window(cfg, state), f"vorticity at t = {t_now:.1f}",
                      cfg.center)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save(fig, path)
 
 
 def plot_control_runs(runs: dict, path, cd_label: str = "$C_D$", window: int = 50) -> Path:
@@ -83,11 +89,7 @@ def plot_control_runs(runs: dict, path, cd_label: str = "$C_D$", window: int = 5
     axes[1].set_ylabel("control u")
     axes[2].set_ylabel("$C_L$")
     axes[2].set_xlabel("t")
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save(fig, path)
 
 
 def plot_vorticity_grid(panels: list, path, ncols: int = 2) -> Path:
@@ -102,11 +104,7 @@ def plot_vorticity_grid(panels: list, path, ncols: int = 2) -> Path:
         _vorticity_panel(ax, x, y, w, title)
     for ax in axes.flat[len(panels):]:
         ax.set_visible(False)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save(fig, path)
 
 
 def plot_type2(cases: list, path, window: int = 50) -> Path:
@@ -134,8 +132,4 @@ def plot_type2(cases: list, path, window: int = 50) -> Path:
     axes.flat[0].legend(fontsize=8)
     for ax in axes.flat[len(cases):]:
         ax.set_visible(False)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save(fig, path)

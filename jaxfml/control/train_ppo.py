@@ -90,15 +90,13 @@ def load_policy(policy_dir, n_m: int | None = None):
 
 
 def _plot_curve(curve, per_update: int, path) -> None:
-    from jaxfml.plotting import plt
+    from jaxfml.plotting import plt, save
 
     fig, ax = plt.subplots(figsize=(6, 3.5))
     ax.plot(per_update * (1 + np.arange(len(curve))), np.asarray(curve) / 200, "b-")
     ax.set_xlabel("episodes")
     ax.set_ylabel("mean reward per step (-J)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save(fig, path)
 
 
 def _plot_comparison(comp: dict, path) -> None:

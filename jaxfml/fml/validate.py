@@ -130,7 +130,7 @@ def validate(model_dir, data_cfg: DataConfig, model_name: str, out_dir, n_traj: 
 
 
 def _figure(curves, n_m: int, path) -> None:
-    from jaxfml.plotting import plt
+    from jaxfml.plotting import plt, save
 
     fig, axes = plt.subplots(len(curves), 2, figsize=(11, 3.2 * len(curves)), squeeze=False)
     for row, (re, V, pred) in zip(axes, curves, strict=True):
@@ -145,6 +145,4 @@ def _figure(curves, n_m: int, path) -> None:
         row[0].legend(loc="best", fontsize=8)
     for ax in axes[-1]:
         ax.set_xlabel("t (from the start of the initial history)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save(fig, path)
