@@ -67,6 +67,7 @@ def run_closed_loop(cfd: CylinderConfig, re: float, controller: Callable, ctrl_p
 
     Raises:
       DivergenceError: naming the interval where the flow broke.
+      ConfigError: the controller answered NaN or |u| > 1 (the jets are never set to it).
     """
     check_re(re, cfd)
     flow, hist, _ = developed_states(cfd, [re], cache_dir=cache_dir, progress=progress,
@@ -87,8 +88,11 @@ def run_closed_loop(cfd: CylinderConfig, re: float, controller: Callable, ctrl_p
     for k in tqdm(range(n), desc=f"closed loop Re={re:g}", disable=not progress, unit="dt"):
         tic = time.perf_counter()
         u, plan = ctrl(ctrl_params, qoi, plan)
-        u = jax.block_until_ready(u)
+        u_now = float(u)  # waits for the controller
         toc = time.perf_counter()
+        if not (np.isfinite(u_now) and abs(u_now) <= 1.0 + 1e-6):
+            raise ConfigError(f"controller answered u = {u_now} at t = {(k * QOI_DT):.1f} "
+                              "after the developed state; need a finite |u| <= 1")
         flow, sample = interval(flow, u, re_j)
         cd = float(sample.cd)  # blocks until the interval is done
         out["cfd_ms"][k] = 1e3 * (time.perf_counter() - toc)
@@ -96,7 +100,7 @@ def run_closed_loop(cfd: CylinderConfig, re: float, controller: Callable, ctrl_p
         check_health(jax.tree_util.tree_map(lambda x: np.asarray(x)[None], sample),
                      t0 + k * QOI_DT)
         qoi = push(qoi, jnp.stack([sample.cd, sample.cl]), u)
-        out["cd"][k], out["cl"][k], out["u"][k] = cd, float(sample.cl), float(u)
+        out["cd"][k], out["cl"][k], out["u"][k] = cd, float(sample.cl), u_now
         if k + 1 in want:
             snaps.append(((k + 1) * QOI_DT, *vorticity_window(cfd, flow)))
     x, y = (snaps[0][1], snaps[0][2]) if snaps else (np.zeros(0), np.zeros(0))

@@ -96,3 +96,11 @@ def test_report_tables_and_figures_from_the_run_folder(tmp_path):
         assert (tmp_path / "runs" / name).stat().st_size > 10_000
     with pytest.raises(ConfigError, match="no closed-loop results"):
         write_report(tmp_path / "empty")
+
+
+def test_a_nan_control_is_refused_before_it_reaches_the_jets(tmp_path):
+    def broken(cp, q, plan):
+        return jnp.where(q.t >= 2, jnp.nan, 0.2).astype(jnp.float32), plan
+
+    with pytest.raises(ConfigError, match=r"u = nan at t = 0\.2"):
+        run_closed_loop(CFD, 120.0, broken, None, 3, **dict(KW, cache_dir=tmp_path))
