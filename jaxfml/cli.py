@@ -232,10 +232,10 @@ def _demo(args) -> None:
     from jaxfml.io import read_tagged_json
 
     assets = Path(args.assets) if args.assets else presets.assets("quick")
-    manifest, _ = read_tagged_json(assets / "manifest.json", "jaxfml.assets.v1",
-                                   lambda m: m["models"]["fml1"]["fml_dir"], SystemExit)
-    fml_dir = assets / manifest["models"]["fml1"]["fml_dir"]
-    ppo_dir = assets / manifest["policies"]["ppo_fml1"]["policy_dir"]
+    _, (fml_dir, ppo_dir) = read_tagged_json(
+        assets / "manifest.json", "jaxfml.assets.v1",
+        lambda m: (assets / m["models"]["fml1"]["fml_dir"],
+                   assets / m["policies"]["ppo_fml1"]["policy_dir"]), SystemExit)
     argv = ["control", "--preset", args.preset, "--model", "fml1", "--controllers", "ppo,mpc",
             "--fml-dir", str(fml_dir), "--ppo-dir", str(ppo_dir), "--out", args.out,
             "--cache", args.cache]
