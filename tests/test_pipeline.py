@@ -100,3 +100,31 @@ def test_reproduce_runs_type1_and_type2_and_resumes(tiny_run, capsys):
           str(tiny_run / "cache")])
     assert [p.stat().st_mtime_ns for p in runs] == stamps  # nothing recomputed
     assert "reproduced preset 'tiny'" in capsys.readouterr().out
+
+
+def test_report_scores_each_run_with_its_own_surrogate(tiny_run):
+    """A run the saved model generated itself is predicted exactly; a run with a drag
+    offset after its history is not."""
+    from jaxfml.closed_loop import LoopResult
+    from jaxfml.report import surrogate_errors
+
+    model, params, norm, _ = load_fml(tiny_run / "fml" / "fml1")
+    ds = load_dataset(tiny_run / "data" / "fml1")
+    n_m, n = model.config.n_m, 120
+    u = jnp.asarray(np.random.default_rng(0).uniform(-1, 1, n), jnp.float32)
+    v0 = jnp.asarray(ds.V[0, :n_m + 1])
+    # Closed-loop records: u[j + 1] takes the sample v[j] to v[j + 1].
+    v = np.concatenate([np.asarray(v0), np.asarray(make_rollout(model)(
+        params, norm, v0, u[1:n_m + 1], u[n_m + 1:]))[:n - n_m - 1]])
+    empty = np.zeros(0)
+
+    def run(cd):
+        return LoopResult(0.1 * np.arange(1, n + 1), cd, v[:, 1], np.asarray(u), empty, empty,
+                          empty, empty, empty, np.zeros((0, 0, 0)))
+
+    res = {"fml_dir": str(tiny_run / "fml" / "fml1"), "runs": {"baseline": {"last": 6.0}}}
+    errs = surrogate_errors(res, {"baseline": run(v[:, 0]), "offset": run(v[:, 0] * 1.02)})
+    assert errs["baseline"]["cd_rel_l2"] < 1e-5
+    assert errs["offset"]["cd_rel_l2"] > 1e-3
+    assert surrogate_errors({**res, "fml_dir": str(tiny_run / "missing")},
+                            {"baseline": run(v[:, 0])}) == {}
