@@ -66,6 +66,23 @@ def plot_simulation(t, cd, cl, u, cfg, state, path) -> Path:
     return save(fig, path)
 
 
+COLORS = {"baseline": "k", "zero": "k", "ppo": "b", "mpc": "r"}
+"""Line colour per run name; other runs cycle through green, magenta, cyan, yellow."""
+
+
+def _color(name: str, i: int) -> str:
+    return COLORS.get(name, "gmcy"[i % 4])
+
+
+def _plot_cd(ax, t, cd, color: str, label: str, window: int) -> None:
+    """C_D dashed every sample and solid as a moving average over ``window`` samples."""
+    t, cd = np.asarray(t), np.asarray(cd)
+    w = min(window, cd.size)
+    ax.plot(t, cd, color + "--", lw=0.6)
+    ax.plot(t[w - 1:], np.convolve(cd, np.ones(w) / w, mode="valid"), color + "-", lw=1.6,
+            label=label)
+
+
 def plot_control_runs(runs: dict, path, cd_label: str = "$C_D$", window: int = 50) -> Path:
     """The paper's fig. 7 layout: C_D (dashed instantaneous, solid moving average over
     ``window`` samples = 5.0), control and C_L for each run.
@@ -73,15 +90,10 @@ def plot_control_runs(runs: dict, path, cd_label: str = "$C_D$", window: int = 5
     Args:
       runs: {name: (t [N], cd [N], cl [N], u [N], label)}.
     """
-    colors = {"baseline": "k", "zero": "k", "ppo": "b", "mpc": "r"}
     fig, axes = plt.subplots(3, 1, figsize=(10, 8), sharex=True)
     for i, (name, (t, cd, cl, u, label)) in enumerate(runs.items()):
-        c = colors.get(name, "gmcy"[i % 4])
-        cd = np.asarray(cd)
-        w = min(window, cd.size)
-        avg = np.convolve(cd, np.ones(w) / w, mode="valid")
-        axes[0].plot(t, cd, c + "--", lw=0.6)
-        axes[0].plot(np.asarray(t)[w - 1:], avg, c + "-", lw=1.6, label=label)
+        c = _color(name, i)
+        _plot_cd(axes[0], t, cd, c, label, window)
         axes[1].step(t, u, c + "-", where="post", lw=0.8)
         axes[2].plot(t, cl, c + "-", lw=0.8)
     axes[0].legend(fontsize=8)
@@ -114,18 +126,12 @@ def plot_type2(cases: list, path, window: int = 50) -> Path:
     Args:
       cases: [(title, t [N], {name: cd [N]})].
     """
-    colors = {"baseline": "k", "ppo": "b", "mpc": "r"}
     ncols = 3 if len(cases) > 4 else 2
     nrows = -(-len(cases) // ncols)
     fig, axes = plt.subplots(nrows, ncols, figsize=(4.6 * ncols, 3.2 * nrows), squeeze=False)
     for ax, (title, t, curves) in zip(axes.flat, cases, strict=False):
-        t = np.asarray(t)
-        for name, cd in curves.items():
-            c = colors.get(name, "g")
-            w = min(window, len(cd))
-            avg = np.convolve(np.asarray(cd), np.ones(w) / w, mode="valid")
-            ax.plot(t, cd, c + "--", lw=0.5)
-            ax.plot(t[w - 1:], avg, c + "-", lw=1.5, label=name)
+        for i, (name, cd) in enumerate(curves.items()):
+            _plot_cd(ax, t, cd, _color(name, i), name, window)
         ax.set_title(title, fontsize=9)
         ax.set_xlabel("t")
         ax.set_ylabel("$C_D$")
