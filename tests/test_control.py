@@ -86,13 +86,116 @@ def test_mpc_lowers_predicted_cost_within_bounds_and_compiles_once(surrogate):
     assert mpc._cache_size() == size
 
 
+def _small_mpc_problem():
+    """The ``surrogate`` fixture's G and a window of its sine wake (J is not convex in z)."""
+    model = make_model(FMLConfig(n_m=3, hidden=(16, 16)))
+    params = model.init(jax.random.PRNGKey(0))
+    norm = Normalizer(jnp.asarray([1.4, 0.0]), jnp.asarray([0.05, 0.7]), jnp.float32(0.0),
+                      jnp.float32(0.58), jnp.asarray([0.01, 0.3]))
+    t = 0.1 * np.arange(250, 300)
+    v = np.stack([1.4 + 0.03 * np.sin(2 * np.pi * 0.42 * t), 0.7 * np.sin(2 * np.pi * 0.21 * t)],
+                 -1)
+    return model, params, norm, jnp.asarray(v, jnp.float32), jnp.zeros(3)
+
+
 def test_mpc_early_stop():
-    model = make_model(FMLConfig(n_m=2, hidden=(8,)))
-    params = model.init(jax.random.PRNGKey(1))
-    norm = Normalizer.fit(np.random.default_rng(0).normal(size=(2, 60, 2)), np.zeros((2, 59)))
+    model, params, norm, v, u_past = _small_mpc_problem()
     mpc = jax.jit(make_mpc(model, MPCConfig(iters=200, lr=0.05, tol=1e-3)))
-    *_, info = mpc(params, norm, jnp.ones((WINDOW, 2)), jnp.zeros(2), jnp.zeros(20))
+    *_, info = mpc(params, norm, v, u_past, jnp.zeros(20))
     assert 1 <= int(info.iterations) < 200
+
+
+def _reference_iterates(model, params, norm, v, u_past, cfg, plan):
+    """J at every iterate of a plain Python Adam loop on the same objective."""
+    import optax
+
+    from jaxfml.control.mpc import Z_MAX, horizon_cost
+    from jaxfml.fml.rollout import make_rollout
+
+    roll = make_rollout(model)
+    n = model.config.n_m + 1
+    f = lambda z: horizon_cost(v, roll(params, norm, v[-n:], u_past, jnp.tanh(z)), cfg.mode)
+    opt = optax.adam(cfg.lr)
+    z, s, out = plan, opt.init(plan), []
+    for _ in range(cfg.iters):
+        j, g = jax.value_and_grad(f)(z)
+        out.append((float(j), z))
+        up, s = opt.update(g, s, z)
+        z = jnp.clip(optax.apply_updates(z, up), -Z_MAX, Z_MAX)
+    out.append((float(f(z)), z))
+    return out
+
+
+def test_mpc_without_tolerance_runs_every_iteration_and_applies_the_best_plan():
+    # A step size this large makes J go up and down; tol = 0 must still run all 25
+    # iterations, and the applied control must be the best iterate's, not the last one's.
+    model, params, norm, v, u_past = _small_mpc_problem()
+    cfg = MPCConfig(iters=25, lr=1.0)
+    plan = jnp.zeros(20)
+    u, shifted, info = jax.jit(make_mpc(model, cfg))(params, norm, v, u_past, plan)
+    ref = _reference_iterates(model, params, norm, v, u_past, cfg, plan)
+    js = np.asarray([j for j, _ in ref])
+    assert np.any(np.diff(js) > 0)  # the cost does rise along the way
+    assert int(info.iterations) == 25
+    best = int(np.argmin(js))
+    assert best != len(js) - 1  # the last iterate is not the best one here
+    np.testing.assert_allclose(float(info.cost_after), js[best], rtol=1e-5)
+    np.testing.assert_allclose(float(info.cost_before), js[0], rtol=1e-5)
+    np.testing.assert_allclose(float(u), np.tanh(float(ref[best][1][0])), rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(shifted[:-1]), np.asarray(ref[best][1][1:]),
+                               rtol=1e-4, atol=1e-6)
+    assert float(info.cost_after) <= float(info.cost_before)
+
+
+def test_mpc_evaluates_the_rollout_once_per_iteration(monkeypatch):
+    import jaxfml.control.mpc as mpc_mod
+
+    calls = []
+    real = mpc_mod.make_rollout
+
+    def counting(model):
+        roll = real(model)
+
+        def rollout(*a):
+            calls.append(1)
+            return roll(*a)
+
+        return rollout
+
+    monkeypatch.setattr(mpc_mod, "make_rollout", counting)
+    model, params, norm, v, u_past = _small_mpc_problem()
+    jax.make_jaxpr(mpc_mod.make_mpc(model, MPCConfig(iters=10)))(params, norm, v, u_past,
+                                                                 jnp.zeros(20))
+    # One rollout in the loop body (value and gradient together), one for the last iterate.
+    assert len(calls) == 2
+
+
+def test_summed_cost_is_the_mean_of_the_moving_window_costs():
+    from jaxfml.control.mpc import horizon_cost
+
+    rng = np.random.default_rng(2)
+    known = rng.normal([1.4, 0.1], [0.05, 0.6], (WINDOW + 7, 2))
+    pred = rng.normal([1.3, -0.2], [0.05, 0.6], (12, 2))
+    seq = np.concatenate([known[-WINDOW:], pred])
+    want = np.mean([seq[k + 1:k + 1 + WINDOW, 0].mean()
+                    + 0.2 * abs(seq[k + 1:k + 1 + WINDOW, 1].mean()) for k in range(12)])
+    got = horizon_cost(jnp.asarray(known), jnp.asarray(pred), "summed")
+    np.testing.assert_allclose(float(got), want, rtol=1e-5)
+    term = horizon_cost(jnp.asarray(known), jnp.asarray(pred), "terminal")
+    np.testing.assert_allclose(float(term), seq[-WINDOW:, 0].mean()
+                               + 0.2 * abs(seq[-WINDOW:, 1].mean()), rtol=1e-6)
+
+
+def test_mpc_rate_penalty_smooths_the_plan(surrogate):
+    model, p = surrogate
+    v, u_past = p.histories[0, -WINDOW:], jnp.zeros(3)
+
+    def roughness(rate):
+        mpc = make_mpc(model, MPCConfig(iters=60, lr=0.3, rate=rate))
+        _, plan, _ = mpc(p.fml_params, p.norm, v, u_past, jnp.zeros(20))
+        return float(jnp.mean(jnp.diff(jnp.tanh(plan)) ** 2))
+
+    assert roughness(10.0) < roughness(0.0)
 
 
 @pytest.mark.parametrize("v_shape, u_shape, bad, match", [
@@ -113,6 +216,10 @@ def test_mpc_config_validation():
         MPCConfig(horizon=0)
     with pytest.raises(ConfigError):
         MPCConfig(iters=0)
+    with pytest.raises(ConfigError, match="mode"):
+        MPCConfig(mode="sum")
+    with pytest.raises(ConfigError):
+        MPCConfig(rate=float("nan"))
 
 
 def test_gym_wrapper_follows_the_api(surrogate):

@@ -1,11 +1,21 @@
 """Model predictive control by gradient descent through the FML rollout (paper section 4.2).
 
-At t_n, minimise J(t_n + T_P) (eq. 4.12) over (u_n..u_{n+n_P-1}) in [-1, 1]^{n_P}: the
-last 50 samples of (C_D, C_L) at t_n + T_P are the known V_{n-49+n_P}..V_n followed by the
-n_P predicted ones. The box is handled by the reparametrisation u = tanh(z) (smooth,
-unconstrained in z); Adam (optax) runs a fixed number of iterations inside one jitted
-``lax.while_loop`` that may stop early when the cost stops improving. The plan is warm
-started from the previous one shifted by a step. Only u_n* is applied.
+At t_n, minimise a cost of the predicted (C_D, C_L) over (u_n..u_{n+n_P-1}) in
+[-1, 1]^{n_P} and apply u_n* only. Two costs:
+
+* ``"terminal"`` (the paper's eq. 4.12): J(t_n + T_P), the moving average of the last 50
+  samples at the end of the horizon, i.e. the known V_{n-49+n_P}..V_n followed by the n_P
+  predicted ones.
+* ``"summed"``: the mean of J(t_{n+k}) over k = 1..n_P, which weighs every step of the
+  horizon instead of its last window only.
+
+Either may add ``rate`` * mean((u_{k} - u_{k-1})^2) over the plan (u_{n-1} known), a
+control-rate penalty. The box is handled by the reparametrisation u = tanh(z); Adam
+(optax) runs inside one jitted ``lax.while_loop``. Each iteration evaluates the rollout
+once (``value_and_grad``), keeps the best plan seen so far and applies that one, not the
+last iterate. ``tol = 0`` runs every iteration; ``tol > 0`` stops once an iteration
+improves on the best cost by less than ``tol``. The plan is warm started from the previous
+best one, shifted by a step.
 """
 
 from __future__ import annotations
@@ -25,15 +35,20 @@ from jaxfml.fml.rollout import make_rollout
 Z_MAX = 3.0
 """|z| bound of the tanh parametrisation (u up to 0.995); keeps gradients alive."""
 
+MODES = ("terminal", "summed")
+
 
 @dataclasses.dataclass(frozen=True)
 class MPCConfig:
     """Attributes:
-      horizon: n_P (20, T_P = 2.0).
-      iters: maximum Adam iterations per decision.
+      horizon: n_P steps of 0.1 (paper: 20, T_P = 2.0).
+      iters: Adam iterations per decision (the most, with ``tol > 0``).
       lr: Adam learning rate on z.
-      tol: stop early when an iteration improves J by less than this (0: never).
+      tol: stop once an iteration improves the best J by less than this (0: never stop).
       w_lift: w_L in J.
+      mode: ``"terminal"`` (the paper's J(t_n + T_P)) or ``"summed"`` (mean J over the
+        horizon).
+      rate: weight of the control-rate penalty mean((u_k - u_{k-1})^2) (0: none).
     """
 
     horizon: int = 20
@@ -41,21 +56,43 @@ class MPCConfig:
     lr: float = 0.1
     tol: float = 0.0
     w_lift: float = W_LIFT
+    mode: str = "terminal"
+    rate: float = 0.0
 
     def __post_init__(self):
-        if not (1 <= self.horizon <= WINDOW):
-            raise ConfigError(f"horizon must be in [1, {WINDOW}], got {self.horizon}")
-        if self.iters < 1 or self.lr <= 0 or self.tol < 0:
-            raise ConfigError("need iters >= 1, lr > 0, tol >= 0")
+        if not (1 <= self.horizon <= 200):
+            raise ConfigError(f"horizon must be in [1, 200] steps, got {self.horizon}")
+        if self.iters < 1 or not self.lr > 0 or not self.tol >= 0 or not self.rate >= 0:
+            raise ConfigError("need iters >= 1, lr > 0, tol >= 0, rate >= 0")
+        if self.mode not in MODES:
+            raise ConfigError(f"mode must be one of {MODES}, got {self.mode!r}")
 
 
 class MPCInfo(NamedTuple):
+    """cost_before: J of the warm-start plan; cost_after: J of the applied (best) plan;
+    iterations: Adam steps taken."""
+
     cost_before: jnp.ndarray
     cost_after: jnp.ndarray
     iterations: jnp.ndarray
 
 
-DEFAULT = MPCConfig()
+PAPER = MPCConfig()
+"""The paper's formulation: terminal cost over T_P = 2.0."""
+DEFAULT = PAPER
+
+
+def horizon_cost(v_window, pred, mode: str, w_lift: float = W_LIFT):
+    """Cost of predictions ``pred`` [n_P, 2] after the known samples ``v_window`` [>= 50, 2].
+
+    ``"terminal"``: J over the last 50 samples of [v_window, pred]. ``"summed"``: the mean of
+    J over the windows ending at each predicted sample (running sums, so O(n_P))."""
+    seq = jnp.concatenate([v_window[-WINDOW:], pred])
+    if mode == "terminal":
+        return cost(seq[-WINDOW:], w_lift)
+    csum = jnp.cumsum(jnp.concatenate([jnp.zeros((1, 2), seq.dtype), seq]), axis=0)
+    means = (csum[WINDOW + 1:] - csum[1:-WINDOW]) / WINDOW  # windows ending at n+1..n+n_P
+    return jnp.mean(means[:, 0] + w_lift * jnp.abs(means[:, 1]))
 
 
 def make_mpc(model: Model, cfg: MPCConfig = DEFAULT) -> Callable:
@@ -64,37 +101,50 @@ def make_mpc(model: Model, cfg: MPCConfig = DEFAULT) -> Callable:
     Args (of the returned function):
       v_window: [>= 50, 2] recent (C_D, C_L), oldest first, V_n last.
       u_window: [n_M] u_{n-n_M}..u_{n-1}.
-      plan: [n_P] previous plan in z (zeros to start); the returned plan is shifted.
+      plan: [n_P] previous plan in z (zeros to start); the returned plan is the best one
+        found, shifted by one step.
     """
     n_m = model.config.n_m
     rollout = make_rollout(model)
     opt = optax.adam(cfg.lr)
-    keep = WINDOW - cfg.horizon
 
-    def predicted_cost(z, fml_params, norm, v_window, u_window):
-        pred = rollout(fml_params, norm, v_window[-(n_m + 1):], u_window, jnp.tanh(z))
-        tail = jnp.concatenate([v_window[v_window.shape[0] - keep:], pred]) if keep else pred
-        return cost(tail, cfg.w_lift)
+    def objective(z, fml_params, norm, v_window, u_window):
+        u = jnp.tanh(z)
+        pred = rollout(fml_params, norm, v_window[-(n_m + 1):], u_window, u)
+        j = horizon_cost(v_window, pred, cfg.mode, cfg.w_lift)
+        if cfg.rate:
+            du = jnp.diff(jnp.concatenate([u_window[-1:], u]))
+            j = j + cfg.rate * jnp.mean(du**2)
+        return j
 
     def mpc(fml_params, norm, v_window, u_window, plan):
-        f = lambda z: predicted_cost(z, fml_params, norm, v_window, u_window)
-        grad = jax.value_and_grad(f)
-        j0 = f(plan)
+        value_grad = jax.value_and_grad(objective)
+        args = (fml_params, norm, v_window, u_window)
+        inf = jnp.asarray(jnp.inf, v_window.dtype)
 
         def cond(c):
-            _, _, k, j_prev, j_now = c
-            return (k < cfg.iters) & ((k == 0) | (j_prev - j_now >= cfg.tol))
+            k, gain = c[2], c[-1]
+            return (k < cfg.iters) & ((cfg.tol == 0) | (gain >= cfg.tol))
 
         def body(c):
-            z, s, k, _, j_now = c
-            _, g = grad(z)
+            z, s, k, best_j, best_z, j0, _ = c
+            j, g = value_grad(z, *args)  # J(z_k): one rollout per iteration
+            better = j < best_j
+            # The first iteration has no earlier best to gain on: never stop after it.
+            gain = jnp.where(k == 0, inf, jnp.where(better, best_j - j, 0.0))
+            best_z = jnp.where(better, z, best_z)
+            best_j = jnp.minimum(j, best_j)
             up, s = opt.update(g, s, z)
             z = jnp.clip(optax.apply_updates(z, up), -Z_MAX, Z_MAX)
-            return z, s, k + 1, j_now, f(z)
+            return z, s, k + 1, best_j, best_z, jnp.where(k == 0, j, j0), gain
 
-        z, _, k, _, j1 = jax.lax.while_loop(cond, body, (plan, opt.init(plan), 0, j0, j0))
-        u_now = jnp.tanh(z[0])
-        shifted = jnp.concatenate([z[1:], z[-1:]])
-        return u_now, shifted, MPCInfo(j0, j1, k)
+        z, _, k, best_j, best_z, j0, _ = jax.lax.while_loop(
+            cond, body, (plan, opt.init(plan), 0, inf, plan, inf, inf))
+        j_last = objective(z, *args)  # the last Adam step's plan is not evaluated in the loop
+        best_z = jnp.where(j_last < best_j, z, best_z)
+        best_j = jnp.minimum(j_last, best_j)
+        u_now = jnp.tanh(best_z[0])
+        shifted = jnp.concatenate([best_z[1:], best_z[-1:]])
+        return u_now, shifted, MPCInfo(j0, best_j, k)
 
     return mpc
