@@ -20,7 +20,7 @@ from _report import finish
 
 from jaxfml import presets
 from jaxfml.closed_loop import run_closed_loop
-from jaxfml.control.controllers import mpc_controller, ppo_controller
+from jaxfml.control.controllers import make_set
 from jaxfml.control.train_ppo import load_policy
 from jaxfml.fml.checkpoint import load_fml
 
@@ -44,9 +44,10 @@ def main(argv=None) -> dict:
                  ("quick", 300.0, presets.cfd_config("quick", cells_per_d=20))]
     rows = []
     for preset, re, cfd in cases:
-        ctrls = {"PPO": (*ppo_controller(policy, n_m), pparams),
-                 "MPC": (*mpc_controller(model, presets.mpc_config(preset)), (params, norm))}
+        ctrls = make_set(("ppo", "mpc"), model=model, fml=(params, norm),
+                         mpc_cfg=presets.mpc_config(preset), policy=(policy, pparams, n_m))
         for name, (ctrl, plan0, cp) in ctrls.items():
+            name = name.upper()
             tic = time.perf_counter()
             res = run_closed_loop(cfd, re, ctrl, cp, n_m, t_end=0.1 * n, plan0=plan0,
                                   cache_dir=args.cache, progress=False,

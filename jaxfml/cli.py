@@ -174,49 +174,110 @@ def _train_ppo(args) -> None:
     print(json.dumps(summary, indent=1))
 
 
+DEFAULT_CONTROLLERS = {"fml1": "constant,lift_p,lift_pd,ppo,mpc",
+                       "fml2": "constant,lift_p,lift_pd,mpc"}
+"""Closed-loop runs of ``jaxfml control`` (the uncontrolled baseline always runs)."""
+
+
 def _control(args) -> None:
+    import jax.numpy as jnp
 
     from jaxfml import presets
+    from jaxfml.cfd.config import ConfigError
+    from jaxfml.cfd.developed import developed_states
     from jaxfml.closed_loop import run_comparison
-    from jaxfml.control.controllers import mpc_controller, ppo_controller
+    from jaxfml.control import baselines
+    from jaxfml.control.controllers import make_set
+    from jaxfml.control.env import SurrogateParams, make_surrogate_env
+    from jaxfml.control.evaluate import episode_starts, pick_baselines, surrogate_comparison
     from jaxfml.control.train_ppo import load_policy
+    from jaxfml.data.histories import uncontrolled_histories
     from jaxfml.fml.checkpoint import load_fml
+    from jaxfml.io import atomic_write_json
     from jaxfml.report import case_folder, write_report
 
     fml_dir = args.fml_dir or _dir("fml", args)
     model, fml_params, norm, _ = load_fml(fml_dir)
     n_m = model.config.n_m
     type1 = args.model == "fml1"
-    names = (args.controllers or ("ppo,mpc" if type1 else "mpc")).split(",")
-    controllers, info = {}, {"model": args.model, "preset": args.preset,
-                             "fml_dir": str(fml_dir)}
-    for name in names:
-        if name == "ppo":
-            info["ppo_dir"] = str(args.ppo_dir or _dir("ppo", args))
-            policy, pparams, _ = load_policy(info["ppo_dir"], n_m=n_m)
-            controllers["ppo"] = (*ppo_controller(policy, n_m), pparams)
-        elif name == "mpc":
-            controllers["mpc"] = (*mpc_controller(model, presets.mpc_config(args.preset)),
-                                  (fml_params, norm))
-        else:
-            raise SystemExit(f"unknown controller {name!r}; choose from ppo, mpc")
+    names = [n for n in (args.controllers or DEFAULT_CONTROLLERS[args.model]).split(",")
+             if n and n != "zero"]
+    out = Path(args.out or _dir("control", args))
+    info = {"model": args.model, "preset": args.preset, "fml_dir": str(fml_dir)}
+    env = make_surrogate_env(model)
+    settings = None
+    if any(n in baselines.FAMILIES for n in names):
+        # The classical controllers' settings come from their sweep on this surrogate, from
+        # the same developed histories PPO trains on; never from the CFD.
+        hist = uncontrolled_histories(presets.cfd_config(args.preset, args.q_max,
+                                                         args.cells_per_d),
+                                      presets.control_reynolds(args.preset, args.model),
+                                      cache_dir=args.cache)
+        sweep = pick_baselines(env, SurrogateParams(fml_params, norm, jnp.asarray(hist)),
+                               episode_starts(hist, n_m))
+        settings = {f: sweep[f]["best"] for f in sweep}
+        atomic_write_json(out / "baselines.json", {"fml_dir": str(fml_dir), "sweep": sweep})
+        info["baseline_settings"] = settings
+    policy = None
+    if "ppo" in names:
+        info["ppo_dir"] = str(args.ppo_dir or _dir("ppo", args))
+        fn, pparams, _ = load_policy(info["ppo_dir"], n_m=n_m)
+        policy = (fn, pparams, n_m)
+    mpc_cfg = presets.mpc_config(args.preset)
+    try:
+        controllers = make_set(names, model=model, fml=(fml_params, norm), mpc_cfg=mpc_cfg,
+                               policy=policy, baseline_settings=settings)
+    except ConfigError as exc:
+        raise SystemExit(str(exc)) from exc
     reynolds = ([float(x) for x in args.re.split(",")] if args.re else
                 [presets.type1_reynolds(args.preset)] if type1 else
                 list(presets.type2_reynolds(args.preset)))
     t_end = args.t_end or presets.closed_loop_t_end(args.preset)
-    out = Path(args.out or _dir("control", args))
+    spin_up = presets.spin_up_kwargs(args.preset)
     for re in reynolds:
         cfd = presets.closed_loop_cfd(args.preset, re, args.q_max, args.cells_per_d)
+        # What the surrogate itself predicts for each controller, from this Re's developed
+        # history (the CFD run's start): a shortfall on the CFD with a high prediction is
+        # the model's, a low prediction the optimiser's.
+        _, hist, _ = developed_states(cfd, [re], cache_dir=args.cache, **spin_up)
+        h = jnp.asarray(hist[0][None])
+        pred = surrogate_comparison(env, SurrogateParams(fml_params, norm, h),
+                                    episode_starts(h, n_m), controllers)
         table = run_comparison(cfd, re, controllers, n_m, case_folder(out, re), t_end=t_end,
-                               cache_dir=args.cache, spin_up=presets.spin_up_kwargs(args.preset),
-                               info=info)
+                               cache_dir=args.cache, spin_up=spin_up, info=info,
+                               surrogate={n: r["reduction_pct"] for n, r in pred.items()})
         for name, row in table.items():
-            print(f"Re {re:g} {name:>8}: mean C_D {row['cd_mean']:.4f}  reduction "
+            print(f"Re {re:g} {name:>13}: mean C_D {row['cd_mean']:.4f}  reduction "
                   f"{row.get('drag_reduction_pct', 0.0):+.1f}%  C_L rms {row['cl_rms']:.3f}  "
                   f"|u| {row['u_abs']:.3f}  controller {row['controller_p50_ms']:.2f} ms / "
                   f"CFD {row['cfd_interval_ms']:.1f} ms")
     report = write_report(out, f"Closed loop: {args.model}, preset {args.preset}")
     print(f"wrote {report}")
+
+
+def _mpc_study(args) -> None:
+    from jaxfml import presets
+    from jaxfml.data.histories import uncontrolled_histories
+    from jaxfml.fml.checkpoint import load_fml
+    from jaxfml.mpc_study import VARIANTS, mpc_study
+
+    names = args.variants.split(",") if args.variants else list(VARIANTS)
+    unknown = [n for n in names if n not in VARIANTS]
+    if unknown:
+        raise SystemExit(f"unknown MPC variant(s) {unknown}; choose from {', '.join(VARIANTS)}")
+    fml_dir = args.fml_dir or _dir("fml", args)
+    model, fml_params, norm, _ = load_fml(fml_dir)
+    hist = uncontrolled_histories(presets.cfd_config(args.preset, args.q_max, args.cells_per_d),
+                                  presets.control_reynolds(args.preset, args.model),
+                                  cache_dir=args.cache)
+    re = float(args.re) if args.re else presets.type1_reynolds(args.preset)
+    out = Path(args.out or _dir("mpc_study", args))
+    mpc_study(model, fml_params, norm, hist,
+              presets.closed_loop_cfd(args.preset, re, args.q_max, args.cells_per_d), re, out,
+              {n: VARIANTS[n] for n in names},
+              t_end=args.t_end or presets.closed_loop_t_end(args.preset), cache_dir=args.cache,
+              spin_up=presets.spin_up_kwargs(args.preset), cfd_runs=not args.surrogate_only)
+    print((out / "study.md").read_text())
 
 
 def _figures(args) -> None:
@@ -236,7 +297,8 @@ def _demo(args) -> None:
         assets / "manifest.json", "jaxfml.assets.v1",
         lambda m: (assets / m["models"]["fml1"]["fml_dir"],
                    assets / m["policies"]["ppo_fml1"]["policy_dir"]), SystemExit)
-    argv = ["control", "--preset", args.preset, "--model", "fml1", "--controllers", "ppo,mpc",
+    argv = ["control", "--preset", args.preset, "--model", "fml1", "--controllers",
+            args.controllers,
             "--fml-dir", str(fml_dir), "--ppo-dir", str(ppo_dir), "--out", args.out,
             "--cache", args.cache]
     if args.re:
@@ -311,6 +373,8 @@ def main(argv=None) -> None:
                                  ("validate-fml", _validate_fml, "open-loop validation"),
                                  ("data-study", _data_study, "open-loop error vs data size"),
                                  ("train-ppo", _train_ppo, "PPO on the FML surrogate"),
+                                 ("mpc-study", _mpc_study,
+                                  "MPC formulations on the surrogate and the CFD"),
                                  ("control", _control, "closed loop on the CFD")):
         p = sub.add_parser(name, help=helptext)
         p.add_argument("--preset", choices=("tiny", "quick", "paper"), default="quick")
@@ -334,10 +398,22 @@ def main(argv=None) -> None:
         if name == "control":
             p.add_argument("--re", default=None, metavar="RE,RE,...",
                            help="default: 300 for fml1 (Type-I), the six Type-II cases for fml2")
-            p.add_argument("--controllers", default=None, help="default: ppo,mpc (fml1), mpc")
+            p.add_argument("--controllers", default=None, metavar="NAME,NAME,...",
+                           help="of constant, lift_p, lift_pd, ppo, mpc (the uncontrolled "
+                                "baseline always runs); default: "
+                                f"{DEFAULT_CONTROLLERS['fml1']} (fml1), "
+                                f"{DEFAULT_CONTROLLERS['fml2']} (fml2)")
             p.add_argument("--t-end", type=float, default=None)
             p.add_argument("--fml-dir", default=None)
             p.add_argument("--ppo-dir", default=None)
+        if name == "mpc-study":
+            p.add_argument("--fml-dir", default=None)
+            p.add_argument("--re", default=None, help="default: the Type-I Re")
+            p.add_argument("--t-end", type=float, default=None)
+            p.add_argument("--variants", default=None, metavar="NAME,NAME,...",
+                           help="default: all of jaxfml.mpc_study.VARIANTS")
+            p.add_argument("--surrogate-only", action="store_true",
+                           help="score on the surrogate only, no CFD runs")
         if name == "train-ppo":
             p.add_argument("--fml-dir", default=None)
             p.add_argument("--episodes", type=int, default=None, help="override the preset")
@@ -356,6 +432,8 @@ def main(argv=None) -> None:
     p.add_argument("--re", type=float, default=None)
     p.add_argument("--t-end", type=float, default=None)
     p.add_argument("--assets", default=None, help="folder with manifest.json (default: shipped)")
+    p.add_argument("--controllers", default=DEFAULT_CONTROLLERS["fml1"],
+                   metavar="NAME,NAME,...", help="closed-loop runs beside the baseline")
     p.add_argument("--out", default="runs/demo")
     p.add_argument("--cache", default="runs/cache")
     p.set_defaults(func=_demo)

@@ -22,7 +22,7 @@ from tqdm.auto import tqdm
 from jaxfml.cfd.config import QOI_DT, ConfigError, CylinderConfig, check_re
 from jaxfml.cfd.developed import check_health, developed_states
 from jaxfml.cfd.solver import make_interval
-from jaxfml.control.controllers import zero_controller
+from jaxfml.control.baselines import zero_controller
 from jaxfml.control.env import initial_state, push
 from jaxfml.io import atomic_save_npz, atomic_write_json
 from jaxfml.plotting import vorticity_window
@@ -152,14 +152,18 @@ def load_run(path, setup: dict | None = None) -> LoopResult:
 
 def run_comparison(cfd: CylinderConfig, re: float, controllers: dict, n_m: int, out,
                    t_end: float = 200.0, cache_dir="runs/cache", progress: bool = True,
-                   spin_up: dict | None = None, info: dict | None = None) -> dict:
+                   spin_up: dict | None = None, info: dict | None = None,
+                   surrogate: dict | None = None) -> dict:
     """The uncontrolled baseline and each controller from the same developed state.
 
     Args:
       controllers: {name: (controller, plan0, ctrl_params)}; "baseline" is added first.
       out: folder of ``<name>.npz`` per run and ``results.json``; a run already there with
         the same setup is loaded instead of rerun, so an interrupted comparison resumes.
-      info: extra metadata for ``results.json`` (model folders, preset, ...).
+      info: extra metadata for ``results.json`` and every run's setup (model folders,
+        preset, ...).
+      surrogate: {name: drag reduction in percent the controller's own surrogate predicts}
+        (``"zero"`` for the baseline), kept in ``results.json`` beside the CFD's.
 
     Returns:
       {name: summary row} (see :func:`summarize`, over the last min(100, t_end / 2)).
@@ -185,5 +189,6 @@ def run_comparison(cfd: CylinderConfig, re: float, controllers: dict, n_m: int, 
         table[name] = summarize(results[name], results["baseline"], last=last)
     atomic_write_json(out / "results.json", {"re": float(re), "t_end": float(t_end),
                                              "cfd": cfd.to_dict(), "runs": table,
+                                             "surrogate_reduction_pct": surrogate or {},
                                              **(info or {})})
     return table

@@ -66,7 +66,8 @@ def plot_simulation(t, cd, cl, u, cfg, state, path) -> Path:
     return save(fig, path)
 
 
-COLORS = {"baseline": "k", "zero": "k", "ppo": "b", "mpc": "r"}
+COLORS = {"baseline": "k", "zero": "k", "constant": "tab:olive", "lift_p": "g",
+          "lift_pd": "tab:cyan", "ppo": "b", "mpc": "r"}
 """Line colour per run name; other runs cycle through green, magenta, cyan, yellow."""
 
 
@@ -78,8 +79,8 @@ def _plot_cd(ax, t, cd, color: str, label: str, window: int) -> None:
     """C_D dashed every sample and solid as a moving average over ``window`` samples."""
     t, cd = np.asarray(t), np.asarray(cd)
     w = min(window, cd.size)
-    ax.plot(t, cd, color + "--", lw=0.6)
-    ax.plot(t[w - 1:], np.convolve(cd, np.ones(w) / w, mode="valid"), color + "-", lw=1.6,
+    ax.plot(t, cd, color=color, ls="--", lw=0.6)
+    ax.plot(t[w - 1:], np.convolve(cd, np.ones(w) / w, mode="valid"), color=color, lw=1.6,
             label=label)
 
 
@@ -94,8 +95,8 @@ def plot_control_runs(runs: dict, path, cd_label: str = "$C_D$", window: int = 5
     for i, (name, (t, cd, cl, u, label)) in enumerate(runs.items()):
         c = _color(name, i)
         _plot_cd(axes[0], t, cd, c, label, window)
-        axes[1].step(t, u, c + "-", where="post", lw=0.8)
-        axes[2].plot(t, cl, c + "-", lw=0.8)
+        axes[1].step(t, u, color=c, where="post", lw=0.8)
+        axes[2].plot(t, cl, color=c, lw=0.8)
     axes[0].legend(fontsize=8)
     axes[0].set_ylabel(cd_label)
     axes[1].set_ylabel("control u")

@@ -1,5 +1,5 @@
 """Named presets: ``tiny`` (tests), ``quick`` (a laptop CPU in minutes) and ``paper``
-(the paper's settings, for a GPU). All run the same code (DESIGN.md decision 8)."""
+(the paper's settings, for a GPU). All run the same code (docs/design.md, section 8)."""
 
 from __future__ import annotations
 
@@ -170,7 +170,7 @@ def ppo_config(preset: str):
     from jaxfml.control.ppo import PPOConfig
 
     _check(preset, "fml1")
-    return {"tiny": PPOConfig(n_envs=2, episodes=4, minibatches=2, hidden=(32, 32)),
+    return {"tiny": PPOConfig(n_envs=2, episodes=4, minibatches=2, hidden=(32, 32), seeds=2),
             "quick": PPOConfig(n_envs=50, episodes=1000),
             "paper": PPOConfig(n_envs=50, episodes=5000)}[preset]
 

@@ -18,10 +18,10 @@ from jaxfml.closed_loop import load_run
 from jaxfml.io import atomic_write_json, atomic_write_text
 from jaxfml.plotting import plot_control_runs, plot_type2, plot_vorticity_grid
 
-COLUMNS = ("Re", "cells/D", "run", "mean C_D", "drag reduction", "C_L rms", "mean abs u",
-           "saturated", "FML error C_D / C_L (T = 2)", "controller p50 / p99",
-           "CFD per interval", "ratio")
-ORDER = ("baseline", "ppo", "mpc")
+COLUMNS = ("Re", "cells/D", "run", "mean C_D", "drag reduction", "vs best baseline",
+           "surrogate predicted", "C_L rms", "mean abs u", "saturated",
+           "FML error C_D / C_L (T = 2)", "controller p50 / p99", "CFD per interval", "ratio")
+ORDER = ("baseline", "constant", "lift_p", "lift_pd", "ppo", "mpc")
 HORIZON = 20
 """Steps of the surrogate-error windows (T = 2, the MPC horizon and FML-2's check)."""
 
@@ -65,13 +65,26 @@ def surrogate_errors(res: dict, runs: dict) -> dict:
             for name, r in runs.items()}
 
 
-def _row(res: dict, name: str, row: dict, err: dict | None) -> str:
+def case_margins(res: dict) -> dict:
+    """The best classical run of one Re on the CFD and each learned run's margin over it
+    (:func:`jaxfml.control.evaluate.margins` on the CFD reductions)."""
+    from jaxfml.control.evaluate import margins
+
+    return margins({n: {"reduction_pct": r.get("drag_reduction_pct")}
+                    for n, r in res["runs"].items()})
+
+
+def _row(res: dict, name: str, row: dict, err: dict | None, marg: dict) -> str:
     red = "-" if name == "baseline" else f"{row['drag_reduction_pct']:.1f}%"
+    vs = (f"{marg[name + '_margin_pts']:+.1f} pts" if f"{name}_margin_pts" in marg else
+          "best" if marg.get("baseline_best") == name else "-")
+    pred = res.get("surrogate_reduction_pct", {}).get("zero" if name == "baseline" else name)
+    pred = "-" if pred is None or name == "baseline" else f"{pred:.1f}%"
     lat = "-" if name == "baseline" else (f"{row['controller_p50_ms']:.2f} / "
                                           f"{row['controller_p99_ms']:.2f} ms")
     ratio = "-" if name == "baseline" else f"{100 * row['latency_ratio']:.1f}%"
     cells = [f"{res['re']:g}", str(res["cfd"]["cells_per_d"]), name, f"{row['cd_mean']:.3f}",
-             red, f"{row['cl_rms']:.3f}", f"{row['u_abs']:.3f}",
+             red, vs, pred, f"{row['cl_rms']:.3f}", f"{row['u_abs']:.3f}",
              f"{100 * row['u_saturated']:.0f}%",
              "-" if not err else (f"{100 * err['cd_rel_l2']:.2f}% / "
                                   f"{100 * err['cl_rms_over_amp']:.1f}%"),
@@ -88,7 +101,12 @@ def write_report(root, title: str = "Closed loop") -> Path:
     cases = load_cases(root)
     lines = [f"# {title}", "", "Means over the last "
              f"{cases[0][1]['runs']['baseline']['last']:g} time units of T = "
-             f"{cases[0][1]['t_end']:g}.", "", "| " + " | ".join(COLUMNS) + " |",
+             f"{cases[0][1]['t_end']:g}. \"vs best baseline\": a learned controller's drag "
+             "reduction minus the best classical controller's (constant blowing or lift "
+             "feedback, settings from their surrogate sweep) on the same run. \"surrogate "
+             "predicted\": the reduction the controller gets on its own surrogate from the "
+             "same developed history (four 200-step episodes).", "",
+             "| " + " | ".join(COLUMNS) + " |",
              "|" + "---|" * len(COLUMNS)]
     panels2, summary = [], {}
     for folder, res in cases:
@@ -96,7 +114,8 @@ def write_report(root, title: str = "Closed loop") -> Path:
         res = {**res, "runs": {n: res["runs"][n] for n in names}}
         runs = {n: load_run(folder / f"{n}.npz") for n in names}
         errs = surrogate_errors(res, runs)
-        lines += [_row(res, n, row, errs.get(n)) for n, row in res["runs"].items()]
+        marg = case_margins(res)
+        lines += [_row(res, n, row, errs.get(n), marg) for n, row in res["runs"].items()]
         plot_control_runs({n: (r.t, r.cd, r.cl, r.u, n) for n, r in runs.items()},
                           folder / "closed_loop.png")
         panels = [(r.snap_x, r.snap_y, r.snap_w[i], f"{n}, Re = {res['re']:g}, t = {t:g}")
@@ -108,8 +127,11 @@ def write_report(root, title: str = "Closed loop") -> Path:
                          for n, row in res["runs"].items() if n != "baseline")
         panels2.append((f"Re = {res['re']:g} ({res['cfd']['cells_per_d']} cells/D): {reds}",
                         runs["baseline"].t, {n: r.cd for n, r in runs.items()}))
-        summary[f"{res['re']:g}"] = {n: {**row, **({"fml_error": errs[n]} if n in errs else {})}
-                                     for n, row in res["runs"].items()}
+        surr = res.get("surrogate_reduction_pct", {})
+        summary[f"{res['re']:g}"] = {
+            **{n: {**row, **({"fml_error": errs[n]} if n in errs else {}),
+                   **({"surrogate_reduction_pct": surr[n]} if n in surr else {})}
+               for n, row in res["runs"].items()}, "margins": marg}
     if len(cases) > 1:
         plot_type2(panels2, root / "type2.png")
     atomic_write_json(root / "summary.json", summary)

@@ -25,23 +25,30 @@ def test_simulate_rejects_bad_control(tmp_path):
 
     from jaxfml.cfd import ConfigError
 
-    with pytest.raises(ConfigError, match="|u| <= 1"):
+    with pytest.raises(ConfigError, match=r"\|u\| <= 1"):
         main(["simulate", "--preset", "tiny", "--jet", "1.5", "--out", str(tmp_path)])
 
 
 def test_demo_runs_end_to_end_with_the_shipped_models(tmp_path, capsys):
-    """The README's main command on tiny settings: baseline, PPO and MPC, table, figures."""
+    """The README's main command on tiny settings: baseline, the classical controllers, PPO
+    and MPC, table, figures."""
     out = tmp_path / "demo"
     main(["demo", "--preset", "tiny", "--out", str(out), "--cache", str(tmp_path / "cache")])
     assert "mean C_D" in capsys.readouterr().out
     res = json.loads((out / "re120" / "results.json").read_text())
-    assert set(res["runs"]) == {"baseline", "ppo", "mpc"}
+    assert set(res["runs"]) == {"baseline", "constant", "lift_p", "lift_pd", "ppo", "mpc"}
+    sweep = json.loads((out / "baselines.json").read_text())["sweep"]
+    assert res["baseline_settings"] == {f: sweep[f]["best"] for f in sweep}
+    assert set(res["surrogate_reduction_pct"]) == {"zero", "constant", "lift_p", "lift_pd",
+                                                   "ppo", "mpc"}
     assert res["fml_dir"].endswith("fml1_quick") and res["cfd"]["cells_per_d"] == 8
     for name, row in res["runs"].items():
         assert 1.0 < row["cd_mean"] < 2.0 and row["u_abs"] <= 1.0, name
     assert res["runs"]["baseline"]["u_abs"] == 0.0
     table = (out / "results.md").read_text()
-    assert table.count("| 120 | 8 |") == 3
+    assert table.count("| 120 | 8 |") == 6
+    # Learned rows carry their margin over the best classical run, which is marked.
+    assert table.count(" pts |") == 2 and table.count("| best |") == 1
     for fig in ("closed_loop.png", "vorticity.png"):
         assert (out / "re120" / fig).stat().st_size > 10_000
     main(["figures", str(out)])  # redrawn from the stored runs alone

@@ -77,20 +77,40 @@ def test_checkpoint_refuses_mismatch_and_resumes(tiny_run, tmp_path):
     assert np.isfinite(resumed["final_val_loss"])
 
 
-def test_ppo_and_mpc_on_the_tiny_surrogate(tiny_run):
-    summary = json.loads((tiny_run / "ppo" / "fml1" / "surrogate_eval.json").read_text())
-    for name in ("zero", "ppo", "mpc"):
-        assert np.isfinite(summary[name]["cd_mean"]) and len(summary[name]["u"]) == 200
-        assert max(abs(x) for x in summary[name]["u"]) <= 1.0
-    assert summary["zero"]["u_abs"] == 0.0
+def test_ppo_mpc_and_baselines_on_the_tiny_surrogate(tiny_run):
+    ev = json.loads((tiny_run / "ppo" / "fml1" / "surrogate_eval.json").read_text())
+    runs, summary = ev["runs"], ev["summary"]
+    for name in ("zero", "constant", "lift_p", "lift_pd", "ppo", "mpc"):
+        assert np.isfinite(runs[name]["cd_mean"]) and len(runs[name]["u"]) == 200
+        assert max(abs(x) for x in runs[name]["u"]) <= 1.0
+    assert runs["zero"]["u_abs"] == 0.0 and runs["zero"]["reduction_pct"] == 0.0
+    # The picked settings are the sweep's best, and the table scores them identically.
+    for fam in ("constant", "lift_p", "lift_pd"):
+        red = np.asarray(ev["sweep"][fam]["reduction_pct"])
+        assert ev["sweep"][fam]["best_pct"] == pytest.approx(red.max())
+        assert runs[fam]["reduction_pct"] == pytest.approx(red.max(), abs=1e-3)
+    best = max(runs[f]["reduction_pct"] for f in ("constant", "lift_p", "lift_pd"))
+    assert summary["baseline_best_pct"] == pytest.approx(best)
+    assert summary["mpc_margin_pts"] == pytest.approx(runs["mpc"]["reduction_pct"] - best)
+    assert summary["ppo_pct"] == pytest.approx(runs["ppo"]["reduction_pct"])
+    seeds = presets.ppo_config("tiny").seeds
+    assert len(summary["ppo_seed_pct"]) == seeds
+    assert summary["ppo_pct"] == pytest.approx(max(summary["ppo_seed_pct"]), abs=1e-3)
 
 
 def test_reproduce_runs_type1_and_type2_and_resumes(tiny_run, capsys):
     type1 = json.loads((tiny_run / "control" / "type1" / "re120" / "results.json").read_text())
-    assert set(type1["runs"]) == {"baseline", "ppo", "mpc"}
+    assert set(type1["runs"]) == {"baseline", "constant", "lift_p", "lift_pd", "ppo", "mpc"}
+    assert set(type1["surrogate_reduction_pct"]) == {"zero", *type1["runs"]} - {"baseline"}
     type2 = json.loads((tiny_run / "control" / "type2" / "summary.json").read_text())
-    assert set(type2) == {"110", "140"} and all(set(r) == {"baseline", "mpc"}
-                                                for r in type2.values())
+    assert set(type2) == {"110", "140"} and all(
+        set(r) == {"baseline", "constant", "lift_p", "lift_pd", "mpc", "margins"}
+        for r in type2.values())
+    m = type2["110"]["margins"]
+    red = {n: type2["110"][n]["drag_reduction_pct"] for n in ("constant", "lift_p", "lift_pd")}
+    assert m["baseline_best_pct"] == pytest.approx(max(red.values()))
+    assert m["mpc_margin_pts"] == pytest.approx(type2["110"]["mpc"]["drag_reduction_pct"]
+                                                - max(red.values()))
     assert (tiny_run / "control" / "type2" / "type2.png").stat().st_size > 10_000
     config = json.loads((tiny_run / "config.json").read_text())
     assert config["type2_re"] == [110.0, 140.0]

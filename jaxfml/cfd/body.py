@@ -1,6 +1,6 @@
 """The immersed cylinder: solid masks on the staggered faces and the jet velocity field.
 
-Jets follow DESIGN.md decision 1: on an opening of width omega centred at theta0 the
+Jets follow docs/design.md, section 1: on an opening of width omega centred at theta0 the
 radial surface velocity is V(theta) = pi Q_j / (2 omega R) cos(pi (theta - theta0) / omega),
 which carries exactly the flux Q_j; the top jet blows +Q_j and the bottom jet -Q_j.
 

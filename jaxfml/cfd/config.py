@@ -31,7 +31,7 @@ class CylinderConfig:
       x_range, y_range: physical domain.
       center: cylinder centre; diameter is 1.
       geometry: ``"freestream"`` (the paper's) or ``"channel"`` (Rabault et al. 2019).
-      q_max: jet flux per unit control, Q_j = q_max u U_inf D (DESIGN.md decision 2).
+      q_max: jet flux per unit control, Q_j = q_max u U_inf D (docs/design.md, section 2).
       jet_width_deg: opening omega of each jet (degrees).
       jet_angles_deg: centres theta0 of the top (+Q) and bottom (-Q) jets.
       cfl: target Courant number |u|_max dt / h with |u|_max = ``u_ref``.

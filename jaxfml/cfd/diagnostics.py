@@ -1,5 +1,5 @@
 """Shedding statistics from QoI histories sampled every Delta t: periods, Strouhal number,
-mean drag, lift amplitude, and the "developed" test of DESIGN.md decision 6."""
+mean drag, lift amplitude, and the "developed" test of docs/design.md, section 6."""
 
 from __future__ import annotations
 
@@ -62,7 +62,7 @@ def shedding_stats(cd: np.ndarray, cl: np.ndarray, dt: float, n_periods: int | N
 def is_developed(cd: np.ndarray, cl: np.ndarray, dt: float, n_periods: int = 5,
                  tol: float = 0.01) -> bool:
     """True if mean C_D and C_L amplitude over the last ``n_periods`` periods agree with the
-    ``n_periods`` before them to relative ``tol`` (DESIGN.md decision 6)."""
+    ``n_periods`` before them to relative ``tol`` (docs/design.md, section 6)."""
     t_up = upward_crossings(cl, dt)
     if len(t_up) < 2 * n_periods + 1:
         return False

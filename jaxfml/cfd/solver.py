@@ -18,7 +18,7 @@ Discretisation (uniform staggered MAC grid, jax-cfd layout: u at offset (1, 1/2)
   the inflow flux (an outflow condition equivalent to the paper's d(u)/dx = 0 for the
   mean flow that lets vortices leave without reflection). Pressure is Neumann everywhere
   and solved by DCT (:mod:`jaxfml.cfd.poisson`).
-* Forces by momentum exchange (DESIGN.md decision 4): the force of the fluid on the body is
+* Forces by momentum exchange (docs/design.md, section 4): the force of the fluid on the body is
   F = dM_b/dt - I/dt + Phi, with I the impulse the direct forcing gives the fluid over the
   step, M_b the momentum held on the faces inside the body and Phi the momentum flux the
   jets carry out of it. C_D = 2 F_x, C_L = 2 F_y.
@@ -115,7 +115,7 @@ def initial_state(cfg: CylinderConfig, perturb: float = 0.0) -> FlowState:
     Args:
       cfg: solver config.
       perturb: amplitude of a v-velocity blob exp(-((x - 1.5)^2 + y^2) / 0.25) placed
-        behind the cylinder to trigger shedding sooner (DESIGN.md decision 6); the first
+        behind the cylinder to trigger shedding sooner (docs/design.md, section 6); the first
         projection removes its divergence.
     """
     grid = make_grid(cfg)

@@ -21,7 +21,7 @@ REFERENCE = {
     100: {"cd": (1.31, 1.40), "cl_amp": (0.32, 0.34), "st": (0.163, 0.172)},
     200: {"cd": (1.31, 1.36), "cl_amp": (0.65, 0.72), "st": (0.195, 0.200)},
 }
-"""Reference ranges from DESIGN.md (unbounded-cylinder literature plus this domain's
+"""Reference ranges (unbounded-cylinder literature plus this domain's
 blockage): Williamson (1996), Henderson (1995), Park et al. (1998)."""
 
 

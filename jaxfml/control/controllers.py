@@ -1,6 +1,7 @@
 """Controllers with one signature, ``controller(ctrl_params, qoi: EnvState, plan) ->
 (u_n, plan)``: they read only the QoI history, so the surrogate episodes and the CFD
-closed loop drive them alike."""
+closed loop drive them alike. :func:`make_set` builds any named set of them, learned and
+classical, with their parameters."""
 
 from __future__ import annotations
 
@@ -8,13 +9,15 @@ from typing import Callable
 
 import jax.numpy as jnp
 
+from jaxfml.cfd.config import ConfigError
+from jaxfml.control import baselines
+from jaxfml.control.baselines import zero_controller
 from jaxfml.control.env import EnvState, observe, smooth
 from jaxfml.control.mpc import MPCConfig, make_mpc
 
+NAMES = ("zero", *baselines.FAMILIES, "ppo", "mpc")
 
-def zero_controller() -> tuple[Callable, jnp.ndarray]:
-    """The uncontrolled baseline."""
-    return (lambda cp, q, plan: (jnp.zeros((), q.v_window.dtype), plan)), jnp.zeros(1)
+__all__ = ["NAMES", "make_set", "mpc_controller", "ppo_controller", "zero_controller"]
 
 
 def ppo_controller(policy: Callable, n_m: int) -> tuple[Callable, jnp.ndarray]:
@@ -37,3 +40,40 @@ def mpc_controller(model, cfg: MPCConfig) -> tuple[Callable, jnp.ndarray]:
         return u, plan
 
     return controller, jnp.zeros(cfg.horizon)
+
+
+def make_set(names, *, model=None, fml=None, mpc_cfg: MPCConfig | None = None, policy=None,
+             baseline_settings: dict | None = None) -> dict:
+    """{name: (controller, plan0, ctrl_params)} for ``names`` in :data:`NAMES`.
+
+    Args:
+      model, fml: the FML model and its (params, norm), for ``"mpc"``.
+      mpc_cfg: MPC settings.
+      policy: (policy, params, n_m) of a trained PPO policy, for ``"ppo"``.
+      baseline_settings: {family: setting} of the classical controllers (c, or [k_p, k_d]),
+        as picked by :func:`jaxfml.control.baselines.sweep`.
+
+    Raises:
+      ConfigError: an unknown name, or one whose ingredients were not given.
+    """
+    out = {}
+    for name in names:
+        if name not in NAMES:
+            raise ConfigError(f"unknown controller {name!r}; choose from {', '.join(NAMES)}")
+        if name == "zero":
+            out[name] = (*zero_controller(), None)
+        elif name in baselines.FAMILIES:
+            if not baseline_settings or name not in baseline_settings:
+                raise ConfigError(f"controller {name!r} needs its setting from the sweep")
+            out[name] = (*baselines.make(name),
+                         jnp.asarray(baseline_settings[name], jnp.float32))
+        elif name == "ppo":
+            if policy is None:
+                raise ConfigError("controller 'ppo' needs a trained policy")
+            fn, params, n_m = policy
+            out[name] = (*ppo_controller(fn, n_m), params)
+        else:
+            if model is None or fml is None or mpc_cfg is None:
+                raise ConfigError("controller 'mpc' needs an FML model and an MPC config")
+            out[name] = (*mpc_controller(model, mpc_cfg), tuple(fml))
+    return out

@@ -1,4 +1,10 @@
-"""Controllers on the surrogate: episodes under zero control, PPO and MPC."""
+"""Controllers on the surrogate: episodes, the baseline sweep and the comparison table.
+
+Every controller is scored the same way: ``starts`` episodes of 200 steps (T_RL = 20,
+the horizon over which FML-1 is validated) from developed uncontrolled histories, applied
+as it answers (``step_control``), scored by the mean predicted C_D over the episodes and
+its reduction against zero control from the same starts.
+"""
 
 from __future__ import annotations
 
@@ -8,14 +14,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxfml.control.controllers import mpc_controller, ppo_controller, zero_controller
-from jaxfml.control.env import EPISODE, Env, SurrogateParams, initial_state
+from jaxfml.control import baselines
+from jaxfml.control.baselines import zero_controller
+from jaxfml.control.env import EPISODE, Env, EnvState, initial_state, window_length
+
+STARTS = 4
+"""Episode starts of a surrogate score (spread evenly over the developed histories)."""
 
 
-def make_episode(env: Env, controller: Callable) -> Callable:
+def make_episode(env: Env, controller: Callable, length: int = EPISODE) -> Callable:
     """Returns ``episode(env_params, state0, ctrl_params, plan0) -> (cd, cl, u)``, each
-    [200]; ``controller(ctrl_params, state, plan) -> (u_n, plan)`` gives the control applied
-    as it is (``step_control``), the plan is carried (MPC's warm start)."""
+    [length]; ``controller(ctrl_params, state, plan) -> (u_n, plan)`` gives the control
+    applied as it is (``step_control``), the plan is carried (MPC's warm start)."""
 
     def episode(env_params, state0, ctrl_params, plan0):
         def body(c, _):
@@ -24,38 +34,81 @@ def make_episode(env: Env, controller: Callable) -> Callable:
             st, _, _ = env.step_control(env_params, st, u)
             return (st, plan), (st.v_window[-1], u)
 
-        _, (v, u) = jax.lax.scan(body, (state0, plan0), None, length=EPISODE)
+        _, (v, u) = jax.lax.scan(body, (state0, plan0), None, length=length)
         return v[:, 0], v[:, 1], u
 
     return episode
 
 
-def surrogate_comparison(model, fml_params, norm, histories, env: Env, policy=None,
-                         policy_params=None, mpc_cfg=None, starts: int = 4) -> dict:
-    """Mean C_D over 200-step surrogate episodes from ``starts`` developed histories.
-
-    Returns:
-      {"zero": ..., "ppo": ..., "mpc": ...} each with cd_mean, cl_rms, u_abs, and the
-      per-episode curves of the first start.
-    """
-    p = SurrogateParams(fml_params, norm, jnp.asarray(histories))
-    n_m = model.config.n_m
-    w = env.reset(p, jax.random.PRNGKey(0)).v_window.shape[0]
+def episode_starts(histories, n_m: int, starts: int = STARTS) -> EnvState:
+    """``starts`` episode starts spread over developed histories [H, L, 2], cycling through
+    the H histories; a batched EnvState (leading axis ``starts``)."""
     h = np.asarray(histories)
+    w = window_length(n_m)
     offsets = np.linspace(0, h.shape[1] - w, starts).astype(int)
     states = [initial_state(jnp.asarray(h[i % len(h), o:o + w]), n_m)
               for i, o in enumerate(offsets)]
-    batch = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *states)
-    ctrls = {"zero": (*zero_controller(), None)}
-    if policy is not None:
-        ctrls["ppo"] = (*ppo_controller(policy, n_m), policy_params)
-    if mpc_cfg is not None:
-        ctrls["mpc"] = (*mpc_controller(model, mpc_cfg), (fml_params, norm))
+    return jax.tree_util.tree_map(lambda *x: jnp.stack(x), *states)
+
+
+def run_episodes(env: Env, env_params, states: EnvState, controller: Callable, plan0,
+                 ctrl_params) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(cd, cl, u), each [starts, 200], of one controller from every start."""
+    ep = jax.jit(jax.vmap(make_episode(env, controller), in_axes=(None, 0, None, None)))
+    return tuple(np.asarray(x) for x in ep(env_params, states, ctrl_params, plan0))
+
+
+def zero_cd(env: Env, env_params, states: EnvState) -> float:
+    """Mean predicted C_D under zero control from ``states`` (the reference of a score)."""
+    zero, plan0 = zero_controller()
+    return float(run_episodes(env, env_params, states, zero, plan0, None)[0].mean())
+
+
+def pick_baselines(env: Env, env_params, states: EnvState) -> dict:
+    """The baseline sweep (:func:`jaxfml.control.baselines.sweep`) from ``states``."""
+    return baselines.sweep(lambda c: make_episode(env, c), env_params, states,
+                           zero_cd(env, env_params, states))
+
+
+def surrogate_comparison(env: Env, env_params, states: EnvState, controllers: dict) -> dict:
+    """Scores zero control and each controller from the same starts.
+
+    Args:
+      controllers: {name: (controller, plan0, ctrl_params)}.
+
+    Returns:
+      {"zero": row, name: row, ...}; a row has cd_mean, reduction_pct, cl_rms, u_abs,
+      u_saturated (share of |u| > 0.95) and the curves of the first start (cd, cl, u).
+    """
     out = {}
-    for name, (ctrl, plan0, cp) in ctrls.items():
-        ep = jax.jit(jax.vmap(make_episode(env, ctrl), in_axes=(None, 0, None, None)))
-        cd, cl, u = (np.asarray(x) for x in ep(p, batch, cp, plan0))
+    for name, (ctrl, plan0, cp) in {"zero": (*zero_controller(), None), **controllers}.items():
+        cd, cl, u = run_episodes(env, env_params, states, ctrl, plan0, cp)
         out[name] = {"cd_mean": float(cd.mean()), "cl_rms": float(np.sqrt((cl**2).mean())),
-                     "u_abs": float(np.abs(u).mean()), "cd": cd[0].tolist(),
-                     "cl": cl[0].tolist(), "u": u[0].tolist()}
+                     "u_abs": float(np.abs(u).mean()),
+                     "u_saturated": float(np.mean(np.abs(u) > 0.95)),
+                     "cd": cd[0].tolist(), "cl": cl[0].tolist(), "u": u[0].tolist()}
+    for row in out.values():
+        row["reduction_pct"] = 100.0 * (1.0 - row["cd_mean"] / out["zero"]["cd_mean"])
+    return out
+
+
+def margins(rows: dict, learned=("ppo", "mpc")) -> dict:
+    """The best classical baseline in ``rows`` ({name: {"reduction_pct": ...}}) and each
+    learned controller's margin over it in percentage points.
+
+    Returns:
+      {"baseline_best": name, "baseline_best_pct": x, "<learned>_pct": y,
+      "<learned>_margin_pts": y - x} for the learned controllers present.
+    """
+    classical = {n: r["reduction_pct"] for n, r in rows.items()
+                 if n in baselines.FAMILIES and r.get("reduction_pct") is not None}
+    out = {}
+    if classical:
+        best = max(classical, key=classical.get)
+        out = {"baseline_best": best, "baseline_best_pct": classical[best]}
+    for n in learned:
+        if n in rows and rows[n].get("reduction_pct") is not None:
+            out[f"{n}_pct"] = rows[n]["reduction_pct"]
+            if classical:
+                out[f"{n}_margin_pts"] = rows[n]["reduction_pct"] - out["baseline_best_pct"]
     return out

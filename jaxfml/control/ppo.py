@@ -36,6 +36,8 @@ class PPOConfig:
       hidden: widths of the policy and value MLPs.
       log_std_init: initial log standard deviation of the Gaussian policy.
       j_ref, j_scale: reward map (r + j_ref) / j_scale.
+      seeds: independent runs trained at once (vmapped over PRNG keys); the caller keeps
+        the best.
     """
 
     n_envs: int = 50
@@ -53,8 +55,11 @@ class PPOConfig:
     log_std_init: float = -0.7
     j_ref: float = 0.0
     j_scale: float = 1.0
+    seeds: int = 1
 
     def __post_init__(self):
+        if self.seeds < 1:
+            raise ConfigError(f"seeds must be >= 1, got {self.seeds}")
         if self.n_envs < 1 or self.episodes < self.n_envs or self.episodes % self.n_envs:
             raise ConfigError("episodes must be a positive multiple of n_envs")
         if (self.n_envs * EPISODE) % self.minibatches:
@@ -71,7 +76,7 @@ class PPOConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "PPOConfig":
-        return cls(**{**d, "hidden": tuple(d["hidden"])})
+        return cls(**{"seeds": 1, **d, "hidden": tuple(d["hidden"])})
 
 
 class ActorCritic(nn.Module):
@@ -144,16 +149,21 @@ def ppo_loss(net: ActorCritic, cfg: PPOConfig):
         vf = 0.5 * jnp.mean((value - ret) ** 2)
         entropy = log_std + 0.5 * jnp.log(2 * jnp.pi * jnp.e)
         total = pg + cfg.vf_coef * vf - cfg.ent_coef * entropy
-        return total, {"policy_loss": pg, "value_loss": vf, "entropy": entropy}
+        approx_kl = jnp.mean((ratio - 1) - jnp.log(ratio))
+        return total, {"policy_loss": pg, "value_loss": vf, "entropy": entropy,
+                       "approx_kl": approx_kl}
 
     return loss
 
 
 class TrainOut(NamedTuple):
-    """params: trained network; returns: [updates] mean raw episode return per update."""
+    """params: trained network; returns: [updates] mean raw episode return per update;
+    metrics: {policy_loss, value_loss, entropy, approx_kl}, each [updates], averaged over
+    the update's minibatches."""
 
     params: dict
     returns: jnp.ndarray
+    metrics: dict
 
 
 def _obs_normaliser(shift, scale):
@@ -214,20 +224,21 @@ def make_train(env: Env, cfg: PPOConfig, obs_shift, obs_scale):
 
                 def minibatch(c2, b):
                     p2, s2 = c2
-                    (tot, _), g = jax.value_and_grad(loss_fn, has_aux=True)(p2, *b)
+                    (_, m), g = jax.value_and_grad(loss_fn, has_aux=True)(p2, *b)
                     up, s2 = opt.update(g, s2, p2)
-                    return (optax.apply_updates(p2, up), s2), tot
+                    return (optax.apply_updates(p2, up), s2), m
 
-                (p, s), _ = jax.lax.scan(minibatch, (p, s), shuf)
-                return (p, s), None
+                (p, s), m = jax.lax.scan(minibatch, (p, s), shuf)
+                return (p, s), m
 
-            (params, opt_state), _ = jax.lax.scan(epoch, (params, opt_state),
+            (params, opt_state), m = jax.lax.scan(epoch, (params, opt_state),
                                                   jax.random.split(perm_key, cfg.epochs))
-            return (params, opt_state, key), raw.sum(0).mean()
+            m = jax.tree_util.tree_map(jnp.mean, m)
+            return (params, opt_state, key), (raw.sum(0).mean(), m)
 
-        (params, _, _), returns = jax.lax.scan(update, (params, opt_state, key), None,
-                                               length=cfg.updates)
-        return TrainOut(params, returns)
+        (params, _, _), (returns, metrics) = jax.lax.scan(
+            update, (params, opt_state, key), None, length=cfg.updates)
+        return TrainOut(params, returns, metrics)
 
     return train, net
 

@@ -12,10 +12,19 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from jaxfml.cfd.config import ConfigError
+from jaxfml.control import baselines
 from jaxfml.control import mpc as mpc_lib
+from jaxfml.control.controllers import make_set, ppo_controller
 from jaxfml.control.cost import W_LIFT, WINDOW
-from jaxfml.control.env import SurrogateParams, make_surrogate_env
-from jaxfml.control.evaluate import surrogate_comparison
+from jaxfml.control.env import EPISODE, SurrogateParams, make_surrogate_env
+from jaxfml.control.evaluate import (
+    episode_starts,
+    margins,
+    pick_baselines,
+    run_episodes,
+    surrogate_comparison,
+    zero_cd,
+)
 from jaxfml.control.mpc import MPCConfig
 from jaxfml.control.ppo import ActorCritic, PPOConfig, make_policy, make_train, observation_scaling
 from jaxfml.fml.checkpoint import load_fml
@@ -36,41 +45,69 @@ def reward_map(histories: np.ndarray) -> tuple[float, float]:
 
 def train_ppo(fml_dir, histories: np.ndarray, cfg: PPOConfig, out_dir, seed: int = 0,
               mpc_cfg: MPCConfig | None = mpc_lib.DEFAULT) -> dict:
-    """Trains a policy on the surrogate in ``fml_dir`` and writes ``out_dir``.
+    """Trains ``cfg.seeds`` policies at once (vmapped) on the surrogate in ``fml_dir``, keeps
+    the one with the best surrogate score and writes ``out_dir``.
 
     ``cfg.j_ref`` / ``cfg.j_scale`` left at 0 / 1 are replaced by :func:`reward_map`.
+    ``surrogate_eval.json`` holds the comparison with zero control, the classical baselines
+    (settings picked by their sweep on the same surrogate) and MPC, and a ``summary`` with
+    ``baseline_best_pct``, ``ppo_pct``, ``mpc_pct`` and the margins.
     """
     if cfg.j_ref == 0.0 and cfg.j_scale == 1.0:
         j_ref, j_scale = reward_map(histories)
         cfg = dataclasses.replace(cfg, j_ref=j_ref, j_scale=j_scale)
     out = Path(out_dir).absolute()
     model, params, norm, _ = load_fml(fml_dir)
+    n_m = model.config.n_m
     env = make_surrogate_env(model)
-    shift, scale = observation_scaling(norm, model.config.n_m)
+    shift, scale = observation_scaling(norm, n_m)
     train, net = make_train(env, cfg, shift, scale)
     env_params = SurrogateParams(params, norm, jnp.asarray(histories))
+    keys = jax.random.split(jax.random.PRNGKey(seed), cfg.seeds)
     t0 = time.perf_counter()
-    result = jax.block_until_ready(jax.jit(train)(jax.random.PRNGKey(seed), env_params))
+    result = jax.block_until_ready(
+        jax.jit(jax.vmap(train, in_axes=(0, None)))(keys, env_params))
     wall = time.perf_counter() - t0
-    ckptr = ocp.StandardCheckpointer()
-    ckptr.save(out / "policy", result.params, force=True)
-    ckptr.wait_until_finished()
-    info = {"format": FORMAT, "ppo": cfg.to_dict(), "n_m": model.config.n_m,
-            "obs_shift": shift.tolist(), "obs_scale": scale.tolist(),
-            "fml_dir": str(fml_dir), "seed": seed, "wall_s_including_compile": wall,
-            "samples": cfg.episodes * 200}
-    atomic_write_json(out / "policy.json", info)
-    curve = np.asarray(result.returns).tolist()
-    atomic_write_json(out / "learning_curve.json", {"episodes_per_update": cfg.n_envs,
-                                                    "mean_return": curve})
-    _plot_curve(curve, cfg.n_envs, out / "learning_curve.png")
     policy = make_policy(net, shift, scale)
-    comp = surrogate_comparison(model, params, norm, histories, env, policy, result.params,
-                                mpc_cfg)
-    atomic_write_json(out / "surrogate_eval.json", comp)
+    states = episode_starts(histories, n_m)
+    zero = zero_cd(env, env_params, states)
+    seed_pct = []
+    for i in range(cfg.seeds):
+        p_i = jax.tree_util.tree_map(lambda x, i=i: x[i], result.params)
+        cd = run_episodes(env, env_params, states, *ppo_controller(policy, n_m), p_i)[0]
+        seed_pct.append(100.0 * (1.0 - float(cd.mean()) / zero))
+    best = int(np.argmax(seed_pct))
+    best_params = jax.tree_util.tree_map(lambda x: x[best], result.params)
+    ckptr = ocp.StandardCheckpointer()
+    ckptr.save(out / "policy", best_params, force=True)
+    ckptr.wait_until_finished()
+    info = {"format": FORMAT, "ppo": cfg.to_dict(), "n_m": n_m,
+            "obs_shift": shift.tolist(), "obs_scale": scale.tolist(),
+            "fml_dir": str(fml_dir), "seed": seed, "kept_seed": best,
+            "seed_reduction_pct": seed_pct, "wall_s_including_compile": wall,
+            "samples": cfg.episodes * EPISODE}
+    atomic_write_json(out / "policy.json", info)
+    curves = np.asarray(result.returns)
+    metrics = {k: np.asarray(v).tolist() for k, v in result.metrics.items()}
+    atomic_write_json(out / "learning_curve.json", {
+        "episodes_per_update": cfg.n_envs, "kept_seed": best,
+        "mean_return": curves[best].tolist(), "mean_return_per_seed": curves.tolist(),
+        "metrics_per_seed": metrics})
+    _plot_curve(curves, {k: np.asarray(v) for k, v in result.metrics.items()}, best,
+                cfg.n_envs, out / "learning_curve.png")
+    sweep = pick_baselines(env, env_params, states)
+    settings = {f: sweep[f]["best"] for f in baselines.FAMILIES}
+    names = [*baselines.FAMILIES, "ppo"] + (["mpc"] if mpc_cfg is not None else [])
+    ctrls = make_set(names, model=model, fml=(params, norm), mpc_cfg=mpc_cfg,
+                     policy=(policy, best_params, n_m), baseline_settings=settings)
+    comp = surrogate_comparison(env, env_params, states, ctrls)
+    summary = {**margins(comp), "baseline_settings": settings, "ppo_seed_pct": seed_pct,
+               "wall_s": wall}
+    atomic_write_json(out / "surrogate_eval.json", {"summary": summary, "runs": comp,
+                                                    "sweep": sweep})
     _plot_comparison(comp, out / "surrogate_eval.png")
-    return {"wall_s": wall, **{k: {m: v[m] for m in ("cd_mean", "cl_rms", "u_abs")}
-                               for k, v in comp.items()}}
+    return {**summary, **{k: {m: v[m] for m in ("cd_mean", "reduction_pct", "cl_rms", "u_abs")}
+                          for k, v in comp.items()}}
 
 
 def load_policy(policy_dir, n_m: int | None = None):
@@ -89,13 +126,26 @@ def load_policy(policy_dir, n_m: int | None = None):
     return make_policy(net, shift.astype(np.float32), scale.astype(np.float32)), params, info
 
 
-def _plot_curve(curve, per_update: int, path) -> None:
+def _plot_curve(curves: np.ndarray, metrics: dict, kept: int, per_update: int,
+                path) -> None:
+    """Mean reward per step of every seed (the kept one bold) and the PPO losses."""
     from jaxfml.plotting import plt, save
 
-    fig, ax = plt.subplots(figsize=(6, 3.5))
-    ax.plot(per_update * (1 + np.arange(len(curve))), np.asarray(curve) / 200, "b-")
-    ax.set_xlabel("episodes")
-    ax.set_ylabel("mean reward per step (-J)")
+    episodes = per_update * (1 + np.arange(curves.shape[1]))
+    keys = [k for k in ("policy_loss", "value_loss", "entropy") if k in metrics]
+    fig, axes = plt.subplots(1, 1 + len(keys), figsize=(4.5 * (1 + len(keys)), 3.4))
+    axes = np.atleast_1d(axes)
+    for i, c in enumerate(curves):
+        axes[0].plot(episodes, c / EPISODE, lw=1.8 if i == kept else 0.7,
+                     label=f"seed {i}" + (" (kept)" if i == kept else ""))
+    axes[0].set_xlabel("episodes")
+    axes[0].set_ylabel("mean reward per step (-J)")
+    axes[0].legend(fontsize=7)
+    for ax, k in zip(axes[1:], keys, strict=True):
+        for i, m in enumerate(metrics[k]):
+            ax.plot(episodes, m, lw=1.5 if i == kept else 0.6)
+        ax.set_xlabel("episodes")
+        ax.set_title(k.replace("_", " "))
     save(fig, path)
 
 

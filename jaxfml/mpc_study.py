@@ -1,0 +1,134 @@
+"""What limits MPC: formulations scored on the surrogate and on the CFD (``jaxfml mpc-study``).
+
+Each variant is an :class:`~jaxfml.control.mpc.MPCConfig` (iterations, step size, terminal
+or summed cost, horizon, control-rate penalty). Every variant and the classical baselines
+(settings from their surrogate sweep) are scored on the surrogate from the developed
+histories, then run in the closed loop on the CFD from the same developed state as the
+uncontrolled baseline; the CFD runs are stored and resumed like ``jaxfml control``'s.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from pathlib import Path
+
+import jax.numpy as jnp
+import numpy as np
+
+from jaxfml.closed_loop import run_comparison
+from jaxfml.control import baselines
+from jaxfml.control.controllers import make_set, mpc_controller
+from jaxfml.control.env import SurrogateParams, make_surrogate_env
+from jaxfml.control.evaluate import episode_starts, pick_baselines, surrogate_comparison
+from jaxfml.control.mpc import MPCConfig
+from jaxfml.io import atomic_write_json, atomic_write_text
+
+VARIANTS = {
+    "paper": {},
+    "iters100": dict(iters=100),
+    "lr0.2": dict(lr=0.2),
+    "iters10": dict(iters=10),
+    "summed": dict(mode="summed"),
+    "h47": dict(horizon=47),
+    "h47_summed": dict(horizon=47, mode="summed"),
+    "rate0.05": dict(rate=0.05),
+    "rate0.1": dict(rate=0.1),
+    "rate0.2": dict(rate=0.2),
+    "summed_rate0.1": dict(mode="summed", rate=0.1),
+}
+"""MPC variants of the study (``paper`` is the paper's: terminal J(t_n + 2.0), 40 Adam
+iterations at lr 0.1); h47 is one shedding period at Re 300 (St 0.215)."""
+
+COLUMNS = ("run", "MPC settings", "surrogate reduction", "surrogate saturated",
+           "CFD reduction", "vs best baseline (CFD)", "CFD mean abs u", "CFD saturated",
+           "controller p50 / p99")
+
+
+def _settings(kw: dict) -> str:
+    cfg = MPCConfig(**kw)
+    return (f"{cfg.mode}, n_P {cfg.horizon}, {cfg.iters} it, lr {cfg.lr:g}"
+            + (f", rate {cfg.rate:g}" if cfg.rate else ""))
+
+
+def mpc_study(model, fml_params, norm, histories, cfd, re: float, out, variants=None,
+              t_end: float = 200.0, cache_dir="runs/cache", spin_up=None, cfd_runs=True,
+              progress: bool = True) -> list[dict]:
+    """Scores MPC ``variants`` ({name: MPCConfig keywords}) and the classical baselines.
+
+    Args:
+      histories: [H, L, 2] developed uncontrolled histories (surrogate episode starts and
+        the baseline sweep).
+      cfd, re: the closed-loop CFD and Reynolds number.
+      out: folder for ``study.md``, ``study.json`` and the stored CFD runs (in a sub-folder
+        named by a hash of the variants, so another set of variants never reuses them).
+      cfd_runs: False scores the surrogate only.
+
+    Returns:
+      One row per run (baselines first), as in ``study.json``.
+    """
+    variants = dict(VARIANTS if variants is None else variants)
+    out = Path(out)
+    n_m = model.config.n_m
+    env = make_surrogate_env(model)
+    h = jnp.asarray(histories)
+    env_params, states = SurrogateParams(fml_params, norm, h), episode_starts(h, n_m)
+    sweep = pick_baselines(env, env_params, states)
+    settings = {f: sweep[f]["best"] for f in baselines.FAMILIES}
+    ctrls = make_set(baselines.FAMILIES, baseline_settings=settings)
+    for name, kw in variants.items():
+        ctrls[f"mpc_{name}"] = (*mpc_controller(model, MPCConfig(**kw)), (fml_params, norm))
+    surr = surrogate_comparison(env, env_params, states, ctrls)
+    cfd_rows = {}
+    if cfd_runs:
+        tag = hashlib.sha1(json.dumps({"variants": variants, "settings": settings},
+                                      sort_keys=True).encode()).hexdigest()[:8]
+        cfd_rows = run_comparison(cfd, re, ctrls, n_m, out / f"runs_{tag}", t_end=t_end,
+                                  cache_dir=cache_dir, progress=progress, spin_up=spin_up,
+                                  info={"variants": variants, "baseline_settings": settings})
+    best = max((cfd_rows[f]["drag_reduction_pct"] for f in baselines.FAMILIES if f in cfd_rows),
+               default=None)
+    rows = []
+    for name in ctrls:
+        kw = variants.get(name.removeprefix("mpc_")) if name.startswith("mpc_") else None
+        c = cfd_rows.get(name, {})
+        rows.append({
+            "run": name,
+            "settings": (_settings(kw) if kw is not None else f"{settings[name]}"),
+            "mpc": None if kw is None else dataclasses.asdict(MPCConfig(**kw)),
+            "surrogate_reduction_pct": surr[name]["reduction_pct"],
+            "surrogate_saturated": surr[name]["u_saturated"],
+            "cfd_reduction_pct": c.get("drag_reduction_pct"),
+            "cfd_margin_pts": (None if best is None or kw is None
+                               else c["drag_reduction_pct"] - best),
+            "cfd_u_abs": c.get("u_abs"), "cfd_saturated": c.get("u_saturated"),
+            "controller_p50_ms": c.get("controller_p50_ms"),
+            "controller_p99_ms": c.get("controller_p99_ms")})
+    atomic_write_json(out / "study.json", {"re": float(re), "cfd": cfd.to_dict(),
+                                           "t_end": float(t_end), "sweep": sweep,
+                                           "rows": rows})
+    atomic_write_text(out / "study.md", _table(rows, re, cfd.cells_per_d, t_end))
+    return rows
+
+
+def _pct(x, fmt="{:.1f}%") -> str:
+    return "-" if x is None or not np.isfinite(x) else fmt.format(x)
+
+
+def _table(rows: list[dict], re: float, cells: int, t_end: float) -> str:
+    lines = [f"# MPC study: Re = {re:g}, {cells} cells/D, T = {t_end:g}", "",
+             "Surrogate: four 200-step episodes from developed histories; CFD: means over "
+             f"the last {min(100.0, t_end / 2):g} time units, the same developed start for "
+             "every run.", "", "| " + " | ".join(COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
+    for r in rows:
+        lat = ("-" if r["controller_p50_ms"] is None else
+               f"{r['controller_p50_ms']:.2f} / {r['controller_p99_ms']:.2f} ms")
+        lines.append("| " + " | ".join([
+            r["run"], r["settings"], _pct(r["surrogate_reduction_pct"]),
+            _pct(100 * r["surrogate_saturated"], "{:.0f}%"), _pct(r["cfd_reduction_pct"]),
+            _pct(r["cfd_margin_pts"], "{:+.1f} pts"),
+            _pct(r["cfd_u_abs"], "{:.2f}"),
+            _pct(None if r["cfd_saturated"] is None else 100 * r["cfd_saturated"], "{:.0f}%"),
+            lat]) + " |")
+    return "\n".join(lines) + "\n"

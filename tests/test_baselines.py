@@ -1,0 +1,84 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxfml.cfd import ConfigError
+from jaxfml.control import baselines
+from jaxfml.control.controllers import make_set
+from jaxfml.control.env import EnvState, SurrogateParams, make_surrogate_env
+from jaxfml.control.evaluate import episode_starts, make_episode, run_episodes, zero_cd
+from jaxfml.fml.model import FMLConfig, Normalizer, make_model
+
+
+def _state(cl_prev, cl, u_prev):
+    v = jnp.zeros((50, 2)).at[-2, 1].set(cl_prev).at[-1, 1].set(cl)
+    return EnvState(v, jnp.asarray([0.0, u_prev], jnp.float32), jnp.int32(0))
+
+
+def test_lift_feedback_hand_values():
+    ctrl, plan = baselines.lift_feedback_controller()
+    # a = -1 * 0.4 + 0.5 * (0.4 - 0.3) / 0.1 = 0.1;  u = 0.5 * 0.2 + 0.5 * 0.1 = 0.15
+    u, plan2 = ctrl(jnp.asarray([-1.0, 0.5]), _state(0.3, 0.4, 0.2), plan)
+    assert float(u) == pytest.approx(0.15, abs=1e-6) and plan2 is plan
+    # a = -3 * 0.8 = -2.4 is clipped to -1 before the smoothing: u = 0.5 * 0.6 - 0.5 = -0.2
+    u, _ = ctrl(jnp.asarray([-3.0, 0.0]), _state(0.8, 0.8, 0.6), plan)
+    assert float(u) == pytest.approx(-0.2, abs=1e-6)
+
+
+def test_constant_and_zero_controllers():
+    ctrl, plan = baselines.constant_controller()
+    assert float(ctrl(jnp.float32(0.4), _state(0.0, 0.5, 0.9), plan)[0]) == pytest.approx(0.4)
+    assert float(ctrl(jnp.float32(1.7), _state(0.0, 0.5, 0.9), plan)[0]) == 1.0
+    zero, plan = baselines.zero_controller()
+    assert float(zero(None, _state(0.0, 0.5, 0.9), plan)[0]) == 0.0
+
+
+def test_sweep_grids():
+    assert baselines.grid("constant").shape == (21,)
+    p = baselines.grid("lift_p")
+    assert p.shape == (25, 2) and np.all(p[:, 1] == 0.0)
+    pd = baselines.grid("lift_pd")
+    assert pd.shape == (625, 2) and {0.0, -1.5, 1.5} <= set(pd[:, 1].tolist())
+
+
+@pytest.fixture(scope="module")
+def surrogate():
+    model = make_model(FMLConfig(n_m=3, hidden=(16, 16)))
+    params = model.init(jax.random.PRNGKey(0))
+    norm = Normalizer(jnp.asarray([1.4, 0.0]), jnp.asarray([0.05, 0.7]), jnp.float32(0.0),
+                      jnp.float32(0.58), jnp.asarray([0.01, 0.3]))
+    t = 0.1 * np.arange(300)
+    hist = np.stack([1.4 + 0.03 * np.sin(2 * np.pi * 0.42 * t),
+                     0.7 * np.sin(2 * np.pi * 0.21 * t)], -1)[None].astype(np.float32)
+    return model, SurrogateParams(params, norm, jnp.asarray(hist))
+
+
+def test_sweep_picks_the_setting_with_the_largest_predicted_reduction(surrogate):
+    model, p = surrogate
+    env = make_surrogate_env(model)
+    states = episode_starts(p.histories, model.config.n_m)
+    zero = zero_cd(env, p, states)
+    res = baselines.sweep(lambda c: make_episode(env, c), p, states, zero)
+    assert set(res) == set(baselines.FAMILIES)
+    for fam, r in res.items():
+        red = np.asarray(r["reduction_pct"])
+        assert r["best"] == r["settings"][int(np.argmax(red))]
+        assert r["best_pct"] == pytest.approx(red.max())
+        # The vmapped sweep scores a setting exactly as a single run of it does.
+        ctrl, plan0 = baselines.make(fam)
+        cd = run_episodes(env, p, states, ctrl, plan0, jnp.asarray(r["best"], jnp.float32))[0]
+        assert 100 * (1 - cd.mean() / zero) == pytest.approx(r["best_pct"], abs=1e-3)
+    # PD includes every P setting (k_d = 0), so its best is at least P's.
+    assert res["lift_pd"]["best_pct"] >= res["lift_p"]["best_pct"] - 1e-6
+
+
+def test_make_set_refuses_unknown_or_incomplete_controllers():
+    with pytest.raises(ConfigError, match="unknown controller"):
+        make_set(["pid"])
+    with pytest.raises(ConfigError, match="setting from the sweep"):
+        make_set(["lift_p"], baseline_settings={"constant": 1.0})
+    with pytest.raises(ConfigError, match="trained policy"):
+        make_set(["ppo"])
+    ctrls = make_set(["zero", "constant"], baseline_settings={"constant": -0.3})
+    assert float(ctrls["constant"][2]) == pytest.approx(-0.3)
