@@ -177,9 +177,13 @@ def _train_ppo(args) -> None:
 DEFAULT_CONTROLLERS = {"fml1": "constant,lift_p,lift_pd,ppo,mpc",
                        "fml2": "constant,lift_p,lift_pd,mpc"}
 """Closed-loop runs of ``jaxfml control`` (the uncontrolled baseline always runs)."""
+SURROGATE_HISTORY = 200
+"""Samples of each Re's developed history the surrogate predictions start from."""
 
 
 def _control(args) -> None:
+    import dataclasses
+
     import jax.numpy as jnp
 
     from jaxfml import presets
@@ -189,12 +193,12 @@ def _control(args) -> None:
     from jaxfml.control import baselines
     from jaxfml.control.controllers import make_set
     from jaxfml.control.env import SurrogateParams, make_surrogate_env
-    from jaxfml.control.evaluate import episode_starts, pick_baselines, surrogate_comparison
+    from jaxfml.control.evaluate import episode_starts, make_comparison, pick_baselines
     from jaxfml.control.train_ppo import load_policy
     from jaxfml.data.histories import uncontrolled_histories
     from jaxfml.fml.checkpoint import load_fml
-    from jaxfml.io import atomic_write_json
-    from jaxfml.report import case_folder, write_report
+    from jaxfml.io import atomic_write_json, digest
+    from jaxfml.report import case_folder, case_margins, write_report
 
     fml_dir = args.fml_dir or _dir("fml", args)
     model, fml_params, norm, _ = load_fml(fml_dir)
@@ -203,7 +207,10 @@ def _control(args) -> None:
     names = [n for n in (args.controllers or DEFAULT_CONTROLLERS[args.model]).split(",")
              if n and n != "zero"]
     out = Path(args.out or _dir("control", args))
-    info = {"model": args.model, "preset": args.preset, "fml_dir": str(fml_dir)}
+    # Stored runs are keyed by what the models are, not only where they live: a model or
+    # policy retrained in place gets its runs refused instead of silently reused.
+    info = {"model": args.model, "preset": args.preset, "fml_dir": str(fml_dir),
+            "fml_digest": digest(fml_params, norm, model.config.to_dict())}
     env = make_surrogate_env(model)
     settings = None
     if any(n in baselines.FAMILIES for n in names):
@@ -221,9 +228,12 @@ def _control(args) -> None:
     policy = None
     if "ppo" in names:
         info["ppo_dir"] = str(args.ppo_dir or _dir("ppo", args))
-        fn, pparams, _ = load_policy(info["ppo_dir"], n_m=n_m)
+        fn, pparams, pinfo = load_policy(info["ppo_dir"], n_m=n_m)
         policy = (fn, pparams, n_m)
+        info["ppo_digest"] = digest(pparams, pinfo["obs_shift"], pinfo["obs_scale"],
+                                    pinfo["ppo"])
     mpc_cfg = presets.mpc_config(args.preset)
+    info["mpc"] = dataclasses.asdict(mpc_cfg)
     try:
         controllers = make_set(names, model=model, fml=(fml_params, norm), mpc_cfg=mpc_cfg,
                                policy=policy, baseline_settings=settings)
@@ -234,15 +244,15 @@ def _control(args) -> None:
                 list(presets.type2_reynolds(args.preset)))
     t_end = args.t_end or presets.closed_loop_t_end(args.preset)
     spin_up = presets.spin_up_kwargs(args.preset)
+    compare = make_comparison(env, controllers)
     for re in reynolds:
         cfd = presets.closed_loop_cfd(args.preset, re, args.q_max, args.cells_per_d)
         # What the surrogate itself predicts for each controller, from this Re's developed
         # history (the CFD run's start): a shortfall on the CFD with a high prediction is
         # the model's, a low prediction the optimiser's.
         _, hist, _ = developed_states(cfd, [re], cache_dir=args.cache, **spin_up)
-        h = jnp.asarray(hist[0][None])
-        pred = surrogate_comparison(env, SurrogateParams(fml_params, norm, h),
-                                    episode_starts(h, n_m), controllers)
+        h = jnp.asarray(hist[0][None, -SURROGATE_HISTORY:])
+        pred = compare(SurrogateParams(fml_params, norm, h), episode_starts(h, n_m))
         table = run_comparison(cfd, re, controllers, n_m, case_folder(out, re), t_end=t_end,
                                cache_dir=args.cache, spin_up=spin_up, info=info,
                                surrogate={n: r["reduction_pct"] for n, r in pred.items()})
@@ -251,6 +261,12 @@ def _control(args) -> None:
                   f"{row.get('drag_reduction_pct', 0.0):+.1f}%  C_L rms {row['cl_rms']:.3f}  "
                   f"|u| {row['u_abs']:.3f}  controller {row['controller_p50_ms']:.2f} ms / "
                   f"CFD {row['cfd_interval_ms']:.1f} ms")
+        marg = case_margins({"runs": table})
+        if "baseline_best" in marg:
+            print(f"Re {re:g} best baseline {marg['baseline_best']} "
+                  f"{marg['baseline_best_pct']:.1f}%" + "".join(
+                      f"; {n} {marg[n + '_margin_pts']:+.1f} pts" for n in ("ppo", "mpc")
+                      if n + "_margin_pts" in marg))
     report = write_report(out, f"Closed loop: {args.model}, preset {args.preset}")
     print(f"wrote {report}")
 

@@ -145,8 +145,11 @@ def load_run(path, setup: dict | None = None) -> LoopResult:
             res = LoopResult(*(np.asarray(z[f]) for f in LoopResult._fields))
     except Exception as exc:
         raise ConfigError(f"cannot read closed-loop run {path}: {exc}") from exc
-    if setup is not None and stored != json.loads(json.dumps(setup, sort_keys=True)):
-        raise ConfigError(f"{path} was made with another setup: {stored} != {setup}")
+    want = None if setup is None else json.loads(json.dumps(setup, sort_keys=True))
+    if want is not None and stored != want:
+        diff = sorted(k for k in set(stored) | set(want) if stored.get(k) != want.get(k))
+        raise ConfigError(f"{path} was made with another setup (differs in {', '.join(diff)}): "
+                          "delete it to rerun, or write to another --out folder")
     return res
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import os
 import tempfile
@@ -67,3 +68,22 @@ def read_tagged_json(path, fmt: str, parse, error: type[Exception]):
         return info, parse(info)
     except Exception as exc:
         raise error(f"cannot read {path}: {exc}") from exc
+
+
+def digest(*trees) -> str:
+    """A content hash of pytrees (arrays by dtype, shape and bytes; other leaves by their
+    JSON), so a stored result can name exactly the model or policy it came from."""
+    import jax
+
+    h = hashlib.sha256()
+    for tree in trees:
+        leaves, treedef = jax.tree_util.tree_flatten(tree)
+        h.update(str(treedef).encode())
+        for leaf in leaves:
+            if isinstance(leaf, (str, int, float, bool)) or leaf is None:
+                h.update(json.dumps(leaf).encode())
+            else:
+                a = np.ascontiguousarray(np.asarray(leaf))
+                h.update(f"{a.dtype}{a.shape}".encode())
+                h.update(a.tobytes())
+    return h.hexdigest()[:16]

@@ -53,3 +53,30 @@ def test_demo_runs_end_to_end_with_the_shipped_models(tmp_path, capsys):
         assert (out / "re120" / fig).stat().st_size > 10_000
     main(["figures", str(out)])  # redrawn from the stored runs alone
     assert "| 120 | 8 | mpc |" in capsys.readouterr().out
+
+
+def test_control_refuses_runs_of_a_model_retrained_in_place(tmp_path):
+    """Stored runs name the model by content: retraining the model folder in place must not
+    bring back the old model's numbers."""
+    import shutil
+
+    import jax
+    import pytest
+
+    from jaxfml import presets
+    from jaxfml.cfd import ConfigError
+    from jaxfml.fml.checkpoint import export_model, load_fml
+
+    fml = tmp_path / "fml"
+    shutil.copytree(presets.assets("quick") / "fml" / "fml1_quick", fml)
+    argv = ["control", "--preset", "tiny", "--model", "fml1", "--controllers", "mpc",
+            "--fml-dir", str(fml), "--t-end", "0.3", "--out", str(tmp_path / "k"),
+            "--cache", str(tmp_path / "cache")]
+    main(argv)
+    main(argv)  # same model: the stored runs are reloaded
+    model, params, norm, info = load_fml(fml)
+    info = {k: v for k, v in info.items() if k not in ("format", "version", "fml")}
+    export_model(fml, model.config, jax.tree_util.tree_map(lambda x: 1.01 * x, params), norm,
+                 info)
+    with pytest.raises(ConfigError, match="fml_digest"):
+        main(argv)

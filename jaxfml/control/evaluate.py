@@ -70,26 +70,38 @@ def pick_baselines(env: Env, env_params, states: EnvState) -> dict:
                            zero_cd(env, env_params, states))
 
 
-def surrogate_comparison(env: Env, env_params, states: EnvState, controllers: dict) -> dict:
-    """Scores zero control and each controller from the same starts.
+def make_comparison(env: Env, controllers: dict) -> Callable:
+    """Returns ``compare(env_params, states) -> rows``, scoring zero control and each of
+    ``controllers`` ({name: (controller, plan0, ctrl_params)}) from the same starts. Each
+    controller's batched episode is jitted once, so calls with other starts of the same
+    shape (another Re's histories) do not recompile.
 
-    Args:
-      controllers: {name: (controller, plan0, ctrl_params)}.
-
-    Returns:
-      {"zero": row, name: row, ...}; a row has cd_mean, reduction_pct, cl_rms, u_abs,
-      u_saturated (share of |u| > 0.95) and the curves of the first start (cd, cl, u).
+    A row has cd_mean, reduction_pct, cl_rms, u_abs, u_saturated (share of |u| > 0.95) and
+    the curves of the first start (cd, cl, u); the first row is ``"zero"``.
     """
-    out = {}
-    for name, (ctrl, plan0, cp) in {"zero": (*zero_controller(), None), **controllers}.items():
-        cd, cl, u = run_episodes(env, env_params, states, ctrl, plan0, cp)
-        out[name] = {"cd_mean": float(cd.mean()), "cl_rms": float(np.sqrt((cl**2).mean())),
-                     "u_abs": float(np.abs(u).mean()),
-                     "u_saturated": float(np.mean(np.abs(u) > 0.95)),
-                     "cd": cd[0].tolist(), "cl": cl[0].tolist(), "u": u[0].tolist()}
-    for row in out.values():
-        row["reduction_pct"] = 100.0 * (1.0 - row["cd_mean"] / out["zero"]["cd_mean"])
-    return out
+    runs = {"zero": (*zero_controller(), None), **controllers}
+    eps = {name: jax.jit(jax.vmap(make_episode(env, c), in_axes=(None, 0, None, None)))
+           for name, (c, _, _) in runs.items()}
+
+    def compare(env_params, states: EnvState) -> dict:
+        out = {}
+        for name, (_, plan0, cp) in runs.items():
+            cd, cl, u = (np.asarray(x) for x in eps[name](env_params, states, cp, plan0))
+            out[name] = {"cd_mean": float(cd.mean()), "cl_rms": float(np.sqrt((cl**2).mean())),
+                         "u_abs": float(np.abs(u).mean()),
+                         "u_saturated": float(np.mean(np.abs(u) > 0.95)),
+                         "cd": cd[0].tolist(), "cl": cl[0].tolist(), "u": u[0].tolist()}
+        for row in out.values():
+            row["reduction_pct"] = 100.0 * (1.0 - row["cd_mean"] / out["zero"]["cd_mean"])
+        return out
+
+    return compare
+
+
+def surrogate_comparison(env: Env, env_params, states: EnvState, controllers: dict) -> dict:
+    """Zero control and each controller scored once from ``states``
+    (:func:`make_comparison`)."""
+    return make_comparison(env, controllers)(env_params, states)
 
 
 def margins(rows: dict, learned=("ppo", "mpc")) -> dict:
