@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
+import sys
 from pathlib import Path
 
 PRESETS = {
@@ -19,6 +21,61 @@ CPU in about a minute, ``paper`` uses the default resolution of the grid study, 
 is the confined cylinder of Schaefer & Turek (1996) and Rabault et al. (2019) in units of D
 and the mean inflow speed (walls at y = -2 and 2.1, inlet 2 D upstream)."""
 
+def _number(text: str, kind=float):
+    try:
+        x = kind(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not math.isfinite(x):
+        raise argparse.ArgumentTypeError(f"must be finite, got {text!r}")
+    return x
+
+
+def _finite(text: str) -> float:
+    return _number(text)
+
+
+def _positive(text: str) -> float:
+    x = _number(text)
+    if x <= 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text!r}")
+    return x
+
+
+def _count(text: str) -> int:
+    n = _number(text, int)
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}")
+    return n
+
+
+def _seed(text: str) -> int:
+    n = _number(text, int)
+    if n < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {text!r}")
+    return n
+
+
+def _duration(text: str) -> float:
+    """At least one QoI interval of 0.1."""
+    x = _number(text)
+    if x < 0.1 - 1e-9:
+        raise argparse.ArgumentTypeError(f"must be >= 0.1 (one QoI interval), got {text!r}")
+    return x
+
+
+def _closed_loop_time(text: str) -> float:
+    """A closed-loop run reports means over its second half: at least two intervals."""
+    x = _number(text)
+    if x < 0.2 - 1e-9:
+        raise argparse.ArgumentTypeError(f"must be >= 0.2 (two QoI intervals), got {text!r}")
+    return x
+
+
+def _re_list(text: str) -> tuple[float, ...]:
+    return tuple(_positive(x) for x in text.split(","))
+
+
 
 def _simulate(args) -> None:
     import jax.numpy as jnp
@@ -33,9 +90,9 @@ def _simulate(args) -> None:
 
     preset = PRESETS[args.preset]
     kw = dict(preset["config"], q_max=args.q_max)
-    if args.cells_per_d:
+    if args.cells_per_d is not None:
         kw["cells_per_d"] = args.cells_per_d
-    re = float(args.re or preset["re"])
+    re = float(preset["re"] if args.re is None else args.re)
     kw["re_max"] = max(kw["re_max"], re)
     cfg = CylinderConfig(**kw)
     check_control(args.jet)
@@ -112,7 +169,7 @@ def _train_fml(args) -> None:
     import dataclasses
 
     train = presets.train_config(args.preset, args.model)
-    if args.steps:
+    if args.steps is not None:
         train = dataclasses.replace(train, steps=args.steps)
     out = args.out or _dir("fml", args)
     model_cfg = presets.fml_config(args.preset, args.model)
@@ -155,6 +212,26 @@ def _data_study(args) -> None:
     print((out / f"study_{args.model}.md").read_text())
 
 
+def _override(cfg, pairs):
+    """``cfg`` with fields replaced from ``KEY=VALUE`` strings (typed like the field)."""
+    import dataclasses
+
+    fields = {f.name: f for f in dataclasses.fields(cfg)}
+    changes = {}
+    for pair in pairs or ():
+        key, sep, value = pair.partition("=")
+        if not sep or key not in fields:
+            raise SystemExit(f"--ppo expects KEY=VALUE with KEY one of {', '.join(fields)}; "
+                             f"got {pair!r}")
+        old = getattr(cfg, key)
+        try:
+            changes[key] = (tuple(int(v) for v in value.split(",")) if isinstance(old, tuple)
+                            else type(old)(value))
+        except ValueError as exc:
+            raise SystemExit(f"--ppo {pair}: {exc}") from exc
+    return dataclasses.replace(cfg, **changes)
+
+
 def _train_ppo(args) -> None:
     import dataclasses
 
@@ -163,8 +240,9 @@ def _train_ppo(args) -> None:
     from jaxfml.data.histories import uncontrolled_histories
 
     cfg = presets.ppo_config(args.preset)
-    if args.episodes:
+    if args.episodes is not None:
         cfg = dataclasses.replace(cfg, episodes=args.episodes)
+    cfg = _override(cfg, args.ppo)
     hist = uncontrolled_histories(presets.cfd_config(args.preset, args.q_max, args.cells_per_d),
                                   presets.control_reynolds(args.preset, args.model),
                                   cache_dir=args.cache)
@@ -239,10 +317,10 @@ def _control(args) -> None:
                                policy=policy, baseline_settings=settings)
     except ConfigError as exc:
         raise SystemExit(str(exc)) from exc
-    reynolds = ([float(x) for x in args.re.split(",")] if args.re else
+    reynolds = (list(args.re) if args.re is not None else
                 [presets.type1_reynolds(args.preset)] if type1 else
                 list(presets.type2_reynolds(args.preset)))
-    t_end = args.t_end or presets.closed_loop_t_end(args.preset)
+    t_end = presets.closed_loop_t_end(args.preset) if args.t_end is None else args.t_end
     spin_up = presets.spin_up_kwargs(args.preset)
     compare = make_comparison(env, controllers)
     for re in reynolds:
@@ -286,12 +364,15 @@ def _mpc_study(args) -> None:
     hist = uncontrolled_histories(presets.cfd_config(args.preset, args.q_max, args.cells_per_d),
                                   presets.control_reynolds(args.preset, args.model),
                                   cache_dir=args.cache)
-    re = float(args.re) if args.re else presets.type1_reynolds(args.preset)
+    if args.re is not None and len(args.re) != 1:
+        raise SystemExit("mpc-study runs one Reynolds number at a time")
+    re = presets.type1_reynolds(args.preset) if args.re is None else args.re[0]
     out = Path(args.out or _dir("mpc_study", args))
     mpc_study(model, fml_params, norm, hist,
               presets.closed_loop_cfd(args.preset, re, args.q_max, args.cells_per_d), re, out,
               {n: VARIANTS[n] for n in names},
-              t_end=args.t_end or presets.closed_loop_t_end(args.preset), cache_dir=args.cache,
+              t_end=(presets.closed_loop_t_end(args.preset) if args.t_end is None
+                     else args.t_end), cache_dir=args.cache,
               spin_up=presets.spin_up_kwargs(args.preset), cfd_runs=not args.surrogate_only)
     print((out / "study.md").read_text())
 
@@ -317,9 +398,9 @@ def _demo(args) -> None:
             args.controllers,
             "--fml-dir", str(fml_dir), "--ppo-dir", str(ppo_dir), "--out", args.out,
             "--cache", args.cache]
-    if args.re:
+    if args.re is not None:
         argv += ["--re", str(args.re)]
-    if args.t_end:
+    if args.t_end is not None:
         argv += ["--t-end", str(args.t_end)]
     main(argv)
 
@@ -366,11 +447,11 @@ def main(argv=None) -> None:
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("simulate", help="developed cylinder flow, then constant jets")
     p.add_argument("--preset", choices=sorted(PRESETS), default="quick")
-    p.add_argument("--re", type=float, default=None)
-    p.add_argument("--cells-per-d", type=int, default=None)
-    p.add_argument("--q-max", type=float, default=0.06)
-    p.add_argument("--jet", type=float, default=1.0, help="control u in [-1, 1]")
-    p.add_argument("--time", type=float, default=20.0, help="duration of each phase")
+    p.add_argument("--re", type=_positive, default=None)
+    p.add_argument("--cells-per-d", type=_count, default=None)
+    p.add_argument("--q-max", type=_positive, default=0.06)
+    p.add_argument("--jet", type=_finite, default=1.0, help="control u in [-1, 1]")
+    p.add_argument("--time", type=_duration, default=20.0, help="duration of each phase")
     p.add_argument("--out", default="runs/simulate")
     p.add_argument("--cache", default="runs/cache")
     p.set_defaults(func=_simulate)
@@ -379,8 +460,8 @@ def main(argv=None) -> None:
     p.add_argument("--reynolds", default="100,200")
     p.add_argument("--stability", default=None, metavar="RE,RE,...",
                    help="instead: run these Re from a sudden start to --t-end")
-    p.add_argument("--cells-per-d", type=int, default=20, help="resolution for --stability")
-    p.add_argument("--t-end", type=float, default=200.0)
+    p.add_argument("--cells-per-d", type=_count, default=20, help="resolution for --stability")
+    p.add_argument("--t-end", type=_duration, default=200.0)
     p.add_argument("--out", default="runs/validate_cfd")
     p.add_argument("--cache", default="runs/cache")
     p.set_defaults(func=_validate_cfd)
@@ -395,47 +476,49 @@ def main(argv=None) -> None:
         p = sub.add_parser(name, help=helptext)
         p.add_argument("--preset", choices=("tiny", "quick", "paper"), default="quick")
         p.add_argument("--model", choices=("fml1", "fml2"), default="fml1")
-        p.add_argument("--seed", type=int, default=0, help="data seed")
+        p.add_argument("--seed", type=_seed, default=0, help="data seed")
         p.add_argument("--out", default=None)
         p.add_argument("--cache", default="runs/cache")
         if name in ("validate-fml", "data-study"):
-            p.add_argument("--runs", type=int, default=4, help="CFD runs per Re")
+            p.add_argument("--runs", type=_count, default=4, help="CFD runs per Re")
         if name == "validate-fml":
             p.add_argument("--model-dir", default=None)
         if name == "data-study":
             p.add_argument("--data", default=None)
             p.add_argument("--sizes", default="4,8,16", help="N_sim values")
             p.add_argument("--t-sims", default="20,40", help="T_sim values")
-            p.add_argument("--steps", type=int, default=5000)
-        p.add_argument("--q-max", type=float, default=None,
+            p.add_argument("--steps", type=_count, default=5000)
+        p.add_argument("--q-max", type=_positive, default=None,
                        help="jet strength (default: the config's 0.06); changes folder names")
-        p.add_argument("--cells-per-d", type=int, default=None,
+        p.add_argument("--cells-per-d", type=_count, default=None,
                        help="grid resolution instead of the preset's; changes folder names")
         if name == "control":
-            p.add_argument("--re", default=None, metavar="RE,RE,...",
+            p.add_argument("--re", type=_re_list, default=None, metavar="RE,RE,...",
                            help="default: 300 for fml1 (Type-I), the six Type-II cases for fml2")
             p.add_argument("--controllers", default=None, metavar="NAME,NAME,...",
                            help="of constant, lift_p, lift_pd, ppo, mpc (the uncontrolled "
                                 "baseline always runs); default: "
                                 f"{DEFAULT_CONTROLLERS['fml1']} (fml1), "
                                 f"{DEFAULT_CONTROLLERS['fml2']} (fml2)")
-            p.add_argument("--t-end", type=float, default=None)
+            p.add_argument("--t-end", type=_closed_loop_time, default=None)
             p.add_argument("--fml-dir", default=None)
             p.add_argument("--ppo-dir", default=None)
         if name == "mpc-study":
             p.add_argument("--fml-dir", default=None)
-            p.add_argument("--re", default=None, help="default: the Type-I Re")
-            p.add_argument("--t-end", type=float, default=None)
+            p.add_argument("--re", type=_re_list, default=None, help="default: the Type-I Re")
+            p.add_argument("--t-end", type=_closed_loop_time, default=None)
             p.add_argument("--variants", default=None, metavar="NAME,NAME,...",
                            help="default: all of jaxfml.mpc_study.VARIANTS")
             p.add_argument("--surrogate-only", action="store_true",
                            help="score on the surrogate only, no CFD runs")
         if name == "train-ppo":
             p.add_argument("--fml-dir", default=None)
-            p.add_argument("--episodes", type=int, default=None, help="override the preset")
+            p.add_argument("--episodes", type=_count, default=None, help="override the preset")
+            p.add_argument("--ppo", action="append", metavar="KEY=VALUE",
+                           help="override a PPOConfig field (repeatable), e.g. seeds=2")
         if name == "train-fml":
             p.add_argument("--data", default=None, help="data set folder")
-            p.add_argument("--steps", type=int, default=None, help="override the preset")
+            p.add_argument("--steps", type=_count, default=None, help="override the preset")
             p.add_argument("--no-residual", action="store_true",
                            help="predict V_{n+1} directly instead of the increment")
         p.set_defaults(func=func)
@@ -445,8 +528,8 @@ def main(argv=None) -> None:
     p = sub.add_parser("demo", help="Re = 300 closed loop with the shipped models")
     p.add_argument("--preset", choices=("tiny", "quick", "paper"), default="quick",
                    help="CFD grid, Re and duration (the models are always the shipped ones)")
-    p.add_argument("--re", type=float, default=None)
-    p.add_argument("--t-end", type=float, default=None)
+    p.add_argument("--re", type=_positive, default=None)
+    p.add_argument("--t-end", type=_closed_loop_time, default=None)
     p.add_argument("--assets", default=None, help="folder with manifest.json (default: shipped)")
     p.add_argument("--controllers", default=DEFAULT_CONTROLLERS["fml1"],
                    metavar="NAME,NAME,...", help="closed-loop runs beside the baseline")
@@ -464,5 +547,17 @@ def main(argv=None) -> None:
     args.func(args)
 
 
+def run(argv=None) -> None:
+    """The ``jaxfml`` command: :func:`main`, with an error reported as one line naming what
+    was wrong (exit status 2, as argparse does) instead of a traceback."""
+    from jaxfml.cfd.developed import DivergenceError
+
+    try:
+        main(argv)
+    except (ValueError, OSError, DivergenceError) as exc:
+        print(f"jaxfml: error: {exc}", file=sys.stderr)
+        raise SystemExit(2) from None
+
+
 if __name__ == "__main__":
-    main()
+    run()

@@ -37,11 +37,28 @@ def test_committed_models_predict_their_data(name):
     assert max(errs) < 0.05  # 20 steps ahead, max C_D error under 5%
 
 
-def test_committed_policy_matches_its_model():
-    policy, params, info = load_policy(ASSETS / "ppo" / "fml1_quick",
-                                       n_m=presets.fml_config("quick", "fml1").n_m)
-    a = policy(params, jnp.asarray(info["obs_shift"], jnp.float32))
-    assert -1.0 <= float(a) <= 1.0 and info["samples"] == 200_000
+def test_committed_policy_scores_what_its_manifest_records():
+    """The shipped policy, run again on its own surrogate from its stored start histories,
+    gives the reduction the manifest records, and beats the best classical baseline there
+    by at least 2 points."""
+    from jaxfml.control.controllers import ppo_controller
+    from jaxfml.control.env import SurrogateParams, make_surrogate_env
+    from jaxfml.control.evaluate import episode_starts, run_episodes, zero_cd
+
+    manifest = json.loads((ASSETS / "manifest.json").read_text())
+    entry = manifest["policies"]["ppo_fml1"]
+    model, fparams, norm, _ = load_fml(ASSETS / manifest["models"]["fml1"]["fml_dir"])
+    n_m = model.config.n_m
+    policy, params, info = load_policy(ASSETS / entry["policy_dir"], n_m=n_m)
+    assert info["samples"] == presets.ppo_config("quick").episodes * 200
+    hist = np.load(ASSETS / entry["policy_dir"] / "histories.npz")["histories"]
+    env = make_surrogate_env(model)
+    p = SurrogateParams(fparams, norm, jnp.asarray(hist))
+    states = episode_starts(hist, n_m)
+    cd = run_episodes(env, p, states, *ppo_controller(policy, n_m), params)[0]
+    reduction = 100 * (1 - cd.mean() / zero_cd(env, p, states))
+    assert reduction == pytest.approx(entry["surrogate_reduction_pct"], abs=0.05)
+    assert reduction >= entry["baseline_best_pct"] + 2.0
 
 
 def test_manifest_names_the_configs_that_made_the_models():

@@ -80,3 +80,55 @@ def test_control_refuses_runs_of_a_model_retrained_in_place(tmp_path):
                  info)
     with pytest.raises(ConfigError, match="fml_digest"):
         main(argv)
+
+
+def test_ppo_overrides_are_typed_and_checked():
+    import pytest
+
+    from jaxfml.cli import _override
+    from jaxfml.control.ppo import PPOConfig
+
+    cfg = _override(PPOConfig(), ["seeds=3", "log_std_init=-1.5", "hidden=64,64"])
+    assert (cfg.seeds, cfg.log_std_init, cfg.hidden) == (3, -1.5, (64, 64))
+    with pytest.raises(SystemExit, match="KEY one of"):
+        _override(PPOConfig(), ["sedes=3"])
+    with pytest.raises(SystemExit, match="seeds=x"):
+        _override(PPOConfig(), ["seeds=x"])
+
+
+BAD_ARGUMENTS = [
+    (["control", "--re", "0"], "argument --re: must be > 0"),
+    (["control", "--re", "-5"], "argument --re: must be > 0"),
+    (["control", "--re", "nan"], "argument --re: must be finite"),
+    (["control", "--re", "inf"], "argument --re: must be finite"),
+    (["control", "--t-end", "0"], "argument --t-end"),
+    (["control", "--t-end", "0.05"], "argument --t-end"),
+    (["control", "--cells-per-d", "0"], "argument --cells-per-d"),
+    (["simulate", "--time", "-1"], "argument --time"),
+    (["train-fml", "--steps", "0"], "argument --steps"),
+    (["demo", "--re", "0"], "argument --re"),
+]
+
+
+def test_bad_arguments_exit_2_naming_the_argument(capsys):
+    import pytest
+
+    from jaxfml.cli import run
+
+    for argv, match in BAD_ARGUMENTS:
+        with pytest.raises(SystemExit) as exc:
+            run(argv)
+        err = capsys.readouterr().err
+        assert exc.value.code == 2 and match in err and "Traceback" not in err, argv
+
+
+def test_errors_while_running_are_one_line(tmp_path, capsys):
+    import pytest
+
+    from jaxfml.cli import run
+
+    with pytest.raises(SystemExit) as exc:
+        run(["simulate", "--preset", "tiny", "--jet", "1.5", "--out", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and err.startswith("jaxfml: error: jet control")
+    assert err.count("\n") == 1

@@ -28,7 +28,7 @@ from jaxfml.control.evaluate import (
 from jaxfml.control.mpc import MPCConfig
 from jaxfml.control.ppo import ActorCritic, PPOConfig, make_policy, make_train, observation_scaling
 from jaxfml.fml.checkpoint import load_fml
-from jaxfml.io import atomic_write_json, read_tagged_json
+from jaxfml.io import atomic_save_npz, atomic_write_json, read_tagged_json
 from jaxfml.plotting import plot_control_runs
 
 FORMAT = "jaxfml.ppo.v1"
@@ -49,9 +49,11 @@ def train_ppo(fml_dir, histories: np.ndarray, cfg: PPOConfig, out_dir, seed: int
     the one with the best surrogate score and writes ``out_dir``.
 
     ``cfg.j_ref`` / ``cfg.j_scale`` left at 0 / 1 are replaced by :func:`reward_map`.
-    ``surrogate_eval.json`` holds the comparison with zero control, the classical baselines
-    (settings picked by their sweep on the same surrogate) and MPC, and a ``summary`` with
-    ``baseline_best_pct``, ``ppo_pct``, ``mpc_pct`` and the margins.
+    ``histories.npz`` keeps the developed histories the episodes start from, so every
+    surrogate score can be recomputed from the folder alone. ``surrogate_eval.json`` holds
+    the comparison with zero control, the classical baselines (settings picked by their
+    sweep on the same surrogate) and MPC, and a ``summary`` with ``baseline_best_pct``,
+    ``ppo_pct``, ``mpc_pct`` and the margins.
     """
     if cfg.j_ref == 0.0 and cfg.j_scale == 1.0:
         j_ref, j_scale = reward_map(histories)
@@ -87,6 +89,7 @@ def train_ppo(fml_dir, histories: np.ndarray, cfg: PPOConfig, out_dir, seed: int
             "seed_reduction_pct": seed_pct, "wall_s_including_compile": wall,
             "samples": cfg.episodes * EPISODE}
     atomic_write_json(out / "policy.json", info)
+    atomic_save_npz(out / "histories.npz", histories=np.asarray(histories, np.float32))
     curves = np.asarray(result.returns)
     metrics = {k: np.asarray(v).tolist() for k, v in result.metrics.items()}
     atomic_write_json(out / "learning_curve.json", {
