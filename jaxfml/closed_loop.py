@@ -21,11 +21,11 @@ from tqdm.auto import tqdm
 
 from jaxfml.cfd.config import QOI_DT, ConfigError, CylinderConfig, check_re
 from jaxfml.cfd.developed import check_health, developed_states
+from jaxfml.cfd.diagnostics import vorticity_window
 from jaxfml.cfd.solver import make_interval
 from jaxfml.control.baselines import zero_controller
 from jaxfml.control.env import initial_state, push
 from jaxfml.io import atomic_save_npz, atomic_write_json
-from jaxfml.plotting import vorticity_window
 
 
 class LoopResult(NamedTuple):

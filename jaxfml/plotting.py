@@ -12,6 +12,8 @@ if not os.environ.get("MPLBACKEND"):  # Jupyter sets its inline backend here; ke
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from jaxfml.cfd.diagnostics import vorticity_window  # noqa: E402
+
 
 def save(fig, path) -> Path:
     """Saves ``fig`` to ``path`` (creating its folder) and closes it."""
@@ -21,26 +23,6 @@ def save(fig, path) -> Path:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
-
-
-def vorticity(cfg, state) -> np.ndarray:
-    """Vorticity dv/dx - du/dy at the interior cell corners [nx-1, ny-1] (first member)."""
-    u = np.asarray(state.u.data).reshape((-1,) + cfg.shape)[0]
-    v = np.asarray(state.v.data).reshape((-1,) + cfg.shape)[0]
-    return (np.diff(v, axis=0)[:, :-1] - np.diff(u, axis=1)[:-1, :]) / cfg.h
-
-
-NEAR_WAKE = (-2.0, 10.0, -3.0, 3.0)
-"""(x0, x1, y0, y1) of the vorticity figures: the cylinder and its near wake."""
-
-
-def vorticity_window(cfg, state, box=NEAR_WAKE):
-    """Vorticity inside ``box``: (x [nx'], y [ny'], omega [nx', ny'])."""
-    w = vorticity(cfg, state)
-    x = cfg.x_range[0] + cfg.h * (1 + np.arange(w.shape[0]))
-    y = cfg.y_range[0] + cfg.h * (1 + np.arange(w.shape[1]))
-    keep_x, keep_y = (x > box[0]) & (x < box[1]), (y > box[2]) & (y < box[3])
-    return x[keep_x], y[keep_y], w[np.ix_(keep_x, keep_y)]
 
 
 def _vorticity_panel(ax, x, y, w, title: str, center=(0.0, 0.0)) -> None:

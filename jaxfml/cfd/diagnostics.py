@@ -1,5 +1,6 @@
 """Shedding statistics from QoI histories sampled every Delta t: periods, Strouhal number,
-mean drag, lift amplitude, and the "developed" test of docs/design.md, section 6."""
+mean drag, lift amplitude, the "developed" test of docs/design.md, section 6, and the
+vorticity of a flow state for the figures."""
 
 from __future__ import annotations
 
@@ -76,3 +77,23 @@ def is_developed(cd: np.ndarray, cl: np.ndarray, dt: float, n_periods: int = 5,
         return False
     return (abs(last.cd_mean - prev.cd_mean) <= tol * abs(last.cd_mean)
             and abs(last.cl_amp - prev.cl_amp) <= tol * last.cl_amp)
+
+
+def vorticity(cfg, state) -> np.ndarray:
+    """Vorticity dv/dx - du/dy at the interior cell corners [nx-1, ny-1] (first member)."""
+    u = np.asarray(state.u.data).reshape((-1,) + cfg.shape)[0]
+    v = np.asarray(state.v.data).reshape((-1,) + cfg.shape)[0]
+    return (np.diff(v, axis=0)[:, :-1] - np.diff(u, axis=1)[:-1, :]) / cfg.h
+
+
+NEAR_WAKE = (-2.0, 10.0, -3.0, 3.0)
+"""(x0, x1, y0, y1) of the vorticity figures: the cylinder and its near wake."""
+
+
+def vorticity_window(cfg, state, box=NEAR_WAKE):
+    """Vorticity inside ``box``: (x [nx'], y [ny'], omega [nx', ny'])."""
+    w = vorticity(cfg, state)
+    x = cfg.x_range[0] + cfg.h * (1 + np.arange(w.shape[0]))
+    y = cfg.y_range[0] + cfg.h * (1 + np.arange(w.shape[1]))
+    keep_x, keep_y = (x > box[0]) & (x < box[1]), (y > box[2]) & (y < box[3])
+    return x[keep_x], y[keep_y], w[np.ix_(keep_x, keep_y)]

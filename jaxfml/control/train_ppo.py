@@ -29,7 +29,6 @@ from jaxfml.control.mpc import MPCConfig
 from jaxfml.control.ppo import ActorCritic, PPOConfig, make_policy, make_train, observation_scaling
 from jaxfml.fml.checkpoint import load_fml
 from jaxfml.io import atomic_save_npz, atomic_write_json, read_tagged_json
-from jaxfml.plotting import plot_control_runs
 
 FORMAT = "jaxfml.ppo.v1"
 
@@ -154,6 +153,8 @@ def _plot_curve(curves: np.ndarray, metrics: dict, kept: int, per_update: int,
 
 def _plot_comparison(comp: dict, path) -> None:
     """C_D, control and C_L over one surrogate episode for each controller."""
+    from jaxfml.plotting import plot_control_runs
+
     runs = {}
     for name, r in comp.items():
         t = 0.1 * (1 + np.arange(len(r["cd"])))
