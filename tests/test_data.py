@@ -1,3 +1,4 @@
+import dataclasses
 import importlib
 import json
 import os
@@ -8,6 +9,7 @@ import numpy as np
 import pytest
 
 from jaxfml import presets
+from jaxfml.cfd import ConfigError
 from jaxfml.data import DatasetError, generate, load_dataset
 from jaxfml.data.generate import plan
 
@@ -144,3 +146,13 @@ def test_raising_n_sim_extends_the_data_set(tiny_cfg, tiny_data, tmp_path, monke
     np.testing.assert_array_equal(a.V[:4], b.V)
     with pytest.raises(DatasetError, match="another config"):
         load_dataset(out, expect=tiny_cfg)
+
+
+@pytest.mark.parametrize("field, value", [
+    ("n_sim", 2.5), ("chunk", 2.5), ("n_sim", True), ("seed", -1), ("phase_window", float("nan")),
+    ("phase_window", -1.0), ("spin_up_t_min", -5.0), ("spin_up_t_max", float("inf")),
+    ("re_quantum", -0.01), ("t_sim", float("nan")),
+])
+def test_data_config_refuses_unusable_values(tiny_cfg, field, value):
+    with pytest.raises(ConfigError, match=field):
+        dataclasses.replace(tiny_cfg, **{field: value})

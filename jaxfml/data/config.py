@@ -5,6 +5,8 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
+import numbers
 
 from jaxfml.cfd.config import QOI_DT, ConfigError, CylinderConfig
 
@@ -47,12 +49,20 @@ class DataConfig:
         if not (self.cfd.re_min <= lo <= hi <= self.cfd.re_max):
             raise ConfigError(f"re_range {self.re_range} outside the solver's "
                               f"[{self.cfd.re_min:g}, {self.cfd.re_max:g}]")
-        if self.n_sim < 1 or self.chunk < 1:
-            raise ConfigError("n_sim and chunk must be >= 1")
+        for name in ("n_sim", "chunk", "seed"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, numbers.Integral):
+                raise ConfigError(f"{name} must be an integer, got {v!r}")
+        if self.n_sim < 1 or self.chunk < 1 or self.seed < 0:
+            raise ConfigError("n_sim and chunk must be >= 1, seed >= 0")
+        for name in ("t_sim", "phase_window", "re_quantum", "spin_up_t_min", "spin_up_t_max"):
+            if not math.isfinite(getattr(self, name)) or getattr(self, name) < 0:
+                raise ConfigError(f"{name} must be finite and >= 0, got {getattr(self, name)}")
         if self.t_sim < 1.0 or abs(round(self.t_sim / QOI_DT) * QOI_DT - self.t_sim) > 1e-9:
             raise ConfigError(f"t_sim must be a multiple of {QOI_DT} and >= 1, got {self.t_sim}")
-        if self.phase_window < 0:
-            raise ConfigError("phase_window must be >= 0")
+        if self.spin_up_t_min > self.spin_up_t_max:
+            raise ConfigError(f"spin_up_t_min {self.spin_up_t_min} > spin_up_t_max "
+                              f"{self.spin_up_t_max}")
 
     @property
     def n_step(self) -> int:
