@@ -65,9 +65,9 @@ def test_gradient_matches_finite_difference(small_cfg, warm_state):
 def test_second_call_does_not_recompile(small_cfg, warm_state):
     traj = jitted_trajectory(small_cfg)
     traj(warm_state, jnp.zeros(3, jnp.float32), jnp.float32(110.0))
-    before = traj._cache_size()
+    before = traj.__wrapped__._cache_size()
     traj(warm_state, jnp.full((3,), 0.4, jnp.float32), jnp.float32(130.0))
-    assert traj._cache_size() == before
+    assert traj.__wrapped__._cache_size() == before
 
 
 def test_channel_geometry_runs_with_parabolic_inflow():
@@ -98,3 +98,28 @@ def test_advance_matches_interval_and_steps(small_cfg, warm_state):
     np.testing.assert_allclose(2 * float(info.force[0]), float(sample.cd), rtol=1e-5)
     np.testing.assert_allclose(np.asarray(info.force), np.asarray(last.force), rtol=1e-4,
                                atol=1e-5)
+
+
+def test_public_entry_points_refuse_concrete_bad_inputs(small_cfg):
+    import pytest
+
+    from jaxfml.cfd import ConfigError
+
+    state = initial_state(small_cfg)
+    re = jnp.float32(120.0)
+    for fn in (make_step(small_cfg), make_interval(small_cfg)):
+        with pytest.raises(ConfigError, match=r"\|u\| <= 1"):
+            fn(state, 1.5, re)
+        with pytest.raises(ConfigError, match="NaN"):
+            fn(state, jnp.float32(jnp.nan), re)
+        with pytest.raises(ConfigError, match="> 0"):
+            fn(state, 0.5, -5.0)
+    with pytest.raises(ConfigError, match="outside"):
+        make_advance(small_cfg)(state, 0.5, 1e4, 2)
+    with pytest.raises(ConfigError, match=r"\|u\| <= 1"):
+        make_trajectory(small_cfg)(state, jnp.asarray([0.0, 1.2]), re)
+    with pytest.raises(ConfigError, match=r"\|u\| <= 1"):
+        jitted_trajectory(small_cfg)(state, jnp.asarray([0.0, -1.2]), re)
+    # Traced values pass through (the caller checks them): jit of a good call still runs.
+    _, sample = jax.jit(make_interval(small_cfg))(state, jnp.float32(0.5), re)
+    assert np.isfinite(float(sample.cd))

@@ -1,10 +1,11 @@
 """CFD stage: immersed-boundary Navier-Stokes for a cylinder with two synthetic jets."""
 
-from jaxfml.cfd.config import QOI_DT, ConfigError, CylinderConfig
+from jaxfml.cfd.config import QOI_DT, ConfigError, CylinderConfig, check_control, check_re
 from jaxfml.cfd.solver import (
     FlowState,
     Sample,
     StepInfo,
+    check_inputs,
     initial_state,
     make_advance,
     make_grid,
@@ -14,5 +15,5 @@ from jaxfml.cfd.solver import (
 )
 
 __all__ = ["QOI_DT", "ConfigError", "CylinderConfig", "FlowState", "Sample", "StepInfo",
-           "initial_state", "make_advance", "make_grid", "make_interval", "make_step",
-           "make_trajectory"]
+           "check_control", "check_inputs", "check_re", "initial_state", "make_advance",
+           "make_grid", "make_interval", "make_step", "make_trajectory"]

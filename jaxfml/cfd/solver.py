@@ -35,7 +35,7 @@ import numpy as np
 from jax_cfd.base import grids
 
 from jaxfml.cfd import body as body_lib
-from jaxfml.cfd.config import CylinderConfig
+from jaxfml.cfd.config import CylinderConfig, check_control, check_re
 from jaxfml.cfd.poisson import make_neumann_solver
 
 OUTFLOW_SPEED = 1.0
@@ -225,6 +225,17 @@ def _make_ops(cfg: CylinderConfig) -> _Ops:
     return _Ops(rhs, divergence, grad)
 
 
+def check_inputs(cfg: CylinderConfig, control, re) -> None:
+    """Checks the control (finite, |u| <= 1) and Re (in the config's range) where they are
+    concrete values. Under a caller's ``jit``, ``vmap`` or ``grad`` they are tracers and are
+    the caller's to check (with :func:`jaxfml.cfd.check_control` and
+    :func:`jaxfml.cfd.check_re` on the concrete values before the transformation)."""
+    if not isinstance(control, jax.core.Tracer):
+        check_control(control)
+    if not isinstance(re, jax.core.Tracer):
+        check_re(re, cfg)
+
+
 def make_step(cfg: CylinderConfig, diagnostics: bool = True) -> Callable:
     """Returns ``step(state, control, re) -> (state, StepInfo)`` advancing one dt.
 
@@ -246,6 +257,7 @@ def make_step(cfg: CylinderConfig, diagnostics: bool = True) -> Callable:
     last_col = np.arange(nx) == nx - 1
 
     def step(state: FlowState, control, re):
+        check_inputs(cfg, control, re)
         nu = 1.0 / re
         u0, v0, p = state.u.data, state.v.data, state.p.data
         ru, rv = ops.rhs(u0, v0, nu)
@@ -291,6 +303,7 @@ def make_advance(cfg: CylinderConfig) -> Callable:
     def advance(state, control, re, n: int):
         if n < 1:
             raise ValueError(f"advance needs n >= 1 steps, got {n}")
+        check_inputs(cfg, control, re)
         state, _ = jax.lax.scan(lambda s, _: (light(s, control, re), None), state, None,
                                 length=n - 1)
         return full(state, control, re)
@@ -309,6 +322,7 @@ def make_interval(cfg: CylinderConfig) -> Callable:
     advance = make_advance(cfg)
 
     def interval(state, control, re):
+        check_inputs(cfg, control, re)
         state, info = advance(state, control, re, cfg.substeps)
         finite = jnp.all(jnp.isfinite(state.u.data)) & jnp.all(jnp.isfinite(state.v.data))
         return state, Sample(2.0 * info.force[0], 2.0 * info.force[1], info.max_div,
@@ -323,6 +337,7 @@ def make_trajectory(cfg: CylinderConfig) -> Callable:
     interval = make_interval(cfg)
 
     def trajectory(state, controls, re):
+        check_inputs(cfg, controls, re)
         return jax.lax.scan(lambda s, c: interval(s, c, re), state, controls)
 
     return trajectory
@@ -331,8 +346,16 @@ def make_trajectory(cfg: CylinderConfig) -> Callable:
 @functools.lru_cache(maxsize=None)
 def jitted_trajectory(cfg: CylinderConfig, batched: bool = False) -> Callable:
     """Cached ``jit`` of :func:`make_trajectory` (``vmap``-ed over a leading axis if
-    ``batched``), so repeated calls with one config compile once."""
+    ``batched``), so repeated calls with one config compile once; concrete controls and Re
+    are checked before the call (:func:`check_inputs`)."""
     fn = make_trajectory(cfg)
     if batched:
         fn = jax.vmap(fn)
-    return jax.jit(fn)
+    jitted = jax.jit(fn)
+
+    @functools.wraps(jitted)
+    def checked(state, controls, re):
+        check_inputs(cfg, controls, re)
+        return jitted(state, controls, re)
+
+    return checked
