@@ -235,7 +235,25 @@ def test_gym_wrapper_follows_the_api(surrogate):
     for _ in range(199):
         *_, truncated, _ = env.step(env.action_space.sample())
     assert truncated
+    with pytest.raises(RuntimeError, match="reset"):  # no stepping past truncation
+        env.step(np.array([0.0], np.float32))
+    obs_again, _ = env.reset(seed=1)
     with pytest.raises(ValueError, match="finite"):
         env.step(np.array([np.nan]))
-    obs_again, _ = env.reset(seed=1)
+    for bad in (np.zeros((1, 1)), "0.5", True, np.array([True]), [0.1, 0.2]):
+        with pytest.raises(ValueError, match="one number"):
+            env.step(bad)
+    with pytest.raises(ValueError, match="NaN"):
+        SurrogateGymEnv(model, p.fml_params, p.norm, np.full((1, 60, 2), np.nan))
+    with pytest.raises(ValueError, match="histories must be"):
+        SurrogateGymEnv(model, p.fml_params, p.norm, np.ones((1, 10, 2)))
     np.testing.assert_array_equal(obs_again, obs)
+
+
+def test_gym_wrapper_passes_gymnasiums_checker(surrogate):
+    checker = pytest.importorskip("gymnasium.utils.env_checker")
+    from jaxfml.control.gym import SurrogateGymEnv
+
+    model, p = surrogate
+    checker.check_env(SurrogateGymEnv(model, p.fml_params, p.norm, p.histories),
+                      skip_render_check=True)
