@@ -77,6 +77,32 @@ def test_checkpoint_refuses_mismatch_and_resumes(tiny_run, tmp_path):
     assert np.isfinite(resumed["final_val_loss"])
 
 
+def test_history_survives_a_kill_between_checkpoint_and_history(tiny_run, tmp_path,
+                                                               monkeypatch):
+    import jaxfml.fml.fit as fit_mod
+
+    ds = load_dataset(tiny_run / "data" / "fml1")
+    cfg, tc = presets.fml_config("tiny", "fml1"), presets.train_config("tiny", "fml1")
+    real, calls = fit_mod.atomic_write_json, []
+
+    def killed_on_second_history_write(path, obj):
+        if str(path).endswith("history.json"):
+            calls.append(path)
+            if len(calls) == 2:  # the step-2 checkpoint is on disk, its history is not
+                raise KeyboardInterrupt
+        return real(path, obj)
+
+    monkeypatch.setattr(fit_mod, "atomic_write_json", killed_on_second_history_write)
+    with pytest.raises(KeyboardInterrupt):
+        fit(ds, cfg, tc, tmp_path / "run", progress=False)
+    monkeypatch.setattr(fit_mod, "atomic_write_json", real)
+    fit(ds, cfg, tc, tmp_path / "run", progress=False)
+    history = json.loads((tmp_path / "run" / "history.json").read_text())
+    spc = tc.steps_per_call
+    assert history["step"] == list(range(spc, tc.steps + 1, spc))
+    assert len(history["train_loss"]) == len(history["step"])
+
+
 def test_ppo_mpc_and_baselines_on_the_tiny_surrogate(tiny_run):
     ev = json.loads((tiny_run / "ppo" / "fml1" / "surrogate_eval.json").read_text())
     runs, summary = ev["runs"], ev["summary"]

@@ -40,12 +40,15 @@ def manager(run_dir, max_to_keep: int = 2) -> ocp.CheckpointManager:
                                  options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep))
 
 
-def save_train_state(mgr: ocp.CheckpointManager, state, norm: Normalizer, meta: dict) -> None:
-    """Saves the full training state (for resuming) at ``state.step``."""
+def save_train_state(mgr: ocp.CheckpointManager, state, norm: Normalizer, meta: dict,
+                     history: dict) -> None:
+    """Saves the full training state (for resuming) at ``state.step``, with the loss
+    history up to that step in the same checkpoint (so the two can never disagree)."""
     tree = {"params": state.params, "opt_state": state.opt_state, "step": state.step,
             "key": state.key, "norm": _norm_dict(norm)}
     mgr.save(int(state.step), args=ocp.args.Composite(state=ocp.args.StandardSave(tree),
-                                                      meta=ocp.args.JsonSave(meta)))
+                                                      meta=ocp.args.JsonSave(meta),
+                                                      history=ocp.args.JsonSave(history)))
     mgr.wait_until_finished()
 
 
@@ -53,7 +56,7 @@ def restore_train_state(mgr: ocp.CheckpointManager, like_state, norm: Normalizer
     """Restores the latest training state; its meta must equal ``meta``.
 
     Returns:
-      (state, norm) or None when there is no checkpoint.
+      (state, norm, history) or None when there is no checkpoint.
     """
     step = mgr.latest_step()
     if step is None:
@@ -62,7 +65,8 @@ def restore_train_state(mgr: ocp.CheckpointManager, like_state, norm: Normalizer
             "step": like_state.step, "key": like_state.key, "norm": _norm_dict(norm)}
     try:
         got = mgr.restore(step, args=ocp.args.Composite(
-            state=ocp.args.StandardRestore(_abstract(like)), meta=ocp.args.JsonRestore()))
+            state=ocp.args.StandardRestore(_abstract(like)), meta=ocp.args.JsonRestore(),
+            history=ocp.args.JsonRestore()))
     except Exception as exc:
         raise CheckpointError(f"cannot restore checkpoint step {step} in {mgr.directory}: "
                               f"{exc}") from exc
@@ -71,7 +75,7 @@ def restore_train_state(mgr: ocp.CheckpointManager, like_state, norm: Normalizer
                               "model, training or data config; use a fresh run folder")
     tree = got["state"]
     state = type(like_state)(tree["params"], tree["opt_state"], tree["step"], tree["key"])
-    return state, Normalizer(**tree["norm"])
+    return state, Normalizer(**tree["norm"]), got["history"]
 
 
 def export_model(run_dir, cfg: FMLConfig, params, norm: Normalizer, info: dict) -> Path:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
@@ -41,11 +40,7 @@ def fit(data: Dataset, model_cfg: FMLConfig, cfg: TrainConfig, run_dir,
     history = {"step": [], "train_loss": [], "val_loss": [], "wall_s": []}
     restored = ck.restore_train_state(mgr, state, norm, meta)
     if restored is not None:
-        state, norm = restored
-        hist_path = run_dir / "history.json"
-        if hist_path.exists():
-            history = {k: v for k, v in json.loads(hist_path.read_text()).items()
-                       if k in history}
+        state, norm, history = restored
     atomic_write_json(run_dir / "run.json", meta)
     bar = tqdm(total=cfg.steps, initial=int(state.step), unit="step", disable=not progress,
                desc=f"train n_M={model_cfg.n_m}")
@@ -57,11 +52,12 @@ def fit(data: Dataset, model_cfg: FMLConfig, cfg: TrainConfig, run_dir,
         history["train_loss"].append(float(np.mean(np.asarray(losses))))
         history["val_loss"].append(val_loss)
         history["wall_s"].append(time.perf_counter() - t0)
-        ck.save_train_state(mgr, state, norm, meta)
+        ck.save_train_state(mgr, state, norm, meta, history)
         atomic_write_json(run_dir / "history.json", history)
         bar.update(cfg.steps_per_call)
         bar.set_postfix(train=f"{history['train_loss'][-1]:.2e}", val=f"{val_loss:.2e}")
     bar.close()
+    atomic_write_json(run_dir / "history.json", history)  # also after a resume at the end
     summary = {"steps": int(state.step), "final_train_loss": history["train_loss"][-1],
                "final_val_loss": history["val_loss"][-1], "n_train": len(train.re),
                "n_val": len(val.re), "val_index": np.asarray(val.index).tolist(),
