@@ -3,7 +3,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxfml.cfd import CylinderConfig, Sample
+from jaxfml.cfd import ConfigError, CylinderConfig, Sample
 from jaxfml.cfd.developed import (
     DivergenceError,
     StateFileError,
@@ -102,3 +102,18 @@ def test_repeated_re_spins_up_once(small_cfg, tmp_path, monkeypatch):
     assert seen == [[110.0, 125.0]]
     assert state.u.data.shape[0] == 4 and len(hist) == 4
     np.testing.assert_array_equal(np.asarray(state.u.data[0]), np.asarray(state.u.data[3]))
+
+
+def test_spin_up_settings_are_part_of_the_cache_key(small_cfg, tmp_path):
+    """Two callers with different spin-up lengths never share (or depend on the order of)
+    a cached state, and no spin-up runs past t_max."""
+    kw = dict(cache_dir=tmp_path, progress=False, t_min=0.0, chunk_time=1.0)
+    _, short, _ = developed_states(small_cfg, [110.0], t_max=0.4, **kw)
+    _, longer, _ = developed_states(small_cfg, [110.0], t_max=1.0, **kw)
+    assert short[0].shape == (4, 2) and longer[0].shape == (10, 2)
+    np.testing.assert_array_equal(longer[0][:4], short[0])  # the same start, run further
+    _, again, _ = developed_states(small_cfg, [110.0], t_max=0.4, **kw)
+    np.testing.assert_array_equal(again[0], short[0])
+    assert len(list(tmp_path.glob("developed_*.npz"))) == 2
+    with pytest.raises(ConfigError, match="t_min <= t_max"):
+        developed_states(small_cfg, [110.0], t_min=5.0, t_max=1.0, cache_dir=tmp_path)

@@ -1,6 +1,7 @@
 """Developed shedding states: sudden start, run until stationary, save, reuse.
 
-A developed state is keyed by the solver config and the Reynolds number and stored as an
+A developed state is keyed by the solver config, the spin-up settings
+(:class:`SpinUpConfig`) and the Reynolds number, and stored as an
 ``.npz`` (flow arrays plus a JSON ``meta`` record with the config, Re, the package version
 and the C_D / C_L history of the spin-up). Spin-up runs in chunks; after each healthy
 chunk the batch is checkpointed atomically, so an interrupted run resumes where it stopped
@@ -9,8 +10,10 @@ and a diverging run keeps the last good state on disk.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
+import math
 from pathlib import Path
 
 import jax
@@ -20,7 +23,7 @@ from tqdm.auto import tqdm
 
 import jaxfml
 from jaxfml.cfd import diagnostics
-from jaxfml.cfd.config import QOI_DT, CylinderConfig, check_re
+from jaxfml.cfd.config import QOI_DT, ConfigError, CylinderConfig, check_re
 from jaxfml.cfd.solver import FlowState, Sample, initial_state, jitted_trajectory
 from jaxfml.io import atomic_save_npz
 
@@ -40,6 +43,38 @@ class DivergenceError(RuntimeError):
         super().__init__(message + (f"; last good state kept at {saved}" if saved else ""))
         self.time = time
         self.saved = saved
+
+
+@dataclasses.dataclass(frozen=True)
+class SpinUpConfig:
+    """How a sudden start is run to developed shedding (part of the cache key, so two
+    callers with different settings never share, or depend on the order of, a state).
+
+    Attributes:
+      t_min: never stop before this time.
+      t_max: stop here even if not developed.
+      chunk_time: simulated time per jitted call between checks and checkpoints (the last
+        chunk is shortened so that no run goes past ``t_max``).
+      n_periods, tol: the developed test (:func:`diagnostics.is_developed`).
+    """
+
+    t_min: float = 60.0
+    t_max: float = 400.0
+    chunk_time: float = 10.0
+    n_periods: int = 5
+    tol: float = 0.01
+
+    def __post_init__(self):
+        times = (self.t_min, self.t_max, self.chunk_time, self.tol)
+        if not all(math.isfinite(x) for x in times) or min(times) < 0:
+            raise ConfigError(f"spin-up times and tolerance must be finite and >= 0: {self}")
+        if self.t_min > self.t_max or self.chunk_time < QOI_DT - 1e-9 or self.n_periods < 1:
+            raise ConfigError(f"need t_min <= t_max, chunk_time >= {QOI_DT}, n_periods >= 1: "
+                              f"{self}")
+
+    def key(self) -> str:
+        blob = json.dumps(dataclasses.asdict(self), sort_keys=True).encode()
+        return hashlib.sha256(blob).hexdigest()[:8]
 
 
 class StateFileError(ValueError):
@@ -151,24 +186,26 @@ def spin_up(cfg: CylinderConfig, re, *, t_min: float = 60.0, t_max: float = 400.
       DivergenceError: naming the interval where the run broke; the checkpoint keeps the
         last good chunk.
     """
+    SpinUpConfig(t_min, t_max, chunk_time, n_periods, tol)  # validates the settings
     re = np.atleast_1d(np.asarray(re, float))
     check_re(re, cfg)
     traj = jitted_trajectory(cfg, batched=True)
     n_chunk = int(round(chunk_time / QOI_DT))
+    n_max = int(round(t_max / QOI_DT))
     state, history = None, np.zeros((len(re), 0, 2), np.float32)
     if checkpoint is not None and Path(checkpoint).exists():
         state, _, history, _ = load_state(checkpoint, cfg, re)
     if state is None:
         state = _batched_initial(cfg, len(re))
     re_j = jnp.asarray(re, jnp.float32)
-    controls = jnp.zeros((len(re), n_chunk), jnp.float32)
     developed = np.zeros(len(re), bool)
     max_cfl, max_div = np.zeros(len(re)), np.zeros(len(re))
     bar = tqdm(total=t_max, initial=history.shape[1] * QOI_DT, unit="t", disable=not progress,
                desc=f"spin-up Re={np.array2string(re, precision=1)}")
-    while history.shape[1] * QOI_DT < t_max - 1e-6:
+    while history.shape[1] < n_max:
         t0 = np.asarray(state.time)
-        new_state, samples = traj(state, controls, re_j)
+        n = min(n_chunk, n_max - history.shape[1])
+        new_state, samples = traj(state, jnp.zeros((len(re), n), jnp.float32), re_j)
         try:
             check_health(samples, t0)
         except DivergenceError as err:
@@ -180,7 +217,7 @@ def spin_up(cfg: CylinderConfig, re, *, t_min: float = 60.0, t_max: float = 400.
         max_div = np.maximum(max_div, np.asarray(samples.max_div).max(axis=1))
         history = np.concatenate(
             [history, np.stack([np.asarray(samples.cd), np.asarray(samples.cl)], -1)], axis=1)
-        bar.update(n_chunk * QOI_DT)
+        bar.update(n * QOI_DT)
         developed = np.array([diagnostics.is_developed(h[:, 0], h[:, 1], QOI_DT, n_periods, tol)
                               for h in history])
         if checkpoint is not None:
@@ -193,25 +230,32 @@ def spin_up(cfg: CylinderConfig, re, *, t_min: float = 60.0, t_max: float = 400.
     return state, history, developed
 
 
-def cache_path(cache_dir, cfg: CylinderConfig, re: float) -> Path:
-    return Path(cache_dir) / f"developed_{cfg.key()}_re{float(re):.3f}.npz"
+def cache_path(cache_dir, cfg: CylinderConfig, re: float,
+               spin: SpinUpConfig = SpinUpConfig()) -> Path:
+    return Path(cache_dir) / f"developed_{cfg.key()}_{spin.key()}_re{float(re):.3f}.npz"
 
 
 def developed_states(cfg: CylinderConfig, re, cache_dir="runs/cache", progress=True, **kw):
     """Developed states for [B] Reynolds numbers, loaded from ``cache_dir`` or spun up
     (the missing ones together, vmapped) and saved there.
 
+    Args:
+      kw: spin-up settings (the fields of :class:`SpinUpConfig`); they are part of the
+        cache key.
+
     Returns:
       (state [B, ...], history list of [T_b, 2] arrays, developed [B]).
     """
+    spin = SpinUpConfig(**kw)
+    kw = dataclasses.asdict(spin)
     re = np.atleast_1d(np.asarray(re, float))
     check_re(re, cfg)
-    paths = [cache_path(cache_dir, cfg, r) for r in re]
+    paths = [cache_path(cache_dir, cfg, r, spin) for r in re]
     missing = list({p: i for i, p in reversed(list(enumerate(paths))) if not p.exists()}
                    .values())  # one spin-up per distinct Re
     if missing:
         tag = hashlib.sha256(np.asarray(re[missing], np.float64).tobytes()).hexdigest()[:8]
-        partial = Path(cache_dir) / f"spinup_{cfg.key()}_{tag}.npz"
+        partial = Path(cache_dir) / f"spinup_{cfg.key()}_{spin.key()}_{tag}.npz"
         st, hist, dev = spin_up(cfg, re[missing], checkpoint=partial, progress=progress, **kw)
         for j, i in enumerate(missing):
             one = jax.tree_util.tree_map(lambda x, j=j: x[j:j + 1], st)
