@@ -166,13 +166,14 @@ def validation_cases(preset: str, model: str):
 
 
 def ppo_config(preset: str):
-    """PPO sizes: the paper's 5,000 episodes (10^6 samples) for ``paper``."""
+    """PPO sizes: the paper's 5,000 episodes (10^6 samples) for ``quick`` and ``paper``,
+    four seeds trained at once (the best by surrogate score is kept)."""
     from jaxfml.control.ppo import PPOConfig
 
     _check(preset, "fml1")
     return {"tiny": PPOConfig(n_envs=2, episodes=4, minibatches=2, hidden=(32, 32), seeds=2),
-            "quick": PPOConfig(n_envs=50, episodes=1000),
-            "paper": PPOConfig(n_envs=50, episodes=5000)}[preset]
+            "quick": PPOConfig(n_envs=50, episodes=5000, seeds=4),
+            "paper": PPOConfig(n_envs=50, episodes=5000, seeds=4)}[preset]
 
 
 def mpc_config(preset: str):

@@ -5,6 +5,8 @@ import pytest
 
 from jaxfml.cfd import CylinderConfig, initial_state
 from jaxfml.cfd.solver import jitted_trajectory
+from jaxfml.control.env import SurrogateParams
+from jaxfml.fml.model import FMLConfig, Normalizer, make_model
 
 jax.config.update("jax_numpy_rank_promotion", "raise")
 
@@ -23,3 +25,16 @@ def warm_state(small_cfg):
     state, samples = traj(initial_state(small_cfg, perturb=0.3), jnp.zeros(80), 100.0)
     assert bool(np.all(samples.finite))
     return state
+
+
+@pytest.fixture(scope="session")
+def surrogate():
+    """A random but fixed G with n_M = 3 and plausible scalings; histories of a sine wake."""
+    model = make_model(FMLConfig(n_m=3, hidden=(16, 16)))
+    params = model.init(jax.random.PRNGKey(0))
+    norm = Normalizer(jnp.asarray([1.4, 0.0]), jnp.asarray([0.05, 0.7]), jnp.float32(0.0),
+                      jnp.float32(0.58), jnp.asarray([0.01, 0.3]))
+    t = 0.1 * np.arange(300)
+    hist = np.stack([1.4 + 0.03 * np.sin(2 * np.pi * 0.42 * t), 0.7 * np.sin(2 * np.pi * 0.21 * t)],
+                    -1)[None].astype(np.float32)
+    return model, SurrogateParams(params, norm, jnp.asarray(hist))

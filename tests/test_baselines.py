@@ -1,4 +1,3 @@
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -6,9 +5,8 @@ import pytest
 from jaxfml.cfd import ConfigError
 from jaxfml.control import baselines
 from jaxfml.control.controllers import make_set
-from jaxfml.control.env import EnvState, SurrogateParams, make_surrogate_env
+from jaxfml.control.env import EnvState, make_surrogate_env
 from jaxfml.control.evaluate import episode_starts, make_episode, run_episodes, zero_cd
-from jaxfml.fml.model import FMLConfig, Normalizer, make_model
 
 
 def _state(cl_prev, cl, u_prev):
@@ -40,18 +38,6 @@ def test_sweep_grids():
     assert p.shape == (25, 2) and np.all(p[:, 1] == 0.0)
     pd = baselines.grid("lift_pd")
     assert pd.shape == (625, 2) and {0.0, -1.5, 1.5} <= set(pd[:, 1].tolist())
-
-
-@pytest.fixture(scope="module")
-def surrogate():
-    model = make_model(FMLConfig(n_m=3, hidden=(16, 16)))
-    params = model.init(jax.random.PRNGKey(0))
-    norm = Normalizer(jnp.asarray([1.4, 0.0]), jnp.asarray([0.05, 0.7]), jnp.float32(0.0),
-                      jnp.float32(0.58), jnp.asarray([0.01, 0.3]))
-    t = 0.1 * np.arange(300)
-    hist = np.stack([1.4 + 0.03 * np.sin(2 * np.pi * 0.42 * t),
-                     0.7 * np.sin(2 * np.pi * 0.21 * t)], -1)[None].astype(np.float32)
-    return model, SurrogateParams(params, norm, jnp.asarray(hist))
 
 
 def test_sweep_picks_the_setting_with_the_largest_predicted_reduction(surrogate):

@@ -7,27 +7,12 @@ from jaxfml.cfd import ConfigError
 from jaxfml.control.cost import WINDOW, cost
 from jaxfml.control.env import (
     EPISODE,
-    SurrogateParams,
     check_history,
     make_surrogate_env,
     observe,
     smooth,
 )
 from jaxfml.control.mpc import MPCConfig, make_mpc
-from jaxfml.fml.model import FMLConfig, Normalizer, make_model
-
-
-@pytest.fixture(scope="module")
-def surrogate():
-    """A random but fixed G with n_M = 3 and plausible scalings; histories of a sine wake."""
-    model = make_model(FMLConfig(n_m=3, hidden=(16, 16)))
-    params = model.init(jax.random.PRNGKey(0))
-    norm = Normalizer(jnp.asarray([1.4, 0.0]), jnp.asarray([0.05, 0.7]), jnp.float32(0.0),
-                      jnp.float32(0.58), jnp.asarray([0.01, 0.3]))
-    t = 0.1 * np.arange(300)
-    hist = np.stack([1.4 + 0.03 * np.sin(2 * np.pi * 0.42 * t), 0.7 * np.sin(2 * np.pi * 0.21 * t)],
-                    -1)[None].astype(np.float32)
-    return model, SurrogateParams(params, norm, jnp.asarray(hist))
 
 
 def test_cost_matches_numpy():
@@ -86,20 +71,15 @@ def test_mpc_lowers_predicted_cost_within_bounds_and_compiles_once(surrogate):
     assert mpc._cache_size() == size
 
 
-def _small_mpc_problem():
-    """The ``surrogate`` fixture's G and a window of its sine wake (J is not convex in z)."""
-    model = make_model(FMLConfig(n_m=3, hidden=(16, 16)))
-    params = model.init(jax.random.PRNGKey(0))
-    norm = Normalizer(jnp.asarray([1.4, 0.0]), jnp.asarray([0.05, 0.7]), jnp.float32(0.0),
-                      jnp.float32(0.58), jnp.asarray([0.01, 0.3]))
-    t = 0.1 * np.arange(250, 300)
-    v = np.stack([1.4 + 0.03 * np.sin(2 * np.pi * 0.42 * t), 0.7 * np.sin(2 * np.pi * 0.21 * t)],
-                 -1)
-    return model, params, norm, jnp.asarray(v, jnp.float32), jnp.zeros(3)
+def _small_mpc_problem(surrogate):
+    """The ``surrogate`` fixture's G and the last 50 samples of its sine wake (J is not
+    convex in z there)."""
+    model, p = surrogate
+    return model, p.fml_params, p.norm, p.histories[0, -WINDOW:], jnp.zeros(3)
 
 
-def test_mpc_early_stop():
-    model, params, norm, v, u_past = _small_mpc_problem()
+def test_mpc_early_stop(surrogate):
+    model, params, norm, v, u_past = _small_mpc_problem(surrogate)
     mpc = jax.jit(make_mpc(model, MPCConfig(iters=200, lr=0.05, tol=1e-3)))
     *_, info = mpc(params, norm, v, u_past, jnp.zeros(20))
     assert 1 <= int(info.iterations) < 200
@@ -126,10 +106,10 @@ def _reference_iterates(model, params, norm, v, u_past, cfg, plan):
     return out
 
 
-def test_mpc_without_tolerance_runs_every_iteration_and_applies_the_best_plan():
+def test_mpc_without_tolerance_runs_every_iteration_and_applies_the_best_plan(surrogate):
     # A step size this large makes J go up and down; tol = 0 must still run all 25
     # iterations, and the applied control must be the best iterate's, not the last one's.
-    model, params, norm, v, u_past = _small_mpc_problem()
+    model, params, norm, v, u_past = _small_mpc_problem(surrogate)
     cfg = MPCConfig(iters=25, lr=1.0)
     plan = jnp.zeros(20)
     u, shifted, info = jax.jit(make_mpc(model, cfg))(params, norm, v, u_past, plan)
@@ -147,7 +127,7 @@ def test_mpc_without_tolerance_runs_every_iteration_and_applies_the_best_plan():
     assert float(info.cost_after) <= float(info.cost_before)
 
 
-def test_mpc_evaluates_the_rollout_once_per_iteration(monkeypatch):
+def test_mpc_evaluates_the_rollout_once_per_iteration(surrogate, monkeypatch):
     import jaxfml.control.mpc as mpc_mod
 
     calls = []
@@ -163,7 +143,7 @@ def test_mpc_evaluates_the_rollout_once_per_iteration(monkeypatch):
         return rollout
 
     monkeypatch.setattr(mpc_mod, "make_rollout", counting)
-    model, params, norm, v, u_past = _small_mpc_problem()
+    model, params, norm, v, u_past = _small_mpc_problem(surrogate)
     jax.make_jaxpr(mpc_mod.make_mpc(model, MPCConfig(iters=10)))(params, norm, v, u_past,
                                                                  jnp.zeros(20))
     # One rollout in the loop body (value and gradient together), one for the last iterate.
