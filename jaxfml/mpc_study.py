@@ -22,7 +22,7 @@ from jaxfml.control import baselines
 from jaxfml.control.controllers import make_set, mpc_controller
 from jaxfml.control.env import SurrogateParams, make_surrogate_env
 from jaxfml.control.evaluate import episode_starts, pick_baselines, surrogate_comparison
-from jaxfml.control.mpc import MPCConfig
+from jaxfml.control.mpc import PAPER, MPCConfig
 from jaxfml.io import atomic_write_json, atomic_write_text
 
 VARIANTS = {
@@ -33,21 +33,27 @@ VARIANTS = {
     "summed": dict(mode="summed"),
     "h47": dict(horizon=47),
     "h47_summed": dict(horizon=47, mode="summed"),
-    "rate0.05": dict(rate=0.05),
+    "rate0.05": dict(rate=0.05),  # the default, jaxfml.control.mpc.DEFAULT
     "rate0.1": dict(rate=0.1),
     "rate0.2": dict(rate=0.2),
     "summed_rate0.1": dict(mode="summed", rate=0.1),
 }
-"""MPC variants of the study (``paper`` is the paper's: terminal J(t_n + 2.0), 40 Adam
-iterations at lr 0.1); h47 is one shedding period at Re 300 (St 0.215)."""
+"""MPC variants of the study, as changes to the paper's formulation
+(:data:`jaxfml.control.mpc.PAPER`: terminal J(t_n + 2.0), 40 Adam iterations at lr 0.1, no
+penalty); h47 is one shedding period at Re 300 (St 0.215)."""
 
 COLUMNS = ("run", "MPC settings", "surrogate reduction", "surrogate saturated",
            "CFD reduction", "vs best baseline (CFD)", "CFD mean abs u", "CFD saturated",
            "controller p50 / p99")
 
 
+def variant(kw: dict) -> MPCConfig:
+    """The MPC config of a variant: the paper's with ``kw`` changed."""
+    return dataclasses.replace(PAPER, **kw)
+
+
 def _settings(kw: dict) -> str:
-    cfg = MPCConfig(**kw)
+    cfg = variant(kw)
     return (f"{cfg.mode}, n_P {cfg.horizon}, {cfg.iters} it, lr {cfg.lr:g}"
             + (f", rate {cfg.rate:g}" if cfg.rate else ""))
 
@@ -78,7 +84,7 @@ def mpc_study(model, fml_params, norm, histories, cfd, re: float, out, variants=
     settings = {f: sweep[f]["best"] for f in baselines.FAMILIES}
     ctrls = make_set(baselines.FAMILIES, baseline_settings=settings)
     for name, kw in variants.items():
-        ctrls[f"mpc_{name}"] = (*mpc_controller(model, MPCConfig(**kw)), (fml_params, norm))
+        ctrls[f"mpc_{name}"] = (*mpc_controller(model, variant(kw)), (fml_params, norm))
     surr = surrogate_comparison(env, env_params, states, ctrls)
     cfd_rows = {}
     if cfd_runs:
@@ -96,7 +102,7 @@ def mpc_study(model, fml_params, norm, histories, cfd, re: float, out, variants=
         rows.append({
             "run": name,
             "settings": (_settings(kw) if kw is not None else f"{settings[name]}"),
-            "mpc": None if kw is None else dataclasses.asdict(MPCConfig(**kw)),
+            "mpc": None if kw is None else dataclasses.asdict(variant(kw)),
             "surrogate_reduction_pct": surr[name]["reduction_pct"],
             "surrogate_saturated": surr[name]["u_saturated"],
             "cfd_reduction_pct": c.get("drag_reduction_pct"),

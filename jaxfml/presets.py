@@ -177,10 +177,13 @@ def ppo_config(preset: str):
 
 
 def mpc_config(preset: str):
-    from jaxfml.control.mpc import MPCConfig
+    """MPC settings: the measured default (``jaxfml.control.mpc.DEFAULT``) for ``quick``,
+    the paper's formulation for ``paper``, five iterations for ``tiny``."""
+    from jaxfml.control.mpc import DEFAULT, PAPER
 
     _check(preset, "fml1")
-    return MPCConfig(iters=5) if preset == "tiny" else MPCConfig()
+    return {"tiny": dataclasses.replace(DEFAULT, iters=5), "quick": DEFAULT,
+            "paper": PAPER}[preset]
 
 
 def control_reynolds(preset: str, model: str) -> tuple[float, ...]:

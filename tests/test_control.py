@@ -110,7 +110,7 @@ def test_mpc_without_tolerance_runs_every_iteration_and_applies_the_best_plan(su
     # A step size this large makes J go up and down; tol = 0 must still run all 25
     # iterations, and the applied control must be the best iterate's, not the last one's.
     model, params, norm, v, u_past = _small_mpc_problem(surrogate)
-    cfg = MPCConfig(iters=25, lr=1.0)
+    cfg = MPCConfig(iters=25, lr=1.0, rate=0.0)
     plan = jnp.zeros(20)
     u, shifted, info = jax.jit(make_mpc(model, cfg))(params, norm, v, u_past, plan)
     ref = _reference_iterates(model, params, norm, v, u_past, cfg, plan)

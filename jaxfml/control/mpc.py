@@ -48,7 +48,8 @@ class MPCConfig:
       w_lift: w_L in J.
       mode: ``"terminal"`` (the paper's J(t_n + T_P)) or ``"summed"`` (mean J over the
         horizon).
-      rate: weight of the control-rate penalty mean((u_k - u_{k-1})^2) (0: none).
+      rate: weight of the control-rate penalty mean((u_k - u_{k-1})^2) (0: none, as in
+        the paper).
     """
 
     horizon: int = 20
@@ -57,7 +58,7 @@ class MPCConfig:
     tol: float = 0.0
     w_lift: float = W_LIFT
     mode: str = "terminal"
-    rate: float = 0.0
+    rate: float = 0.05
 
     def __post_init__(self):
         if not (1 <= self.horizon <= 200):
@@ -77,9 +78,11 @@ class MPCInfo(NamedTuple):
     iterations: jnp.ndarray
 
 
-PAPER = MPCConfig()
-"""The paper's formulation: terminal cost over T_P = 2.0."""
-DEFAULT = PAPER
+PAPER = MPCConfig(rate=0.0)
+"""The paper's formulation: terminal cost J(t_n + 2.0), no control penalty."""
+DEFAULT = MPCConfig()
+"""The best formulation measured by ``jaxfml mpc-study`` (README, "What limits MPC"): the
+paper's terminal cost with a control-rate penalty of 0.05."""
 
 
 def horizon_cost(v_window, pred, mode: str, w_lift: float = W_LIFT):
