@@ -76,6 +76,13 @@ def _re_list(text: str) -> tuple[float, ...]:
     return tuple(_positive(x) for x in text.split(","))
 
 
+def _phase_list(text: str) -> tuple[float, ...]:
+    phases = tuple(_number(x) for x in text.split(","))
+    if min(phases) < 0:
+        raise argparse.ArgumentTypeError(f"phases must be >= 0, got {text!r}")
+    return phases
+
+
 
 def _simulate(args) -> None:
     import jax.numpy as jnp
@@ -331,20 +338,23 @@ def _control(args) -> None:
         _, hist, _ = developed_states(cfd, [re], cache_dir=args.cache, **spin_up)
         h = jnp.asarray(hist[0][None, -SURROGATE_HISTORY:])
         pred = compare(SurrogateParams(fml_params, norm, h), episode_starts(h, n_m))
-        table = run_comparison(cfd, re, controllers, n_m, case_folder(out, re), t_end=t_end,
-                               cache_dir=args.cache, spin_up=spin_up, info=info,
-                               surrogate={n: r["reduction_pct"] for n, r in pred.items()})
-        for name, row in table.items():
-            print(f"Re {re:g} {name:>13}: mean C_D {row['cd_mean']:.4f}  reduction "
-                  f"{row.get('drag_reduction_pct', 0.0):+.1f}%  C_L rms {row['cl_rms']:.3f}  "
-                  f"|u| {row['u_abs']:.3f}  controller {row['controller_p50_ms']:.2f} ms / "
-                  f"CFD {row['cfd_interval_ms']:.1f} ms")
-        marg = case_margins({"runs": table})
-        if "baseline_best" in marg:
-            print(f"Re {re:g} best baseline {marg['baseline_best']} "
-                  f"{marg['baseline_best_pct']:.1f}%" + "".join(
-                      f"; {n} {marg[n + '_margin_pts']:+.1f} pts" for n in ("ppo", "mpc")
-                      if n + "_margin_pts" in marg))
+        for phase in args.phases:
+            table = run_comparison(cfd, re, controllers, n_m, case_folder(out, re, phase),
+                                   t_end=t_end, cache_dir=args.cache, spin_up=spin_up,
+                                   info=info, phase=phase,
+                                   surrogate={n: r["reduction_pct"] for n, r in pred.items()})
+            where = f"Re {re:g}" + (f" +{phase:g}" if phase else "")
+            for name, row in table.items():
+                print(f"{where} {name:>13}: mean C_D {row['cd_mean']:.4f}  reduction "
+                      f"{row.get('drag_reduction_pct', 0.0):+.1f}%  C_L rms "
+                      f"{row['cl_rms']:.3f}  |u| {row['u_abs']:.3f}  controller "
+                      f"{row['controller_p50_ms']:.2f} ms / CFD {row['cfd_interval_ms']:.1f} ms")
+            marg = case_margins({"runs": table})
+            if "baseline_best" in marg:
+                print(f"{where} best baseline {marg['baseline_best']} "
+                      f"{marg['baseline_best_pct']:.1f}%" + "".join(
+                          f"; {n} {marg[n + '_margin_pts']:+.1f} pts" for n in ("ppo", "mpc")
+                          if n + "_margin_pts" in marg))
     report = write_report(out, f"Closed loop: {args.model}, preset {args.preset}")
     print(f"wrote {report}")
 
@@ -402,6 +412,7 @@ def _demo(args) -> None:
         argv += ["--re", str(args.re)]
     if args.t_end is not None:
         argv += ["--t-end", str(args.t_end)]
+    argv += ["--phases", ",".join(f"{p:g}" for p in args.phases)]
     main(argv)
 
 
@@ -501,6 +512,9 @@ def main(argv=None) -> None:
                                 f"{DEFAULT_CONTROLLERS['fml1']} (fml1), "
                                 f"{DEFAULT_CONTROLLERS['fml2']} (fml2)")
             p.add_argument("--t-end", type=_closed_loop_time, default=None)
+            p.add_argument("--phases", type=_phase_list, default=(0.0,), metavar="T,T,...",
+                           help="start each comparison this long after the developed state "
+                                "(other shedding phases; default 0)")
             p.add_argument("--fml-dir", default=None)
             p.add_argument("--ppo-dir", default=None)
         if name == "mpc-study":
@@ -533,6 +547,9 @@ def main(argv=None) -> None:
     p.add_argument("--assets", default=None, help="folder with manifest.json (default: shipped)")
     p.add_argument("--controllers", default=DEFAULT_CONTROLLERS["fml1"],
                    metavar="NAME,NAME,...", help="closed-loop runs beside the baseline")
+    p.add_argument("--phases", type=_phase_list, default=(0.0,), metavar="T,T,...",
+                   help="also start this long after the developed state (mean and spread "
+                        "over the starts in the report)")
     p.add_argument("--out", default="runs/demo")
     p.add_argument("--cache", default="runs/cache")
     p.set_defaults(func=_demo)

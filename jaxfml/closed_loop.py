@@ -54,7 +54,7 @@ class LoopResult(NamedTuple):
 def run_closed_loop(cfd: CylinderConfig, re: float, controller: Callable, ctrl_params,
                     n_m: int, t_end: float = 200.0, plan0=None, snapshot_times=(),
                     cache_dir="runs/cache", progress: bool = True,
-                    spin_up: dict | None = None) -> LoopResult:
+                    spin_up: dict | None = None, phase: float = 0.0) -> LoopResult:
     """Runs the CFD for ``t_end`` from the developed state at ``re`` with ``controller``.
 
     Args:
@@ -64,12 +64,17 @@ def run_closed_loop(cfd: CylinderConfig, re: float, controller: Callable, ctrl_p
       plan0: initial controller carry (MPC warm start), or None.
       snapshot_times: times (from the developed state) at which vorticity is kept.
       spin_up: keyword arguments of the spin-up to the developed state (``t_min``, ...).
+      phase: time the flow runs on uncontrolled from the developed state before control
+        starts (another shedding phase to start from); times and histories count from the
+        start of control, and the controller's QoI history covers the uncontrolled part.
 
     Raises:
       DivergenceError: naming the interval where the flow broke.
       ConfigError: the controller answered NaN or |u| > 1 (the jets are never set to it).
     """
     check_re(re, cfd)
+    if not (np.isfinite(phase) and phase >= 0):
+        raise ConfigError(f"phase must be finite and >= 0, got {phase}")
     flow, hist, _ = developed_states(cfd, [re], cache_dir=cache_dir, progress=progress,
                                      **(spin_up or {}))
     flow = jax.tree_util.tree_map(lambda x: x[0], flow)
@@ -81,6 +86,12 @@ def run_closed_loop(cfd: CylinderConfig, re: float, controller: Callable, ctrl_p
     ctrl = jax.jit(controller).lower(ctrl_params, qoi, plan).compile()
     u_spec = jax.eval_shape(controller, ctrl_params, qoi, plan)[0]
     interval = jax.jit(make_interval(cfd)).lower(flow, u_spec, re_j).compile()
+    for _ in range(int(round(phase / QOI_DT))):
+        flow, sample = interval(flow, jnp.zeros((), u_spec.dtype), re_j)
+        check_health(jax.tree_util.tree_map(lambda x: np.asarray(x)[None], sample),
+                     float(flow.time) - QOI_DT)
+        qoi = push(qoi, jnp.stack([sample.cd, sample.cl]), jnp.zeros((), u_spec.dtype))
+    qoi = qoi._replace(t=jnp.zeros_like(qoi.t))
     n = int(round(t_end / QOI_DT))
     out = {k: np.zeros(n) for k in ("cd", "cl", "u", "controller_ms", "cfd_ms")}
     snaps, want = [], {int(round(s / QOI_DT)) for s in snapshot_times}
@@ -156,7 +167,7 @@ def load_run(path, setup: dict | None = None) -> LoopResult:
 def run_comparison(cfd: CylinderConfig, re: float, controllers: dict, n_m: int, out,
                    t_end: float = 200.0, cache_dir="runs/cache", progress: bool = True,
                    spin_up: dict | None = None, info: dict | None = None,
-                   surrogate: dict | None = None) -> dict:
+                   surrogate: dict | None = None, phase: float = 0.0) -> dict:
     """The uncontrolled baseline and each controller from the same developed state.
 
     Args:
@@ -167,6 +178,8 @@ def run_comparison(cfd: CylinderConfig, re: float, controllers: dict, n_m: int, 
         preset, ...).
       surrogate: {name: drag reduction in percent the controller's own surrogate predicts}
         (``"zero"`` for the baseline), kept in ``results.json`` beside the CFD's.
+      phase: uncontrolled time after the developed state before every run starts
+        (:func:`run_closed_loop`); part of each run's setup when it is not 0.
 
     Returns:
       {name: summary row} (see :func:`summarize`, over the last min(100, t_end / 2)).
@@ -179,7 +192,8 @@ def run_comparison(cfd: CylinderConfig, re: float, controllers: dict, n_m: int, 
     results, table = {}, {}
     for name, (ctrl, plan0, cp) in runs.items():
         setup = {"re": float(re), "t_end": float(t_end), "cfd": cfd.key(), "run": name,
-                 "n_m": int(n_m), **(info or {})}
+                 "n_m": int(n_m), **({"phase": float(phase)} if phase else {}),
+                 **(info or {})}
         path = out / f"{name}.npz"
         if path.exists():
             results[name] = load_run(path, setup)
@@ -187,10 +201,11 @@ def run_comparison(cfd: CylinderConfig, re: float, controllers: dict, n_m: int, 
             results[name] = run_closed_loop(cfd, re, ctrl, cp, n_m, t_end=t_end, plan0=plan0,
                                             snapshot_times=(t_end / 2, t_end),
                                             cache_dir=cache_dir, progress=progress,
-                                            spin_up=spin_up)
+                                            spin_up=spin_up, phase=phase)
             save_run(path, results[name], setup)
         table[name] = summarize(results[name], results["baseline"], last=last)
     atomic_write_json(out / "results.json", {"re": float(re), "t_end": float(t_end),
+                                             "phase": float(phase),
                                              "cfd": cfd.to_dict(), "runs": table,
                                              "surrogate_reduction_pct": surrogate or {},
                                              **(info or {})})

@@ -18,7 +18,7 @@ from jaxfml.closed_loop import load_run
 from jaxfml.io import atomic_write_json, atomic_write_text
 from jaxfml.plotting import plot_control_runs, plot_type2, plot_vorticity_grid
 
-COLUMNS = ("Re", "cells/D", "run", "mean C_D", "drag reduction", "vs best baseline",
+COLUMNS = ("Re", "cells/D", "start", "run", "mean C_D", "drag reduction", "vs best baseline",
            "surrogate predicted", "C_L rms", "mean abs u", "saturated",
            "FML error C_D / C_L (T = 2)", "controller p50 / p99", "CFD per interval", "ratio")
 ORDER = ("baseline", "constant", "lift_p", "lift_pd", "ppo", "mpc")
@@ -26,12 +26,15 @@ HORIZON = 20
 """Steps of the surrogate-error windows (T = 2, the MPC horizon and FML-2's check)."""
 
 
-def case_folder(root, re: float) -> Path:
-    return Path(root) / f"re{float(re):g}"
+def case_folder(root, re: float, phase: float = 0.0) -> Path:
+    """``re300`` for the developed state itself, ``re300_phase1.2`` for a start 1.2 time
+    units of uncontrolled flow later."""
+    return Path(root) / (f"re{float(re):g}" + (f"_phase{float(phase):g}" if phase else ""))
 
 
 def load_cases(root) -> list[tuple[Path, dict]]:
-    """[(folder, results.json)] of every Re under ``root``, by increasing Re."""
+    """[(folder, results.json)] of every Re and start phase under ``root``, by increasing
+    Re, then phase."""
     found = []
     for f in sorted(Path(root).glob("re*/results.json")):
         try:
@@ -40,7 +43,7 @@ def load_cases(root) -> list[tuple[Path, dict]]:
             raise ConfigError(f"cannot read {f}: {exc}") from exc
     if not found:
         raise ConfigError(f"no closed-loop results under {root} (expected re*/results.json)")
-    return sorted(found, key=lambda c: c[1]["re"])
+    return sorted(found, key=lambda c: (c[1]["re"], c[1].get("phase", 0.0)))
 
 
 def surrogate_errors(res: dict, runs: dict) -> dict:
@@ -83,7 +86,8 @@ def _row(res: dict, name: str, row: dict, err: dict | None, marg: dict) -> str:
     lat = "-" if name == "baseline" else (f"{row['controller_p50_ms']:.2f} / "
                                           f"{row['controller_p99_ms']:.2f} ms")
     ratio = "-" if name == "baseline" else f"{100 * row['latency_ratio']:.1f}%"
-    cells = [f"{res['re']:g}", str(res["cfd"]["cells_per_d"]), name, f"{row['cd_mean']:.3f}",
+    cells = [f"{res['re']:g}", str(res["cfd"]["cells_per_d"]), f"+{res.get('phase', 0.0):g}",
+             name, f"{row['cd_mean']:.3f}",
              red, vs, pred, f"{row['cl_rms']:.3f}", f"{row['u_abs']:.3f}",
              f"{100 * row['u_saturated']:.0f}%",
              "-" if not err else (f"{100 * err['cd_rel_l2']:.2f}% / "
@@ -108,7 +112,7 @@ def write_report(root, title: str = "Closed loop") -> Path:
              "same developed history (four 200-step episodes).", "",
              "| " + " | ".join(COLUMNS) + " |",
              "|" + "---|" * len(COLUMNS)]
-    panels2, summary = [], {}
+    panels2, summary, by_phase = [], {}, {}
     for folder, res in cases:
         names = sorted(res["runs"], key=lambda n: (ORDER.index(n) if n in ORDER else 9, n))
         res = {**res, "runs": {n: res["runs"][n] for n in names}}
@@ -116,6 +120,12 @@ def write_report(root, title: str = "Closed loop") -> Path:
         errs = surrogate_errors(res, runs)
         marg = case_margins(res)
         lines += [_row(res, n, row, errs.get(n), marg) for n, row in res["runs"].items()]
+        for n, row in res["runs"].items():
+            if n != "baseline":
+                by_phase.setdefault((res["re"], n), []).append(
+                    (row["drag_reduction_pct"], marg.get(f"{n}_margin_pts")))
+        if res.get("phase", 0.0):
+            continue  # figures and summary.json describe the start from the developed state
         plot_control_runs({n: (r.t, r.cd, r.cl, r.u, n) for n, r in runs.items()},
                           folder / "closed_loop.png")
         panels = [(r.snap_x, r.snap_y, r.snap_w[i], f"{n}, Re = {res['re']:g}, t = {t:g}")
@@ -132,7 +142,38 @@ def write_report(root, title: str = "Closed loop") -> Path:
             **{n: {**row, **({"fml_error": errs[n]} if n in errs else {}),
                    **({"surrogate_reduction_pct": surr[n]} if n in surr else {})}
                for n, row in res["runs"].items()}, "margins": marg}
-    if len(cases) > 1:
+    if len(panels2) > 1:
         plot_type2(panels2, root / "type2.png")
     atomic_write_json(root / "summary.json", summary)
+    if any(len(v) > 1 for v in by_phase.values()):
+        lines += _phase_table(by_phase)
+        atomic_write_json(root / "phases.json", [
+            {"re": re, "run": n, **phase_stats(v)} for (re, n), v in by_phase.items()])
     return atomic_write_text(root / "results.md", "\n".join(lines) + "\n")
+
+
+def phase_stats(values: list) -> dict:
+    """Mean, min and max over start phases of [(reduction %, margin pts or None)]."""
+    red = np.asarray([v[0] for v in values], float)
+    out = {"phases": len(values), "reduction_mean": float(red.mean()),
+           "reduction_min": float(red.min()), "reduction_max": float(red.max())}
+    if all(v[1] is not None for v in values):
+        m = np.asarray([v[1] for v in values], float)
+        out.update(margin_mean=float(m.mean()), margin_min=float(m.min()),
+                   margin_max=float(m.max()))
+    return out
+
+
+def _phase_table(by_phase: dict) -> list[str]:
+    """Mean and range of the drag reduction (and margin) over the start phases."""
+    lines = ["", "Over the start phases (each start has its own uncontrolled baseline):", "",
+             "| Re | run | starts | drag reduction: mean (min to max) | "
+             "vs best baseline: mean (min to max) |", "|---|---|---|---|---|"]
+    for (re, n), v in by_phase.items():
+        st = phase_stats(v)
+        marg = ("-" if "margin_mean" not in st else
+                f"{st['margin_mean']:+.1f} ({st['margin_min']:+.1f} to "
+                f"{st['margin_max']:+.1f}) pts")
+        lines.append(f"| {re:g} | {n} | {st['phases']} | {st['reduction_mean']:.1f}% "
+                     f"({st['reduction_min']:.1f} to {st['reduction_max']:.1f}) | {marg} |")
+    return lines

@@ -104,3 +104,33 @@ def test_a_nan_control_is_refused_before_it_reaches_the_jets(tmp_path):
 
     with pytest.raises(ConfigError, match=r"u = nan at t = 0\.2"):
         run_closed_loop(CFD, 120.0, broken, None, 3, **dict(KW, cache_dir=tmp_path))
+
+
+def test_later_start_phase_continues_the_same_uncontrolled_flow(tmp_path):
+    """A start ``phase`` later is the developed flow run on uncontrolled: its baseline is the
+    phase-0 baseline shifted by that many intervals; the report averages over the starts."""
+    import json
+
+    from jaxfml.report import case_folder, write_report
+
+    kw = dict(KW, t_end=0.6, cache_dir=tmp_path)
+    zero = zero_controller()[0]
+    first = run_closed_loop(CFD, 120.0, zero, None, 3, **kw)
+    later = run_closed_loop(CFD, 120.0, zero, None, 3, phase=0.2, **kw)
+    np.testing.assert_allclose(later.cd[:4], first.cd[2:], rtol=1e-5)
+    np.testing.assert_allclose(later.t, first.t)  # times count from the start of control
+    with pytest.raises(ConfigError, match="phase"):
+        run_closed_loop(CFD, 120.0, zero, None, 3, phase=-1.0, **kw)
+    const = (lambda cp, q, plan: (jnp.float32(0.5), plan), jnp.zeros(1), None)
+    root = tmp_path / "runs"
+    for phase in (0.0, 0.3):
+        run_comparison(CFD, 120.0, {"constant": const}, 3, case_folder(root, 120.0, phase),
+                       phase=phase, **dict(kw, t_end=0.4))
+    text = write_report(root).read_text()
+    stats = json.loads((root / "phases.json").read_text())
+    reds = [json.loads((case_folder(root, 120.0, p) / "results.json").read_text())["runs"]
+            ["constant"]["drag_reduction_pct"] for p in (0.0, 0.3)]
+    assert stats[0]["phases"] == 2
+    assert stats[0]["reduction_mean"] == pytest.approx(np.mean(reds))
+    assert stats[0]["reduction_min"] == pytest.approx(min(reds))
+    assert "Over the start phases" in text and "| +0.3 |" in text
