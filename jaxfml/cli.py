@@ -10,7 +10,7 @@ from pathlib import Path
 
 PRESETS = {
     "tiny": {"config": dict(cells_per_d=8, x_range=(-3.0, 6.0), y_range=(-3.0, 3.0),
-                            re_max=150.0), "re": 100.0, "spin_up": dict(t_min=0.0, t_max=5.0)},
+                            re_max=150.0), "re": 100.0, "spin_up": dict(t_min=0.0, t_max=10.0)},
     "quick": {"config": dict(cells_per_d=10, re_max=200.0), "re": 100.0, "spin_up": {}},
     "paper": {"config": dict(cells_per_d=20, re_max=1000.0), "re": 300.0, "spin_up": {}},
     "channel": {"config": dict(cells_per_d=20, geometry="channel", x_range=(-2.0, 20.0),

@@ -26,7 +26,7 @@ _RE = {"fml1": {"tiny": (120.0, 120.0), "quick": (300.0, 300.0), "paper": (300.0
        "fml2": {"tiny": (100.0, 150.0), "quick": (100.0, 500.0), "paper": (100.0, 500.0)}}
 _DATA = {
     "tiny": dict(n_sim=4, t_sim=4.0, chunk=2, phase_window=1.0, spin_up_t_min=2.0,
-                 spin_up_t_max=4.0),
+                 spin_up_t_max=10.0),
     "quick": dict(n_sim=32, t_sim=40.0, chunk=8),
     "paper": dict(n_sim=64, t_sim=100.0, chunk=16),
 }

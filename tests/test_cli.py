@@ -52,7 +52,7 @@ def test_demo_runs_end_to_end_with_the_shipped_models(tmp_path, capsys):
     for fig in ("closed_loop.png", "vorticity.png"):
         assert (out / "re120" / fig).stat().st_size > 10_000
     main(["figures", str(out)])  # redrawn from the stored runs alone
-    assert "| 120 | 8 | mpc |" in capsys.readouterr().out
+    assert "| 120 | 8 | +0 | mpc |" in capsys.readouterr().out
 
 
 def test_control_refuses_runs_of_a_model_retrained_in_place(tmp_path):

@@ -237,3 +237,11 @@ def test_gym_wrapper_passes_gymnasiums_checker(surrogate):
     model, p = surrogate
     checker.check_env(SurrogateGymEnv(model, p.fml_params, p.norm, p.histories),
                       skip_render_check=True)
+
+
+def test_episode_start_needs_a_full_cost_window():
+    from jaxfml.control.env import initial_state
+
+    with pytest.raises(ConfigError, match=">= 50 samples"):
+        initial_state(jnp.ones((40, 2)), n_m=3)
+    assert initial_state(jnp.ones((60, 2)), n_m=3).v_window.shape == (50, 2)

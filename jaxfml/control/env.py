@@ -83,8 +83,15 @@ def smooth(u_prev, action):
 
 
 def initial_state(history: jnp.ndarray, n_m: int) -> EnvState:
-    """An episode start from the last samples of an uncontrolled history [L, 2]."""
+    """An episode start from the last samples of an uncontrolled history [L, 2].
+
+    Raises:
+      ConfigError: the history is shorter than the controller's window.
+    """
     w = window_length(n_m)
+    if history.shape[0] < w:
+        raise ConfigError(f"an episode needs a history of >= {w} samples (the cost window "
+                          f"and n_M = {n_m}), got {history.shape[0]}")
     return EnvState(history[-w:], jnp.zeros((n_m,), history.dtype), jnp.int32(0))
 
 
