@@ -272,7 +272,6 @@ def _control(args) -> None:
     import jax.numpy as jnp
 
     from jaxfml import presets
-    from jaxfml.cfd.config import ConfigError
     from jaxfml.cfd.developed import developed_states
     from jaxfml.closed_loop import run_comparison
     from jaxfml.control import baselines
@@ -281,6 +280,7 @@ def _control(args) -> None:
     from jaxfml.control.evaluate import episode_starts, make_comparison, pick_baselines
     from jaxfml.control.train_ppo import load_policy
     from jaxfml.data.histories import uncontrolled_histories
+    from jaxfml.errors import ConfigError
     from jaxfml.fml.checkpoint import load_fml
     from jaxfml.io import atomic_write_json, digest
     from jaxfml.report import case_folder, case_margins, write_report
@@ -567,7 +567,7 @@ def main(argv=None) -> None:
 def run(argv=None) -> None:
     """The ``jaxfml`` command: :func:`main`, with an error reported as one line naming what
     was wrong (exit status 2, as argparse does) instead of a traceback."""
-    from jaxfml.cfd.developed import DivergenceError
+    from jaxfml.errors import DivergenceError
 
     try:
         main(argv)

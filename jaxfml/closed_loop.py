@@ -19,12 +19,13 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
-from jaxfml.cfd.config import QOI_DT, ConfigError, CylinderConfig, check_re
+from jaxfml.cfd.config import QOI_DT, CylinderConfig, check_re
 from jaxfml.cfd.developed import check_health, developed_states
 from jaxfml.cfd.diagnostics import vorticity_window
 from jaxfml.cfd.solver import make_interval
 from jaxfml.control.baselines import zero_controller
 from jaxfml.control.env import initial_state, push
+from jaxfml.errors import ConfigError, RunFileError
 from jaxfml.io import atomic_save_npz, atomic_write_json
 
 
@@ -148,18 +149,18 @@ def load_run(path, setup: dict | None = None) -> LoopResult:
     """Reads a run written by :func:`save_run`.
 
     Raises:
-      ConfigError: unreadable file, or ``setup`` given and different from the stored one.
+      RunFileError: unreadable file, or ``setup`` given and different from the stored one.
     """
     try:
         with np.load(path) as z:
             stored = json.loads(str(z["setup"]))
             res = LoopResult(*(np.asarray(z[f]) for f in LoopResult._fields))
     except Exception as exc:
-        raise ConfigError(f"cannot read closed-loop run {path}: {exc}") from exc
+        raise RunFileError(f"cannot read closed-loop run {path}: {exc}") from exc
     want = None if setup is None else json.loads(json.dumps(setup, sort_keys=True))
     if want is not None and stored != want:
         diff = sorted(k for k in set(stored) | set(want) if stored.get(k) != want.get(k))
-        raise ConfigError(f"{path} was made with another setup (differs in {', '.join(diff)}): "
+        raise RunFileError(f"{path} was made with another setup (differs in {', '.join(diff)}): "
                           "delete it to rerun, or write to another --out folder")
     return res
 

@@ -8,8 +8,9 @@ import math
 from importlib import resources
 from pathlib import Path
 
-from jaxfml.cfd.config import ConfigError, CylinderConfig, min_cells_per_d
+from jaxfml.cfd.config import CylinderConfig, min_cells_per_d
 from jaxfml.data.config import DataConfig
+from jaxfml.errors import ConfigError
 from jaxfml.fml.model import FML1, FML2, FMLConfig
 from jaxfml.fml.train import TrainConfig
 

@@ -13,8 +13,9 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxfml.cfd.config import QOI_DT, ConfigError
+from jaxfml.cfd.config import QOI_DT
 from jaxfml.closed_loop import load_run
+from jaxfml.errors import RunFileError
 from jaxfml.io import atomic_write_json, atomic_write_text
 from jaxfml.plotting import plot_control_runs, plot_type2, plot_vorticity_grid
 
@@ -40,9 +41,9 @@ def load_cases(root) -> list[tuple[Path, dict]]:
         try:
             found.append((f.parent, json.loads(f.read_text())))
         except Exception as exc:
-            raise ConfigError(f"cannot read {f}: {exc}") from exc
+            raise RunFileError(f"cannot read {f}: {exc}") from exc
     if not found:
-        raise ConfigError(f"no closed-loop results under {root} (expected re*/results.json)")
+        raise RunFileError(f"no closed-loop results under {root} (expected re*/results.json)")
     return sorted(found, key=lambda c: (c[1]["re"], c[1].get("phase", 0.0)))
 
 

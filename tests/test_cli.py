@@ -64,7 +64,7 @@ def test_control_refuses_runs_of_a_model_retrained_in_place(tmp_path):
     import pytest
 
     from jaxfml import presets
-    from jaxfml.cfd import ConfigError
+    from jaxfml.errors import RunFileError
     from jaxfml.fml.checkpoint import export_model, load_fml
 
     fml = tmp_path / "fml"
@@ -78,7 +78,7 @@ def test_control_refuses_runs_of_a_model_retrained_in_place(tmp_path):
     info = {k: v for k, v in info.items() if k not in ("format", "version", "fml")}
     export_model(fml, model.config, jax.tree_util.tree_map(lambda x: 1.01 * x, params), norm,
                  info)
-    with pytest.raises(ConfigError, match="fml_digest"):
+    with pytest.raises(RunFileError, match="fml_digest"):
         main(argv)
 
 

@@ -10,6 +10,7 @@ from jaxfml.control.controllers import mpc_controller, ppo_controller, zero_cont
 from jaxfml.control.env import EnvState
 from jaxfml.control.mpc import MPCConfig
 from jaxfml.control.ppo import ActorCritic, make_policy
+from jaxfml.errors import RunFileError
 from jaxfml.fml.model import FMLConfig, Normalizer, make_model
 
 CFD = presets.cfd_config("tiny")
@@ -72,11 +73,11 @@ def test_comparison_resumes_and_refuses_another_setup(tmp_path):
     assert res.snap_w.shape == (2, res.snap_x.size, res.snap_y.size)
     # Vorticity of the developed wake: antisymmetric shear layers of order 1/h at the body.
     assert np.abs(res.snap_w).max() > 1.0 and np.all(np.isfinite(res.snap_w))
-    with pytest.raises(ConfigError, match="another setup"):
+    with pytest.raises(RunFileError, match="another setup"):
         run_comparison(CFD, 120.0, {"mpc": (ctrl, plan, (params, norm))}, 3, out,
                        **dict(kw, t_end=0.3))
     (out / "mpc.npz").write_bytes(b"truncated")
-    with pytest.raises(ConfigError, match="cannot read"):
+    with pytest.raises(RunFileError, match="cannot read"):
         load_run(out / "mpc.npz")
 
 
@@ -94,7 +95,7 @@ def test_report_tables_and_figures_from_the_run_folder(tmp_path):
     assert len(rows) == 4 and all("| 8 |" in r for r in rows)
     for name in ("type2.png", "re110/closed_loop.png", "re140/vorticity.png"):
         assert (tmp_path / "runs" / name).stat().st_size > 10_000
-    with pytest.raises(ConfigError, match="no closed-loop results"):
+    with pytest.raises(RunFileError, match="no closed-loop results"):
         write_report(tmp_path / "empty")
 
 

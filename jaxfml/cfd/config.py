@@ -12,12 +12,10 @@ import hashlib
 import json
 import math
 
+from jaxfml.errors import ConfigError
+
 QOI_DT = 0.1
 """The quantity-of-interest (data, surrogate and control) interval Delta t."""
-
-
-class ConfigError(ValueError):
-    """A configuration or argument that the solver refuses before compiling anything."""
 
 
 @dataclasses.dataclass(frozen=True)

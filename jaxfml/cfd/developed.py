@@ -23,26 +23,13 @@ from tqdm.auto import tqdm
 
 import jaxfml
 from jaxfml.cfd import diagnostics
-from jaxfml.cfd.config import QOI_DT, ConfigError, CylinderConfig, check_re
+from jaxfml.cfd.config import QOI_DT, CylinderConfig, check_re
 from jaxfml.cfd.solver import FlowState, Sample, initial_state, jitted_trajectory
+from jaxfml.errors import ConfigError, DivergenceError, StateFileError
 from jaxfml.io import atomic_save_npz
 
 PERTURBATION = 0.3
 """Amplitude of the v-blob that triggers shedding (see :func:`initial_state`)."""
-
-
-class DivergenceError(RuntimeError):
-    """The simulation produced NaN/inf or exceeded the CFL bound.
-
-    Attributes:
-      time: start time of the 0.1 interval in which it happened.
-      saved: path of the last good state kept on disk, if any.
-    """
-
-    def __init__(self, message: str, time: float, saved: Path | None = None):
-        super().__init__(message + (f"; last good state kept at {saved}" if saved else ""))
-        self.time = time
-        self.saved = saved
 
 
 @dataclasses.dataclass(frozen=True)
@@ -75,10 +62,6 @@ class SpinUpConfig:
     def key(self) -> str:
         blob = json.dumps(dataclasses.asdict(self), sort_keys=True).encode()
         return hashlib.sha256(blob).hexdigest()[:8]
-
-
-class StateFileError(ValueError):
-    """A saved flow state is corrupted or belongs to another config or Reynolds number."""
 
 
 def check_health(samples: Sample, t_start, cfl_max: float = 1.0) -> None:

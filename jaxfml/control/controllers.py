@@ -9,11 +9,11 @@ from typing import Callable
 
 import jax.numpy as jnp
 
-from jaxfml.cfd.config import ConfigError
 from jaxfml.control import baselines
 from jaxfml.control.baselines import zero_controller
 from jaxfml.control.env import EnvState, observe, smooth
 from jaxfml.control.mpc import MPCConfig, make_mpc
+from jaxfml.errors import ConfigError
 
 NAMES = ("zero", *baselines.FAMILIES, "ppo", "mpc")
 

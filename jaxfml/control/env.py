@@ -18,8 +18,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxfml.cfd.config import ConfigError
 from jaxfml.control.cost import WINDOW, cost
+from jaxfml.errors import ConfigError
 from jaxfml.fml.model import Model
 
 SMOOTHING = 0.5

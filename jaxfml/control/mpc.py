@@ -27,8 +27,8 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from jaxfml.cfd.config import ConfigError
 from jaxfml.control.cost import W_LIFT, WINDOW, cost
+from jaxfml.errors import ConfigError
 from jaxfml.fml.model import Model
 from jaxfml.fml.rollout import make_rollout
 

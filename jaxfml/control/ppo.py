@@ -19,8 +19,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from jaxfml.cfd.config import ConfigError
 from jaxfml.control.env import EPISODE, Env
+from jaxfml.errors import ConfigError
 
 
 @dataclasses.dataclass(frozen=True)

@@ -11,7 +11,6 @@ import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
-from jaxfml.cfd.config import ConfigError
 from jaxfml.control import baselines
 from jaxfml.control import mpc as mpc_lib
 from jaxfml.control.controllers import make_set, ppo_controller
@@ -27,6 +26,7 @@ from jaxfml.control.evaluate import (
 )
 from jaxfml.control.mpc import MPCConfig
 from jaxfml.control.ppo import ActorCritic, PPOConfig, make_policy, make_train, observation_scaling
+from jaxfml.errors import CheckpointError
 from jaxfml.fml.checkpoint import load_fml
 from jaxfml.io import atomic_save_npz, atomic_write_json, read_tagged_json
 
@@ -113,12 +113,16 @@ def train_ppo(fml_dir, histories: np.ndarray, cfg: PPOConfig, out_dir, seed: int
 
 
 def load_policy(policy_dir, n_m: int | None = None):
-    """Returns (policy(params, obs) -> a, params, info); refuses an n_M mismatch."""
+    """Returns (policy(params, obs) -> a, params, info).
+
+    Raises:
+      CheckpointError: an unreadable policy, or one trained for another n_M.
+    """
     d = Path(policy_dir).absolute()
     info, cfg = read_tagged_json(d / "policy.json", FORMAT,
-                                 lambda i: PPOConfig.from_dict(i["ppo"]), ConfigError)
+                                 lambda i: PPOConfig.from_dict(i["ppo"]), CheckpointError)
     if n_m is not None and info["n_m"] != n_m:
-        raise ConfigError(f"policy {d} was trained for n_M = {info['n_m']}, the FML model "
+        raise CheckpointError(f"policy {d} was trained for n_M = {info['n_m']}, the FML model "
                           f"has n_M = {n_m}")
     net = ActorCritic(cfg.hidden, cfg.log_std_init)
     like = net.init(jax.random.PRNGKey(0), jnp.zeros(3 * info["n_m"] + 2))

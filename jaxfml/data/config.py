@@ -8,7 +8,8 @@ import json
 import math
 import numbers
 
-from jaxfml.cfd.config import QOI_DT, ConfigError, CylinderConfig
+from jaxfml.cfd.config import QOI_DT, CylinderConfig
+from jaxfml.errors import ConfigError
 
 
 @dataclasses.dataclass(frozen=True)

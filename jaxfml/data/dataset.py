@@ -25,12 +25,9 @@ import numpy as np
 
 import jaxfml
 from jaxfml.data.config import DataConfig
+from jaxfml.errors import DatasetError
 
 FORMAT = "jaxfml.dataset.v1"
-
-
-class DatasetError(ValueError):
-    """A data set that is missing, corrupted or made with another config."""
 
 
 class Dataset(NamedTuple):

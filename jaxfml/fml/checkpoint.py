@@ -17,14 +17,11 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 import jaxfml
+from jaxfml.errors import CheckpointError
 from jaxfml.fml.model import FMLConfig, Normalizer, make_model
 from jaxfml.io import atomic_write_json, read_tagged_json
 
 FORMAT = "jaxfml.fml.v1"
-
-
-class CheckpointError(ValueError):
-    """A checkpoint that is missing, corrupted or made with another config."""
 
 
 def _norm_dict(norm: Normalizer) -> dict:

@@ -9,8 +9,8 @@ import jax
 import numpy as np
 from tqdm.auto import tqdm
 
-from jaxfml.cfd.config import ConfigError
 from jaxfml.data.dataset import Dataset
+from jaxfml.errors import ConfigError
 from jaxfml.fml import checkpoint as ck
 from jaxfml.fml.model import FMLConfig, make_model
 from jaxfml.fml.train import TrainConfig, build_pools, make_trainer, normalizer_from

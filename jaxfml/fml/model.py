@@ -16,7 +16,7 @@ import flax.linen as nn
 import jax.numpy as jnp
 import numpy as np
 
-from jaxfml.cfd.config import ConfigError
+from jaxfml.errors import ConfigError
 
 ACTIVATIONS = {"tanh": nn.tanh, "gelu": nn.gelu, "relu": nn.relu}
 

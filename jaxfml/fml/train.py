@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from jaxfml.cfd.config import ConfigError
+from jaxfml.errors import ConfigError
 from jaxfml.fml.model import FMLConfig, Model, Normalizer
 from jaxfml.fml.rollout import make_rollout
 
