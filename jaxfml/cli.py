@@ -8,18 +8,6 @@ import math
 import sys
 from pathlib import Path
 
-PRESETS = {
-    "tiny": {"config": dict(cells_per_d=8, x_range=(-3.0, 6.0), y_range=(-3.0, 3.0),
-                            re_max=150.0), "re": 100.0, "spin_up": dict(t_min=0.0, t_max=10.0)},
-    "quick": {"config": dict(cells_per_d=10, re_max=200.0), "re": 100.0, "spin_up": {}},
-    "paper": {"config": dict(cells_per_d=20, re_max=1000.0), "re": 300.0, "spin_up": {}},
-    "channel": {"config": dict(cells_per_d=20, geometry="channel", x_range=(-2.0, 20.0),
-                               y_range=(-2.0, 2.1), re_max=100.0), "re": 100.0, "spin_up": {}},
-}
-"""``tiny`` is a smoke test (small box, no developed shedding), ``quick`` runs on a laptop
-CPU in about a minute, ``paper`` uses the default resolution of the grid study, ``channel``
-is the confined cylinder of Schaefer & Turek (1996) and Rabault et al. (2019) in units of D
-and the mean inflow speed (walls at y = -2 and 2.1, inlet 2 D upstream)."""
 
 def _number(text: str, kind=float):
     try:
@@ -88,23 +76,24 @@ def _simulate(args) -> None:
     import jax.numpy as jnp
     import numpy as np
 
-    from jaxfml.cfd import QOI_DT, CylinderConfig
+    from jaxfml import presets
+    from jaxfml.cfd import QOI_DT
     from jaxfml.cfd.config import check_control
     from jaxfml.cfd.developed import developed_states
     from jaxfml.cfd.solver import jitted_trajectory
     from jaxfml.io import atomic_write_json
     from jaxfml.plotting import plot_simulation
 
-    preset = PRESETS[args.preset]
-    kw = dict(preset["config"], q_max=args.q_max)
-    if args.cells_per_d is not None:
-        kw["cells_per_d"] = args.cells_per_d
-    re = float(preset["re"] if args.re is None else args.re)
-    kw["re_max"] = max(kw["re_max"], re)
-    cfg = CylinderConfig(**kw)
+    if args.case is not None:
+        cfg = presets.case_config(args.case, args.q_max, args.cells_per_d)
+        re, spin = (cfg.re_min if args.re is None else args.re), {}
+    else:
+        re = presets.type1_reynolds(args.preset) if args.re is None else args.re
+        cfg = presets.closed_loop_cfd(args.preset, re, args.q_max, args.cells_per_d)
+        spin = presets.spin_up_kwargs(args.preset)
     check_control(args.jet)
     out = Path(args.out)
-    state, _, developed = developed_states(cfg, [re], cache_dir=args.cache, **preset["spin_up"])
+    state, _, developed = developed_states(cfg, [re], cache_dir=args.cache, **spin)
     n = int(round(args.time / QOI_DT))
     controls = jnp.concatenate([jnp.zeros((1, n)), jnp.full((1, n), args.jet)], axis=1)
     traj = jitted_trajectory(cfg, batched=True)
@@ -457,10 +446,13 @@ def main(argv=None) -> None:
     parser = argparse.ArgumentParser(prog="jaxfml", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("simulate", help="developed cylinder flow, then constant jets")
-    p.add_argument("--preset", choices=sorted(PRESETS), default="quick")
+    p.add_argument("--preset", choices=("tiny", "quick", "paper"), default="quick",
+                   help="grid, spin-up and default Re (the Type-I Re) of a preset")
+    p.add_argument("--case", choices=("channel",), default=None,
+                   help="a named geometry instead of the paper's domain (jaxfml.presets.CASES)")
     p.add_argument("--re", type=_positive, default=None)
     p.add_argument("--cells-per-d", type=_count, default=None)
-    p.add_argument("--q-max", type=_positive, default=0.06)
+    p.add_argument("--q-max", type=_positive, default=None)
     p.add_argument("--jet", type=_finite, default=1.0, help="control u in [-1, 1]")
     p.add_argument("--time", type=_duration, default=20.0, help="duration of each phase")
     p.add_argument("--out", default="runs/simulate")

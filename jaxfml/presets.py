@@ -54,6 +54,28 @@ _FINER_GRIDS = (20, 30)
 resolve its Re (the 20 cells/D default, then 30)."""
 
 
+CASES = {
+    "channel": dict(cells_per_d=20, geometry="channel", x_range=(-2.0, 20.0),
+                    y_range=(-2.0, 2.1), re_min=100.0, re_max=100.0),
+}
+"""Named geometries beside the paper's domain (for ``jaxfml simulate --case``): ``channel``
+is the confined cylinder of Schaefer & Turek (1996) and Rabault et al. (2019) in units of D
+and the mean inflow speed (walls at y = -2 and 2.1, inlet 2 D upstream), at Re = 100."""
+
+
+def case_config(case: str, q_max: float | None = None,
+                cells_per_d: int | None = None) -> CylinderConfig:
+    """The CFD config of a named geometry in :data:`CASES`."""
+    if case not in CASES:
+        raise ConfigError(f"unknown case {case!r}; choose from {tuple(CASES)}")
+    kw = dict(CASES[case])
+    if q_max is not None:
+        kw["q_max"] = float(q_max)
+    if cells_per_d is not None:
+        kw["cells_per_d"] = int(cells_per_d)
+    return CylinderConfig(**kw)
+
+
 def cfd_config(preset: str, q_max: float | None = None,
                cells_per_d: int | None = None) -> CylinderConfig:
     """The preset's CFD grid; ``q_max`` overrides the jet strength, ``cells_per_d`` the

@@ -41,3 +41,16 @@ def test_resolution_override_is_used_at_every_re_or_refused():
     assert presets.run_name("quick", "fml1", 0.12, 20) == "fml1_quick_c20_q0.12"
     with pytest.raises(ConfigError, match="does not resolve"):
         presets.closed_loop_cfd("quick", 1000.0, cells_per_d=14)
+
+
+def test_simulate_reads_the_pipeline_presets_and_named_cases():
+    """One registry: the simulate grid of a preset is the pipeline's, and the confined
+    channel is a named case, not a preset."""
+    from jaxfml.cli import main
+
+    assert presets.case_config("channel").geometry == "channel"
+    assert presets.case_config("channel", cells_per_d=40).cells_per_d == 40
+    with pytest.raises(ConfigError, match="unknown case"):
+        presets.case_config("box")
+    with pytest.raises(SystemExit):
+        main(["simulate", "--preset", "channel"])
