@@ -405,6 +405,21 @@ def _demo(args) -> None:
     main(argv)
 
 
+def _policy_matches(policy_dir: Path, fml_dir) -> bool:
+    """A finished policy in ``policy_dir`` trained on the model now in ``fml_dir``."""
+    from jaxfml.fml.checkpoint import load_fml
+    from jaxfml.io import digest
+
+    try:
+        info = json.loads((policy_dir / "policy.json").read_text())
+    except (OSError, ValueError):
+        return False
+    if not (policy_dir / "surrogate_eval.json").exists():
+        return False
+    model, params, norm, _ = load_fml(fml_dir)
+    return info.get("fml_digest") == digest(params, norm, model.config.to_dict())
+
+
 def _reproduce(args) -> None:
     """Every stage from nothing into one folder; each stage resumes or skips finished work."""
     import dataclasses
@@ -433,7 +448,7 @@ def _reproduce(args) -> None:
                   str(root / "validate_fml")])
     fml1 = str(root / "fml" / "fml1")
     ppo = root / "ppo" / "fml1"
-    if not (ppo / "surrogate_eval.json").exists():
+    if not _policy_matches(ppo, fml1):
         main(["train-ppo", *common, "--model", "fml1", "--fml-dir", fml1, "--out", str(ppo)])
     main(["control", *common, "--model", "fml1", "--fml-dir", fml1, "--ppo-dir", str(ppo),
           "--out", str(root / "control" / "type1")])

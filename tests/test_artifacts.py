@@ -51,6 +51,9 @@ def test_committed_policy_scores_what_its_manifest_records():
     n_m = model.config.n_m
     policy, params, info = load_policy(ASSETS / entry["policy_dir"], n_m=n_m)
     assert info["samples"] == presets.ppo_config("quick").episodes * 200
+    from jaxfml.io import digest
+
+    assert info["fml_digest"] == digest(fparams, norm, model.config.to_dict())  # its model
     hist = np.load(ASSETS / entry["policy_dir"] / "histories.npz")["histories"]
     env = make_surrogate_env(model)
     p = SurrogateParams(fparams, norm, jnp.asarray(hist))

@@ -28,7 +28,7 @@ from jaxfml.control.mpc import MPCConfig
 from jaxfml.control.ppo import ActorCritic, PPOConfig, make_policy, make_train, observation_scaling
 from jaxfml.errors import CheckpointError
 from jaxfml.fml.checkpoint import load_fml
-from jaxfml.io import atomic_save_npz, atomic_write_json, read_tagged_json
+from jaxfml.io import atomic_save_npz, atomic_write_json, digest, read_tagged_json
 
 FORMAT = "jaxfml.ppo.v1"
 
@@ -84,7 +84,8 @@ def train_ppo(fml_dir, histories: np.ndarray, cfg: PPOConfig, out_dir, seed: int
     ckptr.wait_until_finished()
     info = {"format": FORMAT, "ppo": cfg.to_dict(), "n_m": n_m,
             "obs_shift": shift.tolist(), "obs_scale": scale.tolist(),
-            "fml_dir": str(fml_dir), "seed": seed, "kept_seed": best,
+            "fml_dir": str(fml_dir), "fml_digest": digest(params, norm, model.config.to_dict()),
+            "seed": seed, "kept_seed": best,
             "seed_reduction_pct": seed_pct, "wall_s_including_compile": wall,
             "samples": cfg.episodes * EPISODE}
     atomic_write_json(out / "policy.json", info)
