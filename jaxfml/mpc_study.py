@@ -23,7 +23,7 @@ from jaxfml.control.controllers import make_set, mpc_controller
 from jaxfml.control.env import SurrogateParams, make_surrogate_env
 from jaxfml.control.evaluate import episode_starts, pick_baselines, surrogate_comparison
 from jaxfml.control.mpc import PAPER, MPCConfig
-from jaxfml.io import atomic_write_json, atomic_write_text
+from jaxfml.io import atomic_write_json, atomic_write_text, digest
 
 VARIANTS = {
     "paper": {},
@@ -68,7 +68,8 @@ def mpc_study(model, fml_params, norm, histories, cfd, re: float, out, variants=
         the baseline sweep).
       cfd, re: the closed-loop CFD and Reynolds number.
       out: folder for ``study.md``, ``study.json`` and the stored CFD runs (in a sub-folder
-        named by a hash of the variants, so another set of variants never reuses them).
+        named by a hash of the variants, the baseline settings and the model's content, so
+        another set of variants or another model never reuses them).
       cfd_runs: False scores the surrogate only.
 
     Returns:
@@ -88,11 +89,12 @@ def mpc_study(model, fml_params, norm, histories, cfd, re: float, out, variants=
     surr = surrogate_comparison(env, env_params, states, ctrls)
     cfd_rows = {}
     if cfd_runs:
-        tag = hashlib.sha1(json.dumps({"variants": variants, "settings": settings},
-                                      sort_keys=True).encode()).hexdigest()[:8]
+        info = {"variants": variants, "baseline_settings": settings,
+                "fml_digest": digest(fml_params, norm, model.config.to_dict())}
+        tag = hashlib.sha1(json.dumps(info, sort_keys=True).encode()).hexdigest()[:8]
         cfd_rows = run_comparison(cfd, re, ctrls, n_m, out / f"runs_{tag}", t_end=t_end,
                                   cache_dir=cache_dir, progress=progress, spin_up=spin_up,
-                                  info={"variants": variants, "baseline_settings": settings})
+                                  info=info)
     best = max((cfd_rows[f]["drag_reduction_pct"] for f in baselines.FAMILIES if f in cfd_rows),
                default=None)
     rows = []
