@@ -18,9 +18,9 @@ from jaxfml.control.cost import W_LIFT, WINDOW
 from jaxfml.control.env import EPISODE, SurrogateParams, make_surrogate_env
 from jaxfml.control.evaluate import (
     episode_starts,
+    make_episode,
     margins,
     pick_baselines,
-    run_episodes,
     surrogate_comparison,
     zero_cd,
 )
@@ -72,11 +72,11 @@ def train_ppo(fml_dir, histories: np.ndarray, cfg: PPOConfig, out_dir, seed: int
     policy = make_policy(net, shift, scale)
     states = episode_starts(histories, n_m)
     zero = zero_cd(env, env_params, states)
-    seed_pct = []
-    for i in range(cfg.seeds):
-        p_i = jax.tree_util.tree_map(lambda x, i=i: x[i], result.params)
-        cd = run_episodes(env, env_params, states, *ppo_controller(policy, n_m), p_i)[0]
-        seed_pct.append(100.0 * (1.0 - float(cd.mean()) / zero))
+    ctrl, plan0 = ppo_controller(policy, n_m)
+    per_seed = jax.jit(jax.vmap(jax.vmap(make_episode(env, ctrl), in_axes=(None, 0, None, None)),
+                                in_axes=(None, None, 0, None)))  # [seeds, starts, 200]
+    cd = np.asarray(per_seed(env_params, states, result.params, plan0)[0], np.float64)
+    seed_pct = (100.0 * (1.0 - cd.mean(axis=(1, 2)) / zero)).tolist()
     best = int(np.argmax(seed_pct))
     best_params = jax.tree_util.tree_map(lambda x: x[best], result.params)
     ckptr = ocp.StandardCheckpointer()
