@@ -68,7 +68,12 @@ def case_config(case: str, q_max: float | None = None,
     """The CFD config of a named geometry in :data:`CASES`."""
     if case not in CASES:
         raise ConfigError(f"unknown case {case!r}; choose from {tuple(CASES)}")
-    kw = dict(CASES[case])
+    return _cylinder(CASES[case], q_max, cells_per_d)
+
+
+def _cylinder(base: dict, q_max: float | None, cells_per_d: int | None) -> CylinderConfig:
+    """``CylinderConfig(**base)`` with the jet strength and resolution overridden."""
+    kw = dict(base)
     if q_max is not None:
         kw["q_max"] = float(q_max)
     if cells_per_d is not None:
@@ -81,12 +86,7 @@ def cfd_config(preset: str, q_max: float | None = None,
     """The preset's CFD grid; ``q_max`` overrides the jet strength, ``cells_per_d`` the
     resolution."""
     _check(preset, "fml1")
-    kw = dict(_CFD[preset])
-    if q_max is not None:
-        kw["q_max"] = float(q_max)
-    if cells_per_d is not None:
-        kw["cells_per_d"] = int(cells_per_d)
-    return CylinderConfig(**kw)
+    return _cylinder(_CFD[preset], q_max, cells_per_d)
 
 
 def run_name(preset: str, model: str, q_max: float | None = None,
