@@ -255,6 +255,42 @@ SURROGATE_HISTORY = 200
 """Samples of each Re's developed history the surrogate predictions start from."""
 
 
+def _sweep_baselines(args, env, fml, n_m: int, fml_dir, path: Path) -> dict:
+    """The classical controllers' settings from their sweep on the surrogate ``fml`` (its
+    SurrogateParams), from the same developed histories PPO trains on (never from the CFD);
+    the sweep is kept at ``path``."""
+    import jax.numpy as jnp
+
+    from jaxfml import presets
+    from jaxfml.control.evaluate import episode_starts, pick_baselines
+    from jaxfml.data.histories import uncontrolled_histories
+    from jaxfml.io import atomic_write_json
+
+    hist = uncontrolled_histories(presets.cfd_config(args.preset, args.q_max, args.cells_per_d),
+                                  presets.control_reynolds(args.preset, args.model),
+                                  cache_dir=args.cache)
+    sweep = pick_baselines(env, fml._replace(histories=jnp.asarray(hist)),
+                           episode_starts(hist, n_m))
+    atomic_write_json(path, {"fml_dir": str(fml_dir), "sweep": sweep})
+    return {f: sweep[f]["best"] for f in sweep}
+
+
+def _print_comparison(where: str, table: dict) -> None:
+    """One line per run of a comparison, then the best baseline and the margins."""
+    from jaxfml.report import case_margins
+
+    for name, row in table.items():
+        print(f"{where} {name:>13}: mean C_D {row['cd_mean']:.4f}  reduction "
+              f"{row.get('drag_reduction_pct', 0.0):+.1f}%  C_L rms {row['cl_rms']:.3f}  "
+              f"|u| {row['u_abs']:.3f}  controller {row['controller_p50_ms']:.2f} ms / CFD "
+              f"{row['cfd_interval_ms']:.1f} ms")
+    marg = case_margins({"runs": table})
+    if "baseline_best" in marg:
+        print(f"{where} best baseline {marg['baseline_best']} {marg['baseline_best_pct']:.1f}%"
+              + "".join(f"; {n} {marg[n + '_margin_pts']:+.1f} pts" for n in ("ppo", "mpc")
+                        if n + "_margin_pts" in marg))
+
+
 def _control(args) -> None:
     import dataclasses
 
@@ -266,13 +302,11 @@ def _control(args) -> None:
     from jaxfml.control import baselines
     from jaxfml.control.controllers import make_set
     from jaxfml.control.env import SurrogateParams, make_surrogate_env
-    from jaxfml.control.evaluate import episode_starts, make_comparison, pick_baselines
+    from jaxfml.control.evaluate import episode_starts, make_comparison
     from jaxfml.control.train_ppo import load_policy
-    from jaxfml.data.histories import uncontrolled_histories
-    from jaxfml.errors import ConfigError
     from jaxfml.fml.checkpoint import load_fml
-    from jaxfml.io import atomic_write_json, digest
-    from jaxfml.report import case_folder, case_margins, write_report
+    from jaxfml.io import digest
+    from jaxfml.report import case_folder, write_report
 
     fml_dir = args.fml_dir or _dir("fml", args)
     model, fml_params, norm, _ = load_fml(fml_dir)
@@ -288,16 +322,8 @@ def _control(args) -> None:
     env = make_surrogate_env(model)
     settings = None
     if any(n in baselines.FAMILIES for n in names):
-        # The classical controllers' settings come from their sweep on this surrogate, from
-        # the same developed histories PPO trains on; never from the CFD.
-        hist = uncontrolled_histories(presets.cfd_config(args.preset, args.q_max,
-                                                         args.cells_per_d),
-                                      presets.control_reynolds(args.preset, args.model),
-                                      cache_dir=args.cache)
-        sweep = pick_baselines(env, SurrogateParams(fml_params, norm, jnp.asarray(hist)),
-                               episode_starts(hist, n_m))
-        settings = {f: sweep[f]["best"] for f in sweep}
-        atomic_write_json(out / "baselines.json", {"fml_dir": str(fml_dir), "sweep": sweep})
+        settings = _sweep_baselines(args, env, SurrogateParams(fml_params, norm, None), n_m,
+                                    fml_dir, out / "baselines.json")
         info["baseline_settings"] = settings
     policy = None
     if "ppo" in names:
@@ -308,11 +334,8 @@ def _control(args) -> None:
                                     pinfo["ppo"])
     mpc_cfg = presets.mpc_config(args.preset)
     info["mpc"] = dataclasses.asdict(mpc_cfg)
-    try:
-        controllers = make_set(names, model=model, fml=(fml_params, norm), mpc_cfg=mpc_cfg,
-                               policy=policy, baseline_settings=settings)
-    except ConfigError as exc:
-        raise SystemExit(str(exc)) from exc
+    controllers = make_set(names, model=model, fml=(fml_params, norm), mpc_cfg=mpc_cfg,
+                           policy=policy, baseline_settings=settings)
     reynolds = (list(args.re) if args.re is not None else
                 [presets.type1_reynolds(args.preset)] if type1 else
                 list(presets.type2_reynolds(args.preset)))
@@ -332,18 +355,7 @@ def _control(args) -> None:
                                    t_end=t_end, cache_dir=args.cache, spin_up=spin_up,
                                    info=info, phase=phase,
                                    surrogate={n: r["reduction_pct"] for n, r in pred.items()})
-            where = f"Re {re:g}" + (f" +{phase:g}" if phase else "")
-            for name, row in table.items():
-                print(f"{where} {name:>13}: mean C_D {row['cd_mean']:.4f}  reduction "
-                      f"{row.get('drag_reduction_pct', 0.0):+.1f}%  C_L rms "
-                      f"{row['cl_rms']:.3f}  |u| {row['u_abs']:.3f}  controller "
-                      f"{row['controller_p50_ms']:.2f} ms / CFD {row['cfd_interval_ms']:.1f} ms")
-            marg = case_margins({"runs": table})
-            if "baseline_best" in marg:
-                print(f"{where} best baseline {marg['baseline_best']} "
-                      f"{marg['baseline_best_pct']:.1f}%" + "".join(
-                          f"; {n} {marg[n + '_margin_pts']:+.1f} pts" for n in ("ppo", "mpc")
-                          if n + "_margin_pts" in marg))
+            _print_comparison(f"Re {re:g}" + (f" +{phase:g}" if phase else ""), table)
     report = write_report(out, f"Closed loop: {args.model}, preset {args.preset}")
     print(f"wrote {report}")
 
