@@ -275,6 +275,21 @@ def _sweep_baselines(args, env, fml, n_m: int, fml_dir, path: Path) -> dict:
     return {f: sweep[f]["best"] for f in sweep}
 
 
+def _read_baseline_settings(path) -> dict:
+    """Baseline settings picked by another sweep: a ``baselines.json`` of ``jaxfml
+    control`` or a ``surrogate_eval.json`` of ``jaxfml train-ppo``."""
+    from jaxfml.errors import ConfigError
+
+    try:
+        rec = json.loads(Path(path).read_text())
+        if "sweep" in rec:
+            return {f: v["best"] for f, v in rec["sweep"].items()}
+        return dict(rec["summary"]["baseline_settings"])
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise ConfigError(f"--baseline-from {path}: not a baselines.json or "
+                          f"surrogate_eval.json ({exc})") from exc
+
+
 def _print_comparison(where: str, table: dict) -> None:
     """One line per run of a comparison, then the best baseline and the margins."""
     from jaxfml.report import case_margins
@@ -321,9 +336,13 @@ def _control(args) -> None:
             "fml_digest": digest(fml_params, norm, model.config.to_dict())}
     env = make_surrogate_env(model)
     settings = None
-    if any(n in baselines.FAMILIES for n in names):
+    if args.baseline_from is not None:
+        settings = _read_baseline_settings(args.baseline_from)
+        info["baseline_from"] = str(args.baseline_from)
+    elif any(n in baselines.FAMILIES for n in names):
         settings = _sweep_baselines(args, env, SurrogateParams(fml_params, norm, None), n_m,
                                     fml_dir, out / "baselines.json")
+    if settings is not None:
         info["baseline_settings"] = settings
     policy = None
     if "ppo" in names:
@@ -536,6 +555,9 @@ def main(argv=None) -> None:
                                 "(other shedding phases; default 0)")
             p.add_argument("--fml-dir", default=None)
             p.add_argument("--ppo-dir", default=None)
+            p.add_argument("--baseline-from", default=None, metavar="JSON",
+                           help="baseline settings from another sweep (a baselines.json or "
+                                "surrogate_eval.json) instead of a sweep on this model")
         if name == "mpc-study":
             p.add_argument("--fml-dir", default=None)
             p.add_argument("--re", type=_re_list, default=None, help="default: the Type-I Re")

@@ -132,3 +132,21 @@ def test_errors_while_running_are_one_line(tmp_path, capsys):
     err = capsys.readouterr().err
     assert exc.value.code == 2 and err.startswith("jaxfml: error: jet control")
     assert err.count("\n") == 1
+
+
+def test_baseline_settings_can_come_from_another_sweep(tmp_path):
+    import pytest
+
+    from jaxfml.cfd import ConfigError
+    from jaxfml.cli import _read_baseline_settings
+
+    sweep = tmp_path / "baselines.json"
+    sweep.write_text(json.dumps({"sweep": {"constant": {"best": 1.0},
+                                           "lift_p": {"best": [-0.75, 0.0]}}}))
+    assert _read_baseline_settings(sweep) == {"constant": 1.0, "lift_p": [-0.75, 0.0]}
+    ev = tmp_path / "surrogate_eval.json"
+    ev.write_text(json.dumps({"summary": {"baseline_settings": {"lift_pd": [-1.0, 0.5]}}}))
+    assert _read_baseline_settings(ev) == {"lift_pd": [-1.0, 0.5]}
+    (tmp_path / "bad.json").write_text("{}")
+    with pytest.raises(ConfigError, match="baseline-from"):
+        _read_baseline_settings(tmp_path / "bad.json")
