@@ -115,7 +115,7 @@ def plot_type2(cases: list, path, window: int = 50) -> Path:
     for ax, (title, t, curves) in zip(axes.flat, cases, strict=False):
         for i, (name, cd) in enumerate(curves.items()):
             _plot_cd(ax, t, cd, _color(name, i), name, window)
-        ax.set_title(title, fontsize=9)
+        ax.set_title(title, fontsize=8)
         ax.set_xlabel("t")
         ax.set_ylabel("$C_D$")
     axes.flat[0].legend(fontsize=8)
