@@ -70,8 +70,8 @@ class MPCConfig:
 
 
 class MPCInfo(NamedTuple):
-    """cost_before: J of the warm-start plan; cost_after: J of the applied (best) plan;
-    iterations: Adam steps taken."""
+    """cost_before: the objective (J plus the rate penalty) of the warm-start plan;
+    cost_after: that of the applied (best) plan; iterations: Adam steps taken."""
 
     cost_before: jnp.ndarray
     cost_after: jnp.ndarray
