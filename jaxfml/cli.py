@@ -228,20 +228,28 @@ def _override(cfg, pairs):
     return dataclasses.replace(cfg, **changes)
 
 
+def _control_histories(args):
+    """Developed uncontrolled histories [H, L, 2] at the preset's control Re: where PPO
+    trains, the baselines are swept and every surrogate episode starts."""
+    from jaxfml import presets
+    from jaxfml.data.histories import uncontrolled_histories
+
+    return uncontrolled_histories(presets.cfd_config(args.preset, args.q_max, args.cells_per_d),
+                                  presets.control_reynolds(args.preset, args.model),
+                                  cache_dir=args.cache)
+
+
 def _train_ppo(args) -> None:
     import dataclasses
 
     from jaxfml import presets
     from jaxfml.control.train_ppo import train_ppo
-    from jaxfml.data.histories import uncontrolled_histories
 
     cfg = presets.ppo_config(args.preset)
     if args.episodes is not None:
         cfg = dataclasses.replace(cfg, episodes=args.episodes)
     cfg = _override(cfg, args.ppo)
-    hist = uncontrolled_histories(presets.cfd_config(args.preset, args.q_max, args.cells_per_d),
-                                  presets.control_reynolds(args.preset, args.model),
-                                  cache_dir=args.cache)
+    hist = _control_histories(args)
     out = args.out or _dir("ppo", args)
     summary = train_ppo(args.fml_dir or _dir("fml", args), hist, cfg,
                         out, seed=args.seed, mpc_cfg=presets.mpc_config(args.preset))
@@ -261,14 +269,10 @@ def _sweep_baselines(args, env, fml, n_m: int, fml_dir, path: Path) -> dict:
     the sweep is kept at ``path``."""
     import jax.numpy as jnp
 
-    from jaxfml import presets
     from jaxfml.control.evaluate import episode_starts, pick_baselines
-    from jaxfml.data.histories import uncontrolled_histories
     from jaxfml.io import atomic_write_json
 
-    hist = uncontrolled_histories(presets.cfd_config(args.preset, args.q_max, args.cells_per_d),
-                                  presets.control_reynolds(args.preset, args.model),
-                                  cache_dir=args.cache)
+    hist = _control_histories(args)
     sweep = pick_baselines(env, fml._replace(histories=jnp.asarray(hist)),
                            episode_starts(hist, n_m))
     atomic_write_json(path, {"fml_dir": str(fml_dir), "sweep": sweep})
@@ -381,7 +385,6 @@ def _control(args) -> None:
 
 def _mpc_study(args) -> None:
     from jaxfml import presets
-    from jaxfml.data.histories import uncontrolled_histories
     from jaxfml.fml.checkpoint import load_fml
     from jaxfml.mpc_study import VARIANTS, mpc_study
 
@@ -391,9 +394,7 @@ def _mpc_study(args) -> None:
         raise SystemExit(f"unknown MPC variant(s) {unknown}; choose from {', '.join(VARIANTS)}")
     fml_dir = args.fml_dir or _dir("fml", args)
     model, fml_params, norm, _ = load_fml(fml_dir)
-    hist = uncontrolled_histories(presets.cfd_config(args.preset, args.q_max, args.cells_per_d),
-                                  presets.control_reynolds(args.preset, args.model),
-                                  cache_dir=args.cache)
+    hist = _control_histories(args)
     if args.re is not None and len(args.re) != 1:
         raise SystemExit("mpc-study runs one Reynolds number at a time")
     re = presets.type1_reynolds(args.preset) if args.re is None else args.re[0]

@@ -82,8 +82,8 @@ def _row(res: dict, name: str, row: dict, err: dict | None, marg: dict) -> str:
     red = "-" if name == "baseline" else f"{row['drag_reduction_pct']:.1f}%"
     vs = (f"{marg[name + '_margin_pts']:+.1f} pts" if f"{name}_margin_pts" in marg else
           "best" if marg.get("baseline_best") == name else "-")
-    pred = res.get("surrogate_reduction_pct", {}).get("zero" if name == "baseline" else name)
-    pred = "-" if pred is None or name == "baseline" else f"{pred:.1f}%"
+    pred = None if name == "baseline" else res.get("surrogate_reduction_pct", {}).get(name)
+    pred = "-" if pred is None else f"{pred:.1f}%"
     lat = "-" if name == "baseline" else (f"{row['controller_p50_ms']:.2f} / "
                                           f"{row['controller_p99_ms']:.2f} ms")
     ratio = "-" if name == "baseline" else f"{100 * row['latency_ratio']:.1f}%"
