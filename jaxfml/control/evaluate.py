@@ -51,10 +51,16 @@ def episode_starts(histories, n_m: int, starts: int = STARTS) -> EnvState:
     return jax.tree_util.tree_map(lambda *x: jnp.stack(x), *states)
 
 
+def batched_episode(env: Env, controller: Callable) -> Callable:
+    """:func:`make_episode` vmapped over a batch of starts and jitted:
+    ``episode(env_params, states, ctrl_params, plan0) -> (cd, cl, u)``, each [starts, 200]."""
+    return jax.jit(jax.vmap(make_episode(env, controller), in_axes=(None, 0, None, None)))
+
+
 def run_episodes(env: Env, env_params, states: EnvState, controller: Callable, plan0,
                  ctrl_params) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(cd, cl, u), each [starts, 200], of one controller from every start."""
-    ep = jax.jit(jax.vmap(make_episode(env, controller), in_axes=(None, 0, None, None)))
+    ep = batched_episode(env, controller)
     return tuple(np.asarray(x) for x in ep(env_params, states, ctrl_params, plan0))
 
 
@@ -80,8 +86,7 @@ def make_comparison(env: Env, controllers: dict) -> Callable:
     the curves of the first start (cd, cl, u); the first row is ``"zero"``.
     """
     runs = {"zero": (*zero_controller(), None), **controllers}
-    eps = {name: jax.jit(jax.vmap(make_episode(env, c), in_axes=(None, 0, None, None)))
-           for name, (c, _, _) in runs.items()}
+    eps = {name: batched_episode(env, c) for name, (c, _, _) in runs.items()}
 
     def compare(env_params, states: EnvState) -> dict:
         out = {}
