@@ -38,3 +38,41 @@ def test_neumann_solve_manufactured():
     lam = -(4 / h**2) * (np.sin(np.pi / (2 * nx)) ** 2 + np.sin(2 * np.pi / (2 * ny)) ** 2)
     out = make_neumann_solver((nx, ny), (h, h))(jnp.asarray(lam * phi, jnp.float32))
     np.testing.assert_allclose(np.asarray(out), phi, atol=2e-5)
+
+
+def _fv_laplacian(phi, m):
+    """Finite-volume Neumann Laplacian of a cell-centred field on a stretched mesh."""
+    gx = np.diff(phi, axis=0) / np.diff(m.xc)[:, None]
+    gy = np.diff(phi, axis=1) / np.diff(m.yc)[None, :]
+    gx = np.pad(gx, ((1, 1), (0, 0)))
+    gy = np.pad(gy, ((0, 0), (1, 1)))
+    return np.diff(gx, axis=0) / m.dx[:, None] + np.diff(gy, axis=1) / m.dy[None, :]
+
+
+def test_separable_solve_residual_on_stretched_mesh():
+    """Fast diagonalisation inverts the finite-volume Laplacian of a stretched mesh."""
+    from jaxfml.cfd.mesh import Mesh, axis_edges
+    from jaxfml.cfd.poisson import make_separable_solver
+
+    m = Mesh(axis_edges(-4.0, 8.0, (-1.0, 2.0), 0.0, 0.1, 1.08, 0.6),
+             axis_edges(-3.0, 3.0, (-1.0, 1.0), 0.0, 0.1, 1.08, 0.6))
+    assert 0.09 < m.dx.min() < 0.11 and m.dx.max() > 0.4
+    rhs = np.random.default_rng(2).standard_normal(m.shape)
+    area = m.dx[:, None] * m.dy[None, :]
+    rhs -= (rhs * area).sum() / area.sum()  # compatibility: zero net source
+    solve = make_separable_solver(m.dx, m.dxu, m.dy, m.dyv)
+    phi = np.asarray(solve(jnp.asarray(rhs, jnp.float32)), np.float64)
+    res = _fv_laplacian(phi, m) - rhs
+    assert np.max(np.abs(res)) < 1e-3 * np.max(np.abs(rhs))
+
+
+def test_separable_solver_equals_dct_on_uniform_mesh():
+    from jaxfml.cfd.poisson import make_separable_solver
+
+    nx, ny, h = 24, 16, 0.2
+    rhs = np.random.default_rng(3).standard_normal((nx, ny))
+    rhs -= rhs.mean()
+    dx, dy = np.full(nx, h), np.full(ny, h)
+    fd = make_separable_solver(dx, dx, dy, dy)(jnp.asarray(rhs, jnp.float32))
+    dct = make_neumann_solver((nx, ny), (h, h))(jnp.asarray(rhs, jnp.float32))
+    np.testing.assert_allclose(np.asarray(fd), np.asarray(dct), atol=2e-5)

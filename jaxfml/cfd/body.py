@@ -47,21 +47,14 @@ def face_coordinates(cfg: CylinderConfig):
 
     Returns:
       ((xu, yu), (xv, yv), (xn, yn)): x-face [nx, ny], y-face [nx, ny] and corner
-      [nx + 1, ny + 1] meshes. x-face (i, j) sits at (x0 + (i + 1) h, y0 + (j + 1/2) h),
-      matching jax-cfd's offset (1, 0.5); y-face (i, j) at offset (0.5, 1).
+      [nx + 1, ny + 1] meshes. x-face (i, j) sits at (xe[i + 1], yc[j]), matching
+      jax-cfd's offset (1, 0.5); y-face (i, j) at (xc[i], ye[j + 1]), offset (0.5, 1).
     """
-    nx, ny = cfg.shape
-    h = cfg.h
-    x0 = cfg.x_range[0] - cfg.center[0]
-    y0 = cfg.y_range[0] - cfg.center[1]
-    xc = x0 + (np.arange(nx) + 0.5) * h
-    yc = y0 + (np.arange(ny) + 0.5) * h
-    xf = x0 + (np.arange(nx) + 1.0) * h
-    yf = y0 + (np.arange(ny) + 1.0) * h
-    xn = x0 + np.arange(nx + 1) * h
-    yn = y0 + np.arange(ny + 1) * h
-    mesh = lambda a, b: np.meshgrid(a, b, indexing="ij")
-    return mesh(xf, yc), mesh(xc, yf), mesh(xn, yn)
+    m = cfg.mesh()
+    xe, ye = m.xe - cfg.center[0], m.ye - cfg.center[1]
+    xc, yc = 0.5 * (xe[1:] + xe[:-1]), 0.5 * (ye[1:] + ye[:-1])
+    grid = lambda a, b: np.meshgrid(a, b, indexing="ij")
+    return grid(xe[1:], yc), grid(xc, ye[1:]), grid(xe, ye)
 
 
 def jet_profile(theta: np.ndarray, q_jet: float, cfg: CylinderConfig) -> np.ndarray:
@@ -111,15 +104,19 @@ def jet_thrust(cfg: CylinderConfig) -> np.ndarray:
 
 
 def make_body(cfg: CylinderConfig) -> Body:
-    """Builds the face masks and the unit-control jet field for ``cfg``."""
+    """Builds the face masks and the unit-control jet field for ``cfg``.
+
+    The jet field is u = d(psi)/dy, v = -d(psi)/dx with psi at the cell corners and the
+    local cell sizes, so its discrete divergence vanishes on any tensor-product mesh.
+    """
     (xu, yu), (xv, yv), (xn, yn) = face_coordinates(cfg)
     mask_u = (np.hypot(xu, yu) < RADIUS).astype(np.float32)
     mask_v = (np.hypot(xv, yv) < RADIUS).astype(np.float32)
     rn = np.hypot(xn, yn)
     fade = np.clip((rn - 0.25 * RADIUS) / (0.25 * RADIUS), 0.0, 1.0)
     psi = cfg.q_max * fade * _stream_function(np.arctan2(yn, xn), cfg)
-    h = cfg.h
-    jet_u = (psi[1:, 1:] - psi[1:, :-1]) / h
-    jet_v = -(psi[1:, 1:] - psi[:-1, 1:]) / h
+    m = cfg.mesh()
+    jet_u = (psi[1:, 1:] - psi[1:, :-1]) / m.dy[None, :]
+    jet_v = -(psi[1:, 1:] - psi[:-1, 1:]) / m.dx[:, None]
     return Body(mask_u, mask_v, (jet_u * mask_u).astype(np.float32),
                 (jet_v * mask_v).astype(np.float32), jet_thrust(cfg))

@@ -8,6 +8,7 @@ are traced arguments of the step function, never fields here.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import math
@@ -25,7 +26,8 @@ class CylinderConfig:
     a convective outflow at right.
 
     Attributes:
-      cells_per_d: uniform cells per cylinder diameter (h = 1 / cells_per_d).
+      cells_per_d: cells per cylinder diameter where the mesh is finest (h = 1 / cells_per_d
+        there; everywhere on a uniform mesh).
       x_range, y_range: physical domain.
       center: cylinder centre; diameter is 1.
       geometry: ``"freestream"`` (the paper's) or ``"channel"`` (Rabault et al. 2019).
@@ -37,6 +39,11 @@ class CylinderConfig:
       re_min, re_max: Reynolds numbers this config accepts.
       min_cells_per_bl: required cells across D / sqrt(Re_max), the laminar boundary-layer
         scale; guards against a grid too coarse for the Reynolds number.
+      stretch: growth ratio of the cell size per cell outside the fine box (1: a uniform
+        mesh; :mod:`jaxfml.cfd.mesh`).
+      fine_x, fine_y: the fine box (uniform spacing h) around the cylinder and near wake,
+        relative to the centre; unused on a uniform mesh.
+      h_max: largest cell size of a stretched mesh.
     """
 
     cells_per_d: int = 20
@@ -52,20 +59,35 @@ class CylinderConfig:
     re_min: float = 100.0
     re_max: float = 1000.0
     min_cells_per_bl: float = 0.6
+    stretch: float = 1.0
+    fine_x: tuple[float, float] = (-1.0, 3.0)
+    fine_y: tuple[float, float] = (-1.0, 1.0)
+    h_max: float = 0.25
 
     def __post_init__(self):
         validate_config(self)
 
     @property
     def h(self) -> float:
+        """The finest cell size 1 / cells_per_d."""
         return 1.0 / self.cells_per_d
+
+    @property
+    def uniform(self) -> bool:
+        return self.stretch == 1.0
+
+    def mesh(self):
+        """The tensor-product :class:`jaxfml.cfd.mesh.Mesh` of this config."""
+        return _mesh(self)
 
     @property
     def shape(self) -> tuple[int, int]:
         """Cells (nx, ny)."""
-        nx = round((self.x_range[1] - self.x_range[0]) * self.cells_per_d)
-        ny = round((self.y_range[1] - self.y_range[0]) * self.cells_per_d)
-        return nx, ny
+        if self.uniform:
+            nx = round((self.x_range[1] - self.x_range[0]) * self.cells_per_d)
+            ny = round((self.y_range[1] - self.y_range[0]) * self.cells_per_d)
+            return nx, ny
+        return self.mesh().shape
 
     @property
     def substeps(self) -> int:
@@ -78,20 +100,47 @@ class CylinderConfig:
         return QOI_DT / self.substeps
 
     def key(self) -> str:
-        """Short stable hash of every field (names cached states and data files)."""
-        blob = json.dumps(dataclasses.asdict(self), sort_keys=True)
+        """Short stable hash of :meth:`to_dict` (names cached states and data files)."""
+        blob = json.dumps(self.to_dict(), sort_keys=True)
         return hashlib.sha256(blob.encode()).hexdigest()[:12]
 
     def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
+        """Every field, except the mesh fields added after the first release while they
+        hold the values that reproduce it (:data:`LEGACY`), so that records and
+        keys written before those fields existed still name the same solver."""
+        d = dataclasses.asdict(self)
+        for k, v in LEGACY.items():
+            if d[k] == v:
+                del d[k]
+        if self.uniform:
+            for k in ("fine_x", "fine_y", "h_max"):
+                d.pop(k, None)
+        return d
 
     @classmethod
     def from_dict(cls, d: dict) -> "CylinderConfig":
+        """Inverse of :meth:`to_dict`: a field that is absent takes its :data:`LEGACY` value."""
         fields = {f.name for f in dataclasses.fields(cls)}
         unknown = set(d) - fields
         if unknown:
             raise ConfigError(f"unknown CylinderConfig fields: {sorted(unknown)}")
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+        full = {**LEGACY, **d}
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in full.items()})
+
+
+LEGACY = {"stretch": 1.0}
+"""Values of the later fields that reproduce the solver of the first release (a uniform
+mesh); :meth:`CylinderConfig.to_dict` leaves them out."""
+
+
+@functools.lru_cache(maxsize=64)
+def _mesh(cfg: CylinderConfig):
+    from jaxfml.cfd.mesh import Mesh, axis_edges
+
+    edges = [axis_edges(lo, hi, (c + f[0], c + f[1]), c, cfg.h, cfg.stretch, cfg.h_max)
+             for (lo, hi), c, f in ((cfg.x_range, cfg.center[0], cfg.fine_x),
+                                    (cfg.y_range, cfg.center[1], cfg.fine_y))]
+    return Mesh(*edges)
 
 
 def min_cells_per_d(re: float, cells_per_bl: float = 0.6) -> float:
@@ -103,12 +152,23 @@ def validate_config(cfg: CylinderConfig) -> None:
     """Raises :class:`ConfigError` with a readable message for an unusable config."""
     if cfg.geometry not in ("freestream", "channel"):
         raise ConfigError(f"geometry must be 'freestream' or 'channel', got {cfg.geometry!r}")
+    if not (math.isfinite(cfg.stretch) and 1.0 <= cfg.stretch <= 1.1):
+        raise ConfigError(f"stretch must be in [1, 1.1] (growth per cell), got {cfg.stretch}")
     if not isinstance(cfg.cells_per_d, int) or cfg.cells_per_d < 4:
         raise ConfigError(f"cells_per_d must be an integer >= 4, got {cfg.cells_per_d!r}")
     (x0, x1), (y0, y1) = cfg.x_range, cfg.y_range
     if not (x0 < cfg.center[0] - 1 and x1 > cfg.center[0] + 1 and
             y0 < cfg.center[1] - 1 and y1 > cfg.center[1] + 1):
         raise ConfigError("the cylinder must lie at least one diameter inside the domain")
+    if cfg.uniform:
+        _validate_uniform(cfg)
+    else:
+        _validate_stretched(cfg)
+    _validate_physics(cfg)
+
+
+def _validate_uniform(cfg: CylinderConfig) -> None:
+    (x0, x1), (y0, y1) = cfg.x_range, cfg.y_range
     nx, ny = cfg.shape
     for name, n, length in (("x", nx, x1 - x0), ("y", ny, y1 - y0)):
         if abs(n / cfg.cells_per_d - length) > 1e-9:
@@ -117,6 +177,23 @@ def validate_config(cfg: CylinderConfig) -> None:
         if n % 2:
             raise ConfigError(f"{name} must have an even number of cells (got {n}): the "
                               "DCT pressure solve uses even lengths")
+
+
+def _validate_stretched(cfg: CylinderConfig) -> None:
+    for name, f in (("fine_x", cfg.fine_x), ("fine_y", cfg.fine_y)):
+        if not (f[0] <= -RADIUS_FINE and f[1] >= RADIUS_FINE):
+            raise ConfigError(f"{name} = {f} must contain the cylinder with a margin: need "
+                              f"{name}[0] <= -{RADIUS_FINE} and {name}[1] >= {RADIUS_FINE}")
+    if not (math.isfinite(cfg.h_max) and cfg.h_max >= cfg.h):
+        raise ConfigError(f"h_max must be >= the fine cell size {cfg.h:g}, got {cfg.h_max}")
+
+
+RADIUS_FINE = 0.75
+"""Half-width the fine box of a stretched mesh must at least have (the cylinder radius is
+0.5; the markers and forcing stencils reach a few cells beyond it)."""
+
+
+def _validate_physics(cfg: CylinderConfig) -> None:
     if not (0.0 < cfg.cfl <= 1.0):
         raise ConfigError(f"cfl must be in (0, 1], got {cfg.cfl}")
     if not (0.0 <= cfg.q_max <= 0.5):

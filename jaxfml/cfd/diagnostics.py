@@ -83,7 +83,9 @@ def vorticity(cfg, state) -> np.ndarray:
     """Vorticity dv/dx - du/dy at the interior cell corners [nx-1, ny-1] (first member)."""
     u = np.asarray(state.u.data).reshape((-1,) + cfg.shape)[0]
     v = np.asarray(state.v.data).reshape((-1,) + cfg.shape)[0]
-    return (np.diff(v, axis=0)[:, :-1] - np.diff(u, axis=1)[:-1, :]) / cfg.h
+    m = cfg.mesh()
+    return (np.diff(v, axis=0)[:, :-1] / np.diff(m.xc)[:, None]
+            - np.diff(u, axis=1)[:-1, :] / np.diff(m.yc)[None, :])
 
 
 NEAR_WAKE = (-2.0, 10.0, -3.0, 3.0)
@@ -93,7 +95,7 @@ NEAR_WAKE = (-2.0, 10.0, -3.0, 3.0)
 def vorticity_window(cfg, state, box=NEAR_WAKE):
     """Vorticity inside ``box``: (x [nx'], y [ny'], omega [nx', ny'])."""
     w = vorticity(cfg, state)
-    x = cfg.x_range[0] + cfg.h * (1 + np.arange(w.shape[0]))
-    y = cfg.y_range[0] + cfg.h * (1 + np.arange(w.shape[1]))
+    m = cfg.mesh()
+    x, y = m.xe[1:-1], m.ye[1:-1]
     keep_x, keep_y = (x > box[0]) & (x < box[1]), (y > box[2]) & (y < box[3])
     return x[keep_x], y[keep_y], w[np.ix_(keep_x, keep_y)]

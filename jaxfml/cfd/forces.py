@@ -18,6 +18,7 @@ import numpy as np
 
 from jaxfml.cfd import body as body_lib
 from jaxfml.cfd.config import CylinderConfig
+from jaxfml.errors import ConfigError
 
 
 class BoxTerms(NamedTuple):
@@ -33,11 +34,17 @@ def make_box_probe(cfg: CylinderConfig, box=((-1.5, 2.5), (-1.5, 1.5))) -> Calla
 
     The box edges lie on x-faces iL, iR and y-faces jB, jT; cells iL+1..iR by jB+1..jT are
     inside. Values off their native points are averaged from the two (or four) neighbours.
+    The box must lie where the mesh is uniform (spacing 1 / cells_per_d), as the fine box
+    of a stretched mesh is.
     """
     h = cfg.h
-    x0, y0 = cfg.x_range[0], cfg.y_range[0]
-    il, ir = (int(round((x - x0) / h)) - 1 for x in box[0])
-    jb, jt = (int(round((y - y0) / h)) - 1 for y in box[1])
+    m = cfg.mesh()
+    il, ir = (int(np.argmin(np.abs(m.xe[1:] - x))) for x in box[0])
+    jb, jt = (int(np.argmin(np.abs(m.ye[1:] - y))) for y in box[1])
+    near = lambda w, a, b: w[max(a - 2, 0):b + 3]
+    if (np.ptp(near(m.dx, il, ir)) > 1e-9 * h or np.ptp(near(m.dy, jb, jt)) > 1e-9 * h
+            or abs(m.dx[il] - h) > 1e-9 * h or abs(m.dy[jb] - h) > 1e-9 * h):
+        raise ConfigError(f"box {box} is not inside the uniform part of the mesh")
     b = body_lib.make_body(cfg)
     w_u = np.zeros(cfg.shape, np.float32)
     w_u[il:ir + 1, jb + 1:jt + 1] = 1.0

@@ -1,17 +1,24 @@
-"""Pressure Poisson solve with homogeneous Neumann conditions on a uniform grid.
+"""Pressure Poisson solves with homogeneous Neumann conditions on tensor-product meshes.
 
-jax-cfd's pressure solvers either assume periodic axes (FFT) or fall back to dense
+On a uniform mesh, jax-cfd's pressure solvers either assume periodic axes (FFT) or fall back to dense
 eigendecompositions on every axis when any axis is non-periodic, which costs ~10x more
 at our sizes. The cell-centred 5-point Neumann Laplacian is diagonalised exactly by the
 DCT-II on each axis, and ``jax.scipy.fft.dct`` is slow on CPU, so the DCT-II and its
 exact inverse are written here on top of a complex FFT with Makhoul's reordering
 (J. Makhoul, IEEE Trans. ASSP 28, 1980).
+
+On a stretched mesh the finite-volume Laplacian is still separable, L = L_x (+) L_y, and
+each 1-D factor is similar to a symmetric matrix, so fast diagonalisation (Lynch, Rice &
+Thomas, Numer. Math. 6, 1964) solves it exactly with one small eigendecomposition per axis
+computed once and two dense matrix products per axis per solve
+(:func:`make_separable_solver`).
 """
 
 from __future__ import annotations
 
 from typing import Callable
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -93,5 +100,54 @@ def make_neumann_solver(shape: tuple[int, int], step: tuple[float, float],
     def solve(rhs: jnp.ndarray) -> jnp.ndarray:
         coef = dct2(dct2(rhs, 0), 1) * inv
         return idct2(idct2(coef, 1), 0)
+
+    return solve
+
+
+def neumann_factor(widths: np.ndarray, spacing: np.ndarray):
+    """Eigen-factors of the 1-D cell-centred Neumann Laplacian on a non-uniform axis.
+
+    (L phi)_i = [(phi_{i+1} - phi_i) / s_i - (phi_i - phi_{i-1}) / s_{i-1}] / w_i with no
+    flux through either end (w: cell widths [n], s: centre-to-centre distances, the
+    first n - 1 entries used). L = W^-1 T with T symmetric, so M = W^-1/2 T W^-1/2 =
+    Q diag(lam) Q^T and L = V diag(lam) V^-1 with V = W^-1/2 Q, V^-1 = Q^T W^1/2.
+
+    Returns:
+      (lam [n] ascending, the last the null mode ~0; V [n, n]; V^-1 [n, n]) in float64.
+    """
+    w = np.asarray(widths, np.float64)
+    inv_s = 1.0 / np.asarray(spacing, np.float64)[: len(w) - 1]
+    t = np.zeros((len(w), len(w)))
+    idx = np.arange(len(w) - 1)
+    t[idx, idx + 1] = t[idx + 1, idx] = inv_s
+    t[idx, idx] -= inv_s
+    t[idx + 1, idx + 1] -= inv_s
+    r = 1.0 / np.sqrt(w)
+    lam, q = np.linalg.eigh(r[:, None] * t * r[None, :])
+    return lam, r[:, None] * q, q.T * np.sqrt(w)[None, :]
+
+
+def make_separable_solver(dx: np.ndarray, dxu: np.ndarray, dy: np.ndarray, dyv: np.ndarray,
+                          dtype=jnp.float32) -> Callable[[jnp.ndarray], jnp.ndarray]:
+    """Returns ``solve(rhs) -> phi`` for the finite-volume Neumann Laplacian of a
+    tensor-product mesh (cell widths ``dx`` [nx], ``dy`` [ny]; centre distances ``dxu``,
+    ``dyv``), by fast diagonalisation: phi = V_x [(V_x^-1 rhs V_y^-T) / (lam_x + lam_y)] V_y^T.
+
+    The null mode (constant phi) is dropped, which also removes the part of ``rhs`` that
+    breaks the compatibility condition sum(rhs dx dy) = 0 (round-off).
+    """
+    lx, vx, ix = neumann_factor(dx, dxu)
+    ly, vy, iy = neumann_factor(dy, dyv)
+    lam = lx[:, None] + ly[None, :]
+    lam[-1, -1] = 1.0
+    inv = 1.0 / lam
+    inv[-1, -1] = 0.0
+    as_j = lambda a: jnp.asarray(a, dtype)
+    vx, ix, vy, iy, inv = map(as_j, (vx, ix, vy, iy, inv))
+    hi = jax.lax.Precision.HIGHEST
+
+    def solve(rhs: jnp.ndarray) -> jnp.ndarray:
+        coef = jnp.matmul(jnp.matmul(ix, rhs, precision=hi), iy.T, precision=hi) * inv
+        return jnp.matmul(jnp.matmul(vx, coef, precision=hi), vy.T, precision=hi)
 
     return solve

@@ -1,23 +1,28 @@
 """Immersed-boundary Navier-Stokes solver for the cylinder with two synthetic jets.
 
-Discretisation (uniform staggered MAC grid, jax-cfd layout: u at offset (1, 1/2), v at
-(1/2, 1), p at (1/2, 1/2)):
+Discretisation (staggered MAC grid on a tensor-product mesh, uniform or stretched,
+:mod:`jaxfml.cfd.mesh`; jax-cfd layout: u at offset (1, 1/2), v at (1/2, 1), p at
+(1/2, 1/2)):
 
-* Convection in flux form, face values by QUICK (Leonard 1979), advecting velocities by
-  linear interpolation; diffusion by the 5-point Laplacian. Both explicit.
+* Finite volumes: convection in flux form, face values by QUICK (Leonard 1979) with its
+  uniform-mesh weights (exact where the mesh is uniform, around the body and the near
+  wake; first order in the growth rate where it stretches), advecting velocities by
+  linear interpolation; diffusion by the 5-point Laplacian with the local spacings. Both
+  explicit.
 * Time: second-order Adams-Bashforth for convection and diffusion with one incremental
   projection per step: u* = u^n + dt (3/2 R^n - 1/2 R^{n-1} - grad p^n) (explicit Euler
   on the first step), direct forcing u** = u* + chi (u_s - u*) on faces inside the body,
   then lap(phi) = div(u**) / dt, u^{n+1} = u** - dt grad(phi), p^{n+1} = p^n + phi. One
-  pressure solve per step (the DCT solve is most of the cost); QUICK's upwind dissipation
-  keeps AB2 stable at the Courant numbers the config allows.
+  pressure solve per step (most of the cost); QUICK's upwind dissipation keeps AB2 stable
+  at the Courant numbers the config allows.
 * Boundaries (written here because jax-cfd 0.2.1 has no inflow/outflow and its
   advection is periodic-only): inflow u = U_in(y), v = 0; far field u = 1, v = 0
   (``freestream``) or no-slip walls (``channel``); convective outflow
   du/dt + U_c du/dx = 0 with U_c = 1, shifted uniformly so that the outflow flux equals
   the inflow flux (an outflow condition equivalent to the paper's d(u)/dx = 0 for the
   mean flow that lets vortices leave without reflection). Pressure is Neumann everywhere
-  and solved by DCT (:mod:`jaxfml.cfd.poisson`).
+  and solved exactly (:mod:`jaxfml.cfd.poisson`: DCT on a uniform mesh, fast
+  diagonalisation on a stretched one).
 * Forces by momentum exchange (docs/design.md, section 4): the force of the fluid on the body is
   F = dM_b/dt - I/dt + Phi, with I the impulse the direct forcing gives the fluid over the
   step, M_b the momentum held on the faces inside the body and Phi the momentum flux the
@@ -36,7 +41,7 @@ from jax_cfd.base import grids
 
 from jaxfml.cfd import body as body_lib
 from jaxfml.cfd.config import CylinderConfig, check_control, check_re
-from jaxfml.cfd.poisson import make_neumann_solver
+from jaxfml.cfd.poisson import make_neumann_solver, make_separable_solver
 
 OUTFLOW_SPEED = 1.0
 
@@ -68,7 +73,7 @@ class StepInfo(NamedTuple):
     Attributes:
       force: [2] force of the fluid on the cylinder (f_x, f_y).
       max_div: max |div u| over the cells after the last projection.
-      cfl: max(|u| + |v|) dt / h.
+      cfl: max(|u| / dx + |v| / dy) dt with the local cell sizes.
     """
 
     force: jnp.ndarray
@@ -94,19 +99,24 @@ class Sample(NamedTuple):
 
 
 def make_grid(cfg: CylinderConfig) -> grids.Grid:
-    """The jax-cfd grid of the physical domain."""
-    return grids.Grid(cfg.shape, domain=(tuple(cfg.x_range), tuple(cfg.y_range)))
+    """The jax-cfd grid carrying the staggered offsets: the physical domain on a uniform
+    mesh; on a stretched mesh (which jax-cfd's uniform ``Grid`` cannot describe) the
+    computational index space [0, nx] x [0, ny], with physical coordinates from
+    ``cfg.mesh()``."""
+    if cfg.uniform:
+        return grids.Grid(cfg.shape, domain=(tuple(cfg.x_range), tuple(cfg.y_range)))
+    nx, ny = cfg.shape
+    return grids.Grid(cfg.shape, domain=((0.0, float(nx)), (0.0, float(ny))))
 
 
 def inflow_profile(cfg: CylinderConfig) -> np.ndarray:
     """Inflow u at the cell centres of the left boundary, [ny]; mean 1 in both geometries."""
-    ny = cfg.shape[1]
     y0, y1 = cfg.y_range
-    yc = y0 + (np.arange(ny) + 0.5) * cfg.h
+    yc = cfg.mesh().yc
     if cfg.geometry == "channel":
         s = (yc - y0) / (y1 - y0)
         return (6.0 * s * (1.0 - s)).astype(np.float32)
-    return np.ones(ny, np.float32)
+    return np.ones(len(yc), np.float32)
 
 
 def initial_state(cfg: CylinderConfig, perturb: float = 0.0) -> FlowState:
@@ -144,11 +154,23 @@ class _Ops(NamedTuple):
 
 
 def _make_ops(cfg: CylinderConfig) -> _Ops:
-    """Builds the spatial operators for ``cfg``'s boundaries (pure functions of arrays)."""
+    """Builds the spatial operators for ``cfg``'s mesh and boundaries (pure functions of
+    arrays). Finite volumes on the staggered mesh: a u-face's volume spans the two cell
+    centres beside it (``dxu``) by its cell's height, a v-face's its cell's width by
+    ``dyv``; on a uniform mesh every factor below is h."""
     nx, ny = cfg.shape
-    h = cfg.h
+    m = cfg.mesh()
     u_in = jnp.asarray(inflow_profile(cfg))
     wall_u = 0.0 if cfg.geometry == "channel" else 1.0
+    f32 = lambda a: jnp.asarray(a, jnp.float32)
+    dx, dy, dxu, dyv = f32(m.dx), f32(m.dy), f32(m.dxu), f32(m.dyv)
+    # Distances between neighbouring values of each component along each axis; the
+    # ghosts beyond a boundary mirror the first interior value, so their distance is the
+    # first cell's size (the value is irrelevant where the ghost is a zero gradient).
+    dx_next = f32(np.append(m.dx[1:], m.dx[-1]))  # u-face i to i+1
+    dyc = f32(np.concatenate([[m.dy[0]], np.diff(m.yc), [m.dy[-1]]]))  # u: j-1 to j
+    dxc = f32(np.concatenate([[m.dx[0]], np.diff(m.xc), [m.dx[-1]]]))  # v: i-1 to i
+    dy_next = f32(np.append(m.dy[1:], m.dy[-1]))  # v-face k to k+1
 
     # Ghost cells are built with jnp.pad and selects rather than concatenations so that
     # XLA fuses them into the stencils that read them.
@@ -190,10 +212,13 @@ def _make_ops(cfg: CylinderConfig) -> _Ops:
         vc = 0.5 * (vp[2:nx + 2, 2:ny + 3] + vp[3:nx + 3, 2:ny + 3])
         b = up[3:nx + 3]
         fy = vc * _quick(b[:, 0:ny + 1], b[:, 1:ny + 2], b[:, 2:ny + 3], b[:, 3:ny + 4], vc)
-        conv_u = -(jnp.diff(fx, axis=0, append=fx[-1:]) + jnp.diff(fy, axis=1)) / h
-        c = up[3:nx + 3, 2:ny + 2]
-        lap_u = (up[4:nx + 4, 2:ny + 2] + up[2:nx + 2, 2:ny + 2] + up[3:nx + 3, 3:ny + 3]
-                 + up[3:nx + 3, 1:ny + 1] - 4.0 * c) / h**2
+        conv_u = -(jnp.diff(fx, axis=0, append=fx[-1:]) / dxu[:, None]
+                   + jnp.diff(fy, axis=1) / dy[None, :])
+        flux_x = (up[3:nx + 4, 2:ny + 2] - up[2:nx + 3, 2:ny + 2]) / jnp.concatenate(
+            [dx[:1], dx_next])[:, None]
+        flux_y = (up[3:nx + 3, 2:ny + 3] - up[3:nx + 3, 1:ny + 2]) / dyc[None, :]
+        lap_u = (jnp.diff(flux_x, axis=0) / dxu[:, None]
+                 + jnp.diff(flux_y, axis=1) / dy[None, :])
         # v momentum: y-fluxes at cell centres c = 0..ny-1.
         d = vp[2:nx + 2]
         vel = 0.5 * (d[:, 2:ny + 2] + d[:, 3:ny + 3])
@@ -202,10 +227,13 @@ def _make_ops(cfg: CylinderConfig) -> _Ops:
         uc = 0.5 * (up[2:nx + 3, 2:ny + 2] + up[2:nx + 3, 3:ny + 3])
         e = vp[:, 3:ny + 3]
         gx = uc * _quick(e[0:nx + 1], e[1:nx + 2], e[2:nx + 3], e[3:nx + 4], uc)
-        conv_v = -(jnp.diff(gx, axis=0) + jnp.diff(gy, axis=1, append=gy[:, -1:])) / h
-        c = vp[2:nx + 2, 3:ny + 3]
-        lap_v = (vp[3:nx + 3, 3:ny + 3] + vp[1:nx + 1, 3:ny + 3] + vp[2:nx + 2, 4:ny + 4]
-                 + vp[2:nx + 2, 2:ny + 2] - 4.0 * c) / h**2
+        conv_v = -(jnp.diff(gx, axis=0) / dx[:, None]
+                   + jnp.diff(gy, axis=1, append=gy[:, -1:]) / dyv[None, :])
+        flux_x = (vp[2:nx + 3, 3:ny + 3] - vp[1:nx + 2, 3:ny + 3]) / dxc[:, None]
+        flux_y = (vp[2:nx + 2, 3:ny + 4] - vp[2:nx + 2, 2:ny + 3]) / jnp.concatenate(
+            [dy[:1], dy_next])[None, :]
+        lap_v = (jnp.diff(flux_x, axis=0) / dx[:, None]
+                 + jnp.diff(flux_y, axis=1) / dyv[None, :])
         return conv_u + nu * lap_u, conv_v + nu * lap_v
 
     first_col = (np.arange(nx) == 0).astype(np.float32)
@@ -214,15 +242,24 @@ def _make_ops(cfg: CylinderConfig) -> _Ops:
         """Cell divergence [nx, ny] with the inlet flux and the bottom wall included."""
         uw = jnp.pad(u[:-1], ((1, 0), (0, 0))) + first_col[:, None] * u_in[None, :]
         vs = jnp.pad(v[:, :-1], ((0, 0), (1, 0)))
-        return (u - uw + v - vs) / h
+        return (u - uw) / dx[:, None] + (v - vs) / dy[None, :]
 
     def grad(p):
         """Pressure gradient on the interior faces; zero on boundary faces (Neumann)."""
-        gx = jnp.pad(jnp.diff(p, axis=0), ((0, 1), (0, 0))) / h
-        gy = jnp.pad(jnp.diff(p, axis=1), ((0, 0), (0, 1))) / h
+        gx = jnp.pad(jnp.diff(p, axis=0) / dxu[:-1, None], ((0, 1), (0, 0)))
+        gy = jnp.pad(jnp.diff(p, axis=1) / dyv[None, :-1], ((0, 0), (0, 1)))
         return gx, gy
 
     return _Ops(rhs, divergence, grad)
+
+
+def make_pressure_solver(cfg: CylinderConfig) -> Callable:
+    """``solve(rhs) -> phi`` for the discrete Neumann Laplacian div(grad(phi)) = rhs of
+    ``cfg``'s mesh: the DCT on a uniform mesh, fast diagonalisation on a stretched one."""
+    m = cfg.mesh()
+    if cfg.uniform:
+        return make_neumann_solver(m.shape, (cfg.h, cfg.h))
+    return make_separable_solver(m.dx, m.dxu, m.dy, m.dyv)
 
 
 def check_inputs(cfg: CylinderConfig, control, re) -> None:
@@ -245,13 +282,19 @@ def make_step(cfg: CylinderConfig, diagnostics: bool = True) -> Callable:
     (used for all but the last step of an interval).
     """
     nx, ny = cfg.shape
-    h, dt = cfg.h, cfg.dt
+    dt = cfg.dt
+    m = cfg.mesh()
     ops = _make_ops(cfg)
     body = body_lib.make_body(cfg)
     chi_u, chi_v = jnp.asarray(body.mask_u), jnp.asarray(body.mask_v)
     jet_u, jet_v = jnp.asarray(body.jet_u), jnp.asarray(body.jet_v)
-    poisson = make_neumann_solver((nx, ny), (h, h))
-    inflow_flux = float(np.sum(inflow_profile(cfg)) * h)
+    area_u = jnp.asarray(np.outer(m.dxu, m.dy), jnp.float32)
+    area_v = jnp.asarray(np.outer(m.dx, m.dyv), jnp.float32)
+    inv_hx = jnp.asarray(1.0 / m.dx, jnp.float32)[:, None]
+    inv_hy = jnp.asarray(1.0 / m.dy, jnp.float32)[None, :]
+    poisson = make_pressure_solver(cfg)
+    inflow_flux = float(np.sum(inflow_profile(cfg) * m.dy))
+    dy_out = jnp.asarray(m.dy, jnp.float32)
     height = cfg.y_range[1] - cfg.y_range[0]
     top_row = (np.arange(ny) < ny - 1).astype(np.float32)[None, :]
     last_col = np.arange(nx) == nx - 1
@@ -266,8 +309,8 @@ def make_step(cfg: CylinderConfig, diagnostics: bool = True) -> Callable:
         gx, gy = ops.grad(p)
         u_star = u0 + dt * (c_new * ru + c_old * state.rhs_u - gx)
         v_star = (v0 + dt * (c_new * rv + c_old * state.rhs_v - gy)) * top_row
-        u_out = u0[-1] - dt * OUTFLOW_SPEED * (u0[-1] - u0[-2]) / h
-        u_out = u_out + (inflow_flux - jnp.sum(u_out) * h) / height
+        u_out = u0[-1] - dt * OUTFLOW_SPEED * (u0[-1] - u0[-2]) / float(m.dx[-1])
+        u_out = u_out + (inflow_flux - jnp.sum(u_out * dy_out)) / height
         u_star = jnp.where(last_col[:, None], u_out[None, :], u_star)
         corr_u = chi_u * (control * jet_u - u_star)
         corr_v = chi_v * (control * jet_v - v_star)
@@ -280,10 +323,10 @@ def make_step(cfg: CylinderConfig, diagnostics: bool = True) -> Callable:
                         ru, rv, state.time + dt, jnp.ones_like(state.started))
         if not diagnostics:
             return new
-        cfl = jnp.max(jnp.abs(u1) + jnp.abs(v1)) * dt / h
-        impulse = jnp.stack([jnp.sum(corr_u), jnp.sum(corr_v)]) * h**2
-        m_old = jnp.stack([jnp.sum(chi_u * u0), jnp.sum(chi_v * v0)]) * h**2
-        m_new = jnp.stack([jnp.sum(chi_u * u1), jnp.sum(chi_v * v1)]) * h**2
+        cfl = jnp.max(jnp.abs(u1) * inv_hx + jnp.abs(v1) * inv_hy) * dt
+        impulse = jnp.stack([jnp.sum(corr_u * area_u), jnp.sum(corr_v * area_v)])
+        m_old = jnp.stack([jnp.sum(chi_u * u0 * area_u), jnp.sum(chi_v * v0 * area_v)])
+        m_new = jnp.stack([jnp.sum(chi_u * u1 * area_u), jnp.sum(chi_v * v1 * area_v)])
         thrust = jnp.asarray(body.jet_thrust, jnp.float32) * control**2
         force = (m_new - m_old - impulse) / dt + thrust
         info = StepInfo(force.astype(jnp.float32),
