@@ -64,6 +64,10 @@ def _re_list(text: str) -> tuple[float, ...]:
     return tuple(_positive(x) for x in text.split(","))
 
 
+def _count_list(text: str) -> tuple[int, ...]:
+    return tuple(_count(x) for x in text.split(",") if x) if text else ()
+
+
 def _phase_list(text: str) -> tuple[float, ...]:
     phases = tuple(_number(x) for x in text.split(","))
     if min(phases) < 0:
@@ -131,6 +135,22 @@ def _validate_cfd(args) -> None:
     report = run_validation(args.out, res, reyn, cache_dir=args.cache)
     print((Path(args.out) / "report.md").read_text())
     print(json.dumps({"cases": len(report["rows"])}))
+
+
+def _grid_study(args) -> None:
+    from jaxfml import presets
+    from jaxfml.cfd.config import CylinderConfig
+    from jaxfml.cfd.grid_study import run_grid_study
+    from jaxfml.errors import ConfigError
+
+    re_max = max(args.reynolds)
+    configs = [presets.stretched_cfd(n, re_max=max(re_max, 1000.0)) for n in args.stretched]
+    configs += [CylinderConfig(cells_per_d=n, re_min=100.0, re_max=max(re_max, 500.0))
+                for n in args.uniform]
+    if not configs:
+        raise ConfigError("give at least one mesh (--stretched or --uniform)")
+    run_grid_study(args.out, configs, args.reynolds, args.t_end, cache_dir=args.cache)
+    print((Path(args.out) / "study.md").read_text())
 
 
 def _dir(kind: str, args) -> str:
@@ -515,6 +535,16 @@ def main(argv=None) -> None:
     p.add_argument("--out", default="runs/validate_cfd")
     p.add_argument("--cache", default="runs/cache")
     p.set_defaults(func=_validate_cfd)
+    p = sub.add_parser("grid-study", help="grid convergence of controlled drag reductions")
+    p.add_argument("--stretched", type=_count_list, default=(26, 36, 52, 72),
+                   help="fine cells/D of the stretched meshes (jaxfml.presets.stretched_cfd)")
+    p.add_argument("--uniform", type=_count_list, default=(14, 20),
+                   help="cells/D of uniform meshes to compare")
+    p.add_argument("--reynolds", type=_re_list, default=(100.0, 300.0))
+    p.add_argument("--t-end", type=_closed_loop_time, default=100.0)
+    p.add_argument("--out", default="runs/grid_study")
+    p.add_argument("--cache", default="runs/cache")
+    p.set_defaults(func=_grid_study)
     for name, func, helptext in (("generate", _generate, "training data (resumable)"),
                                  ("train-fml", _train_fml, "train the flow map G"),
                                  ("validate-fml", _validate_fml, "open-loop validation"),

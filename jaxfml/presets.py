@@ -54,6 +54,24 @@ _FINER_GRIDS = (20, 30)
 resolve its Re (the 20 cells/D default, then 30)."""
 
 
+STRETCHED = dict(cells_per_d=52, stretch=1.04, h_max=0.25, fine_x=(-1.0, 3.0),
+                 fine_y=(-1.0, 1.0))
+"""The stretched mesh family at its reference resolution: 52 cells/D (8.2 cells across each
+jet) in the box [-1, 3] x [-1, 1] around the cylinder and near wake, growing 4% per cell
+to at most 0.25 D."""
+
+
+def stretched_cfd(cells_per_d: int, re_min: float = 100.0, re_max: float = 1000.0,
+                  **kw) -> CylinderConfig:
+    """A member of the :data:`STRETCHED` family at ``cells_per_d`` fine cells per D: the
+    growth ratio and the largest cell are scaled with the fine cell (ratio^(52/n),
+    h_max 52/n), so that the family refines the whole mesh, not only the fine box."""
+    f = STRETCHED["cells_per_d"] / cells_per_d
+    base = dict(STRETCHED, cells_per_d=int(cells_per_d), stretch=STRETCHED["stretch"] ** f,
+                h_max=STRETCHED["h_max"] * f)
+    return CylinderConfig(**{**base, "re_min": re_min, "re_max": re_max, **kw})
+
+
 CASES = {
     "channel": dict(cells_per_d=20, geometry="channel", x_range=(-2.0, 20.0),
                     y_range=(-2.0, 2.1), re_min=100.0, re_max=100.0),

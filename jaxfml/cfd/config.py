@@ -91,8 +91,11 @@ class CylinderConfig:
 
     @property
     def substeps(self) -> int:
-        """Solver steps per QoI interval: the smallest n with u_ref (0.1/n) / h <= cfl."""
-        return max(1, math.ceil(QOI_DT * self.u_ref / (self.cfl * self.h) - 1e-9))
+        """Solver steps per QoI interval: the smallest n with u_ref (0.1/n) / h <= cfl and
+        within 80% of the explicit diffusion limit, (0.1/n) 8 / (re_min h^2) <= 0.8."""
+        convective = QOI_DT * self.u_ref / (self.cfl * self.h)
+        diffusive = QOI_DT * 8.0 / (0.8 * self.re_min * self.h**2)
+        return max(1, math.ceil(max(convective, diffusive) - 1e-9))
 
     @property
     def dt(self) -> float:
@@ -214,10 +217,6 @@ def _validate_physics(cfg: CylinderConfig) -> None:
             f"resolution too coarse for Re = {cfg.re_max:g}: {cfg.cells_per_d} cells per "
             f"diameter, need at least {math.ceil(need)} ({cfg.min_cells_per_bl} cells across "
             "D/sqrt(Re)); raise cells_per_d or lower re_max")
-    # Explicit diffusion limit of AB2 (stable for dt nu 8/h^2 <= 1), with a 20% margin.
-    if cfg.dt * 8.0 / (cfg.re_min * cfg.h**2) > 0.8:
-        raise ConfigError(f"dt = {cfg.dt:g} breaks the explicit diffusion limit at Re = "
-                          f"{cfg.re_min:g}; raise re_min or lower cfl")
 
 
 def check_re(re, cfg: CylinderConfig) -> None:

@@ -1,0 +1,132 @@
+"""Grid convergence of what control depends on: the drag reduction of fixed actuation laws.
+
+For each mesh and Reynolds number the developed (cached) state is run for ``t_end`` under
+four laws, vmapped as one batch: no control, constant jets u = +1 and u = -1, and the
+proportional lift law u_n = s u_{n-1} + (1 - s) clip(-k C_L, -1, 1) with k = 1, s = 0.5
+(the PPO action smoothing). Each law is judged on the mean C_D over the last half of the
+run, and its reduction against the uncontrolled run from the same state. Rows are
+written as they finish (``study.json`` / ``study.md``), so an interrupted study resumes.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxfml.cfd.config import QOI_DT, CylinderConfig
+from jaxfml.cfd.developed import developed_states
+from jaxfml.cfd.solver import make_interval
+from jaxfml.io import atomic_write_json, atomic_write_text
+
+
+class Law(NamedTuple):
+    """u_n = smooth * u_{n-1} + (1 - smooth) * clip(offset - gain * C_L, -1, 1)."""
+
+    offset: float
+    gain: float
+    smooth: float
+
+
+LAWS = {"uncontrolled": Law(0.0, 0.0, 0.0), "jet +1": Law(1.0, 0.0, 0.0),
+        "jet -1": Law(-1.0, 0.0, 0.0), "lift law": Law(0.0, 1.0, 0.5)}
+"""The actuation laws of the study (``lift law``: k = 1 with the PPO smoothing)."""
+
+
+def make_law_run(cfg: CylinderConfig, n: int) -> Callable:
+    """Returns ``run(state, law, re) -> (cd [n], cl [n], u [n])``: ``n`` intervals under
+    ``law`` (a :class:`Law` of scalars) from ``state``; vmap it over laws."""
+    interval = make_interval(cfg)
+
+    def run(state, law, re):
+        def body(carry, _):
+            st, u_prev, cl = carry
+            target = jnp.clip(law.offset - law.gain * cl, -1.0, 1.0)
+            u = law.smooth * u_prev + (1.0 - law.smooth) * target
+            st, s = interval(st, u, re)
+            return (st, u, s.cl), (s.cd, s.cl, u)
+
+        zero = jnp.zeros((), jnp.float32)
+        _, out = jax.lax.scan(body, (state, zero, zero), None, length=n)
+        return out
+
+    return run
+
+
+def case_row(cfg: CylinderConfig, re: float, t_end: float, cache_dir, **spin) -> dict:
+    """One (mesh, Re) row: mean C_D of every law over the last half and its reduction."""
+    state, _, developed = developed_states(cfg, [re], cache_dir=cache_dir, **spin)
+    n = int(round(t_end / QOI_DT))
+    laws = Law(*(jnp.asarray(v, jnp.float32) for v in zip(*LAWS.values(), strict=True)))
+    batch = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (len(LAWS),) + x.shape[1:]),
+                                   state)
+    run = jax.jit(jax.vmap(make_law_run(cfg, n), in_axes=(0, 0, None)))
+    cd, cl, u = map(np.asarray, run(batch, laws, jnp.float32(re)))
+    if not np.all(np.isfinite(cd)):
+        raise FloatingPointError(f"non-finite drag at Re = {re:g} on {cfg.shape}")
+    half = slice(n // 2, n)
+    mean_cd = cd[:, half].mean(axis=1)
+    base = float(mean_cd[0])
+    m = cfg.mesh()
+    laws_out = {name: {"cd_mean": float(mean_cd[i]),
+                       "reduction_pct": float(100 * (1 - mean_cd[i] / base)),
+                       "cl_rms": float(np.sqrt(np.mean(cl[i, half] ** 2))),
+                       "u_mean": float(u[i, half].mean())}
+                for i, name in enumerate(LAWS)}
+    return {"re": float(re), "cells_per_d": cfg.cells_per_d, "stretch": cfg.stretch,
+            "grid": list(cfg.shape), "cells": int(np.prod(cfg.shape)),
+            "h_min": m.h_min, "jet_cells": float(np.radians(cfg.jet_width_deg) * 0.5 / m.h_min),
+            "dt": cfg.dt, "developed": bool(developed[0]), "t_end": t_end, "laws": laws_out}
+
+
+def _table(rows: list[dict]) -> str:
+    finest = {}
+    for r in rows:
+        if r["re"] not in finest or r["h_min"] < finest[r["re"]]["h_min"]:
+            finest[r["re"]] = r
+    head = ["Re", "cells/D (fine)", "stretch", "grid", "cells", "cells per jet",
+            "C_D uncontrolled", "dC_D vs finest"]
+    head += [f"{name} reduction" for name in list(LAWS)[1:]]
+    head += ["max |d reduction| vs finest"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        f = finest[r["re"]]
+        base, fbase = r["laws"]["uncontrolled"]["cd_mean"], f["laws"]["uncontrolled"]["cd_mean"]
+        red = [r["laws"][k]["reduction_pct"] for k in list(LAWS)[1:]]
+        gap = max(abs(a - f["laws"][k]["reduction_pct"])
+                  for a, k in zip(red, list(LAWS)[1:], strict=True))
+        r["dcd_vs_finest_pct"] = 100 * (base / fbase - 1)
+        r["max_dreduction_vs_finest"] = gap
+        cells = [f"{r['re']:g}", str(r["cells_per_d"]), f"{r['stretch']:.3f}",
+                 f"{r['grid'][0]}x{r['grid'][1]}", str(r["cells"]), f"{r['jet_cells']:.1f}",
+                 f"{base:.4f}", f"{r['dcd_vs_finest_pct']:+.2f}%"]
+        cells += [f"{x:.2f}%" for x in red] + [f"{gap:.2f} pts"]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def run_grid_study(out_dir, configs: list[CylinderConfig], reynolds, t_end: float = 100.0,
+                   cache_dir="runs/cache", **spin) -> dict:
+    """Runs every (config, Re) case not already in ``out_dir/study.json`` and rewrites the
+    report after each; returns it."""
+    out = Path(out_dir)
+    path = out / "study.json"
+    rows = []
+    if path.exists():
+        rows = json.loads(path.read_text())["rows"]
+    done = {(r["re"], tuple(r["grid"]), r["cells_per_d"], r["stretch"], r["t_end"]) for r in rows}
+    for re in reynolds:
+        for cfg in configs:
+            if (float(re), tuple(cfg.shape), cfg.cells_per_d, cfg.stretch, t_end) in done:
+                continue
+            rows.append(case_row(cfg, float(re), t_end, cache_dir, **spin))
+            rows.sort(key=lambda r: (r["re"], -r["h_min"]))
+            table = _table(rows)
+            laws = {k: v._asdict() for k, v in LAWS.items()}
+            atomic_write_json(path, {"rows": rows, "laws": laws})
+            atomic_write_text(out / "study.md", table)
+    return {"rows": rows}
