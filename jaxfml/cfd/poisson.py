@@ -1,9 +1,9 @@
 """Pressure Poisson solves with homogeneous Neumann conditions on tensor-product meshes.
 
-On a uniform mesh, jax-cfd's pressure solvers either assume periodic axes (FFT) or fall back to dense
-eigendecompositions on every axis when any axis is non-periodic, which costs ~10x more
-at our sizes. The cell-centred 5-point Neumann Laplacian is diagonalised exactly by the
-DCT-II on each axis, and ``jax.scipy.fft.dct`` is slow on CPU, so the DCT-II and its
+On a uniform mesh, jax-cfd's pressure solvers either assume periodic axes (FFT) or fall
+back to dense eigendecompositions on every axis when any axis is non-periodic, which
+costs ~10x more at our sizes. The cell-centred 5-point Neumann Laplacian is diagonalised
+exactly by the DCT-II on each axis, and ``jax.scipy.fft.dct`` is slow on CPU, so the DCT-II and its
 exact inverse are written here on top of a complex FFT with Makhoul's reordering
 (J. Makhoul, IEEE Trans. ASSP 28, 1980).
 
