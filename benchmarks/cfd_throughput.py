@@ -1,9 +1,11 @@
 """CFD throughput: our IB step (batched over Re) beside jax-cfd's stock periodic step.
 
 Prints ms per solver step, Mcell-steps/s and simulated time units per wall second for
-batch sizes 1, 4, 8 over Re at the default resolution (``--quick``: 10 cells/D), and the
-stock ``semi_implicit_navier_stokes`` (van Leer convection, FFT pressure, periodic) on the
-same grid. Compile time is reported apart; timings are the best of ``--repeats`` runs.
+batch sizes 1, 4, 8 over Re on the uniform 20 cells/D mesh (``--quick``: 10 cells/D), and
+the stock ``semi_implicit_navier_stokes`` (van Leer convection, FFT pressure, periodic) on
+the same grid; then the default stretched mesh (:data:`jaxfml.presets.DEFAULT_GRID`) at
+batch 1 and a measured T = 200 run at Re = 300 on it (``--quick``: T = 2). Compile time
+is reported apart; timings are the best of ``--repeats`` runs.
 
     python benchmarks/cfd_throughput.py [--quick] [--json PATH]
 """
@@ -20,7 +22,9 @@ import jax_cfd.base as jcfd
 import numpy as np
 from _report import finish
 
+from jaxfml import presets
 from jaxfml.cfd import CylinderConfig, initial_state, make_trajectory
+from jaxfml.cfd.solver import jitted_trajectory
 
 BATCHES = (1, 4, 8)
 
@@ -72,6 +76,20 @@ def time_stock(cfg: CylinderConfig, steps: int, repeats: int) -> dict:
                 steps * cfg.dt)
 
 
+def time_t200(cfg: CylinderConfig, t_end: float) -> dict:
+    """One measured run of ``t_end`` at Re = 300 from a sudden start (compile excluded)."""
+    traj = jitted_trajectory(cfg)
+    state = initial_state(cfg, perturb=0.3)
+    jax.block_until_ready(traj(state, jnp.zeros(1), 300.0))
+    n = int(round(t_end / 0.1))
+    t = time.perf_counter()
+    _, samples = jax.block_until_ready(traj(state, jnp.zeros(n), 300.0))
+    wall = time.perf_counter() - t
+    if not bool(np.all(np.asarray(samples.finite))):
+        raise FloatingPointError("the timed run diverged")
+    return {"t_end": t_end, "wall_s": wall, "intervals": n}
+
+
 def _row(name, shape, batch, steps, wall, compile_s, sim_time) -> dict:
     cells = shape[0] * shape[1]
     return {"name": name, "grid": f"{shape[0]}x{shape[1]}", "batch": batch,
@@ -91,14 +109,22 @@ def main(argv=None) -> dict:
     rows = [time_stock(cfg, intervals * cfg.substeps, args.repeats)]
     rows += [time_ours(cfg, b, intervals, args.repeats) for b in BATCHES]
     stock, ours = rows[0], {r["batch"]: r for r in rows[1:]}
+    default = presets.DEFAULT_GRID
+    rows.append(time_ours(default, 1, intervals, args.repeats))
+    rows[-1]["name"] = f"jaxfml IB, stretched {default.cells_per_d} cells/D"
+    t_end = 2.0 if args.quick else 200.0
+    measured = time_t200(default, t_end)
     summary = {
         "ratio_vs_jaxcfd": ours[1]["mcell_steps_per_s"] / stock["mcell_steps_per_s"],
-        "t200_re300_seconds": ours[1]["ms_per_step"] * 1e-3 * round(200.0 / cfg.dt),
-        "t200_re300_method": f"extrapolated: batch-1 ms/step x 200/dt at {cfg.cells_per_d} "
-                             "cells/D (per-step cost does not depend on Re)",
+        "t200_re300_default_seconds": measured["wall_s"] * 200.0 / t_end,
+        "t200_re300_default_method": ("measured: one T = 200 run" if t_end == 200.0 else
+                                      f"--quick: a measured T = {t_end:g} run x {200 / t_end:g}"),
+        "cells_default": int(np.prod(default.shape)),
+        "default_grid": f"{default.shape[0]}x{default.shape[1]}, {default.cells_per_d} cells/D "
+                        f"fine, stretch {default.stretch}, dt {default.dt:.4g}",
         "batch8_over_batch1": ours[8]["ms_per_step"] / ours[1]["ms_per_step"],
         "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-        "device": jax.devices()[0].device_kind, "default_cells_per_d": cfg.cells_per_d,
+        "device": jax.devices()[0].device_kind, "uniform_cells_per_d": cfg.cells_per_d,
     }
     hdr = f"{'case':40s} {'grid':>9s} {'B':>2s} {'ms/step':>8s} {'Mcell-st/s':>10s} " \
           f"{'t/wall-s':>8s} {'compile':>8s}"

@@ -21,7 +21,7 @@ _CFD = {
     "tiny": dict(cells_per_d=8, x_range=(-3.0, 6.0), y_range=(-3.0, 3.0), re_min=100.0,
                  re_max=150.0),
     "quick": dict(cells_per_d=14, re_min=100.0, re_max=500.0),
-    "paper": dict(cells_per_d=20, re_min=100.0, re_max=1000.0),
+    "paper": None,  # the default stretched mesh, set below
 }
 _RE = {"fml1": {"tiny": (120.0, 120.0), "quick": (300.0, 300.0), "paper": (300.0, 300.0)},
        "fml2": {"tiny": (100.0, 150.0), "quick": (100.0, 500.0), "paper": (100.0, 500.0)}}
@@ -72,6 +72,12 @@ def stretched_cfd(cells_per_d: int, re_min: float = 100.0, re_max: float = 1000.
     return CylinderConfig(**{**base, "re_min": re_min, "re_max": re_max, **kw})
 
 
+DEFAULT_GRID = stretched_cfd(52)
+"""The default CFD mesh (README "Controlled-flow grid study"): the :data:`STRETCHED`
+family at 52 fine cells/D, Re 100-1000; the ``paper`` preset runs on it."""
+_CFD["paper"] = dict(STRETCHED, re_min=100.0, re_max=1000.0)
+
+
 CASES = {
     "channel": dict(cells_per_d=20, geometry="channel", x_range=(-2.0, 20.0),
                     y_range=(-2.0, 2.1), re_min=100.0, re_max=100.0),
@@ -90,10 +96,14 @@ def case_config(case: str, q_max: float | None = None,
 
 
 def _cylinder(base: dict, q_max: float | None, cells_per_d: int | None) -> CylinderConfig:
-    """``CylinderConfig(**base)`` with the jet strength and resolution overridden."""
+    """``CylinderConfig(**base)`` with the jet strength and resolution overridden (another
+    resolution of a stretched mesh is the :func:`stretched_cfd` family member)."""
     kw = dict(base)
     if q_max is not None:
         kw["q_max"] = float(q_max)
+    if cells_per_d is not None and kw.get("stretch", 1.0) > 1.0:
+        keep = {k: v for k, v in kw.items() if k not in STRETCHED}
+        return stretched_cfd(int(cells_per_d), **keep)
     if cells_per_d is not None:
         kw["cells_per_d"] = int(cells_per_d)
     return CylinderConfig(**kw)

@@ -2,7 +2,7 @@ import pytest
 
 from jaxfml import presets
 from jaxfml.cfd import ConfigError
-from jaxfml.cfd.config import min_cells_per_d
+from jaxfml.cfd.config import CylinderConfig, min_cells_per_d
 
 
 @pytest.mark.parametrize("re", presets.type2_reynolds("quick"))
@@ -13,9 +13,13 @@ def test_closed_loop_grid_resolves_each_type2_re(re):
     assert cfg.cells_per_d == (14 if re <= 500 else 20)
 
 
-def test_closed_loop_grid_of_re_1000_is_the_paper_grid():
-    assert presets.closed_loop_cfd("quick", 1000.0) == presets.cfd_config("paper")
+def test_closed_loop_grid_of_re_1000():
+    """quick (14 cells/D uniform) moves Re = 1000 to the uniform 20 cells/D mesh; paper
+    runs every Re on the default stretched mesh."""
+    assert presets.closed_loop_cfd("quick", 1000.0) == CylinderConfig(cells_per_d=20,
+                                                                      re_max=1000.0)
     assert presets.closed_loop_cfd("paper", 300.0) == presets.cfd_config("paper")
+    assert presets.closed_loop_cfd("paper", 1000.0) == presets.DEFAULT_GRID
     with pytest.raises(ConfigError, match="tiny"):
         presets.closed_loop_cfd("tiny", 1000.0)
 
