@@ -143,13 +143,15 @@ def _grid_study(args) -> None:
     from jaxfml.cfd.grid_study import run_grid_study
     from jaxfml.errors import ConfigError
 
-    re_max = max(args.reynolds)
-    configs = [presets.stretched_cfd(n, re_max=max(re_max, 1000.0)) for n in args.stretched]
-    configs += [CylinderConfig(cells_per_d=n, re_min=100.0, re_max=max(re_max, 500.0))
-                for n in args.uniform]
-    if not configs:
+    if not args.stretched and not args.uniform:
         raise ConfigError("give at least one mesh (--stretched or --uniform)")
-    run_grid_study(args.out, configs, args.reynolds, args.t_end, cache_dir=args.cache)
+    for re in args.reynolds:
+        # Each Re runs with re_min = Re, so that dt follows that Re's own limits.
+        configs = [presets.stretched_cfd(n, re_min=re, re_max=max(re, 1000.0))
+                   for n in args.stretched]
+        configs += [CylinderConfig(cells_per_d=n, re_min=re, re_max=max(re, 500.0),
+                                   ib=args.uniform_ib) for n in args.uniform]
+        run_grid_study(args.out, configs, [re], args.t_end, cache_dir=args.cache)
     print((Path(args.out) / "study.md").read_text())
 
 
@@ -538,8 +540,10 @@ def main(argv=None) -> None:
     p = sub.add_parser("grid-study", help="grid convergence of controlled drag reductions")
     p.add_argument("--stretched", type=_count_list, default=(26, 36, 52, 72),
                    help="fine cells/D of the stretched meshes (jaxfml.presets.stretched_cfd)")
-    p.add_argument("--uniform", type=_count_list, default=(14, 20),
-                   help="cells/D of uniform meshes to compare")
+    p.add_argument("--uniform", type=_count_list, default=(14,),
+                   help="cells/D of uniform meshes to compare (default: the quick grid)")
+    p.add_argument("--uniform-ib", choices=("mask", "markers"), default="mask",
+                   help="boundary of the uniform meshes (mask: the quick preset's)")
     p.add_argument("--reynolds", type=_re_list, default=(100.0, 300.0))
     p.add_argument("--t-end", type=_closed_loop_time, default=100.0)
     p.add_argument("--out", default="runs/grid_study")

@@ -20,7 +20,7 @@ MODELS = ("fml1", "fml2")
 _CFD = {
     "tiny": dict(cells_per_d=8, x_range=(-3.0, 6.0), y_range=(-3.0, 3.0), re_min=100.0,
                  re_max=150.0),
-    "quick": dict(cells_per_d=14, re_min=100.0, re_max=500.0),
+    "quick": dict(cells_per_d=14, re_min=100.0, re_max=500.0, ib="mask"),
     "paper": None,  # the default stretched mesh, set below
 }
 _RE = {"fml1": {"tiny": (120.0, 120.0), "quick": (300.0, 300.0), "paper": (300.0, 300.0)},

@@ -3,7 +3,14 @@ import math
 import numpy as np
 
 from jaxfml.cfd import CylinderConfig
-from jaxfml.cfd.body import RADIUS, face_coordinates, jet_profile, jet_thrust, make_body
+from jaxfml.cfd.body import (
+    RADIUS,
+    face_coordinates,
+    jet_profile,
+    jet_thrust,
+    make_body,
+    roma_kernel,
+)
 
 
 def _divergence(cfg, fu, fv):
@@ -59,6 +66,42 @@ def test_jet_thrust_closed_form_matches_quadrature():
 
 
 def test_mask_area_is_cylinder_area():
-    cfg = CylinderConfig(cells_per_d=40, re_max=300.0)
+    cfg = CylinderConfig(cells_per_d=40, re_max=300.0, ib="mask")
     b = make_body(cfg)
     np.testing.assert_allclose(b.mask_u.sum() * cfg.h**2, math.pi * RADIUS**2, rtol=0.02)
+    markers = make_body(CylinderConfig(cells_per_d=40, re_max=300.0))
+    np.testing.assert_allclose(markers.inside_u.sum() * cfg.h**2, math.pi * RADIUS**2,
+                               rtol=0.02)
+    assert markers.mask_u.sum() < markers.inside_u.sum()  # only the deep interior forced
+
+
+def test_roma_kernel_moments():
+    """Partition of unity and zero first moment for every shift (Roma et al. 1999)."""
+    for r in np.linspace(0.0, 1.0, 11):
+        k = np.arange(-3, 4)
+        w = roma_kernel(r - k)
+        np.testing.assert_allclose(w.sum(), 1.0, atol=1e-12)
+        np.testing.assert_allclose(((r - k) * w).sum(), 0.0, atol=1e-12)
+
+
+def test_markers_read_a_linear_field_exactly_and_carry_the_jet_flux():
+    cfg = CylinderConfig(cells_per_d=20, re_max=300.0)
+    b = make_body(cfg)
+    (xu, yu), (xv, yv), _ = face_coordinates(cfg)
+    for mk, x, y in ((b.markers_u, xu, yu), (b.markers_v, xv, yv)):
+        np.testing.assert_allclose(mk.weight.sum(1), 1.0, atol=1e-6)
+        field = (1.0 + 0.3 * x - 0.7 * y).ravel()
+        read = (field[mk.idx] * mk.weight).sum(1)
+        px, py = (x.ravel()[mk.idx] * mk.weight).sum(1), (y.ravel()[mk.idx] * mk.weight).sum(1)
+        np.testing.assert_allclose(read, 1.0 + 0.3 * px - 0.7 * py, atol=1e-5)
+        r_m = RADIUS - cfg.ib_retraction * cfg.h
+        np.testing.assert_allclose(np.hypot(px, py), r_m, atol=1e-6)
+        # Marker volumes tile a ring of one cell: sum = 2 pi r_m h / h^2.
+        np.testing.assert_allclose(mk.volume.sum(), 2 * math.pi * r_m / cfg.h, rtol=1e-6)
+    # Outward flux of the marker targets through r_m: +q_max top, -q_max bottom.
+    mu, mv = b.markers_u, b.markers_v
+    theta = np.arctan2(*[(c.ravel()[mv.idx] * mv.weight).sum(1) for c in (yv, xv)])
+    radial = mu.target * np.cos(theta) + mv.target * np.sin(theta)
+    ds = 2 * math.pi * r_m / len(theta)
+    np.testing.assert_allclose(radial[theta > 0].sum() * ds, cfg.q_max, rtol=0.02)
+    np.testing.assert_allclose(radial[theta < 0].sum() * ds, -cfg.q_max, rtol=0.02)

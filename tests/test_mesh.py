@@ -39,9 +39,10 @@ def test_axis_edges_fine_box_growth_and_ends():
 
 def test_uniform_config_keeps_its_key_and_record():
     """Records written before the mesh fields existed name the same solver."""
-    cfg = CylinderConfig(cells_per_d=14, re_min=100.0, re_max=500.0)
+    cfg = CylinderConfig(cells_per_d=14, re_min=100.0, re_max=500.0, ib="mask")
     d = cfg.to_dict()
-    assert "stretch" not in d and "fine_x" not in d
+    assert "stretch" not in d and "fine_x" not in d and "ib" not in d
+    assert "ib_passes" not in d
     assert CylinderConfig.from_dict(d) == cfg
     s = CylinderConfig(**STRETCHED)
     assert s.to_dict()["stretch"] == 1.1 and CylinderConfig.from_dict(s.to_dict()) == s
@@ -60,7 +61,7 @@ def test_stretched_config_is_checked():
 
 def test_time_step_respects_the_diffusion_limit():
     cfg = presets.stretched_cfd(72)
-    assert cfg.dt * 8.0 / (cfg.re_min * cfg.h**2) <= 0.8 + 1e-9
+    assert cfg.dt * 8.0 / (cfg.re_min * cfg.h**2) <= 0.6 + 1e-9
     assert 2.0 * cfg.dt / cfg.h <= cfg.cfl + 1e-9
 
 

@@ -16,8 +16,8 @@ def test_closed_loop_grid_resolves_each_type2_re(re):
 def test_closed_loop_grid_of_re_1000():
     """quick (14 cells/D uniform) moves Re = 1000 to the uniform 20 cells/D mesh; paper
     runs every Re on the default stretched mesh."""
-    assert presets.closed_loop_cfd("quick", 1000.0) == CylinderConfig(cells_per_d=20,
-                                                                      re_max=1000.0)
+    assert presets.closed_loop_cfd("quick", 1000.0) == CylinderConfig(
+        cells_per_d=20, re_max=1000.0, ib="mask")
     assert presets.closed_loop_cfd("paper", 300.0) == presets.cfd_config("paper")
     assert presets.closed_loop_cfd("paper", 1000.0) == presets.DEFAULT_GRID
     with pytest.raises(ConfigError, match="tiny"):

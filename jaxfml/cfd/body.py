@@ -33,6 +33,10 @@ class Body(NamedTuple):
       jet_u: [nx, ny] x-velocity of the jet field for unit control (Q_j = q_max).
       jet_v: [nx, ny] y-velocity of the jet field for unit control.
       jet_thrust: [2] momentum flux (per unit u^2) the jets carry out of the body.
+      inside_u, inside_v: [nx, ny] 1 on faces inside the cylinder (the body's momentum in
+        the force balance); equal to the masks for the staircase boundary.
+      markers_u, markers_v: :class:`Markers` acting on each velocity component (none for
+        the staircase boundary).
     """
 
     mask_u: np.ndarray
@@ -40,6 +44,89 @@ class Body(NamedTuple):
     jet_u: np.ndarray
     jet_v: np.ndarray
     jet_thrust: np.ndarray
+    inside_u: np.ndarray
+    inside_v: np.ndarray
+    markers_u: "Markers"
+    markers_v: "Markers"
+
+
+class Markers(NamedTuple):
+    """Lagrangian markers on a circle just inside the surface and their regularised delta
+    stencils on one staggered velocity grid (docs/design.md, section 14).
+
+    With the Roma et al. (J. Comput. Phys. 153, 1999) three-point kernel phi, marker l
+    reads U_l = sum_k w_lk u[idx_lk] with w_lk = phi(dx / h) phi(dy / h) (the weights sum
+    to 1) and spreads a velocity change dU_l back as u[idx_lk] += w_lk * volume_l * dU_l,
+    volume_l = (arc length x h) / h^2, the ratio of the marker's volume to a cell's.
+
+    Attributes:
+      idx: [M, 9] flat indices of the faces under each marker.
+      weight: [M, 9] kernel weights.
+      volume: [M] marker volume over cell area.
+      target: [M] this component of the surface velocity per unit control.
+    """
+
+    idx: np.ndarray
+    weight: np.ndarray
+    volume: np.ndarray
+    target: np.ndarray
+
+
+def roma_kernel(r: np.ndarray) -> np.ndarray:
+    """Roma, Peskin & Berger's three-point regularised delta phi(r), r in cells."""
+    a = np.abs(r)
+    inner = (1.0 + np.sqrt(np.maximum(1.0 - 3.0 * a**2, 0.0))) / 3.0
+    outer = (5.0 - 3.0 * a - np.sqrt(np.maximum(1.0 - 3.0 * (1.0 - a) ** 2, 0.0))) / 6.0
+    return np.where(a <= 0.5, inner, np.where(a <= 1.5, outer, 0.0))
+
+
+def make_markers(x: np.ndarray, y: np.ndarray, component: int,
+                 cfg: CylinderConfig) -> Markers:
+    """Markers for one velocity grid with faces at (x, y) [nx, ny] (relative to the centre).
+
+    N = round(2 pi r_m / h) markers, evenly spaced on r_m = R - ib_retraction h (Breugem,
+    J. Comput. Phys. 231, 2012: the retraction offsets the thickness the kernel gives the
+    surface). Their target is the jet velocity scaled by R / r_m (the interior jet field,
+    so the flux through r_m is the jet flux).
+
+    Raises:
+      ValueError: if the mesh is not uniform with spacing h under the markers.
+    """
+    h = cfg.h
+    r_m = RADIUS - cfg.ib_retraction * h
+    n = max(8, round(2 * math.pi * r_m / h))
+    theta = 2 * math.pi * (np.arange(n) + 0.5) / n
+    px, py = r_m * np.cos(theta), r_m * np.sin(theta)
+    xs, ys = x[:, 0], y[0, :]
+    i0 = np.searchsorted(xs, px)
+    j0 = np.searchsorted(ys, py)
+    i0 = np.where(np.abs(xs[np.clip(i0 - 1, 0, None)] - px) < np.abs(xs[i0] - px), i0 - 1, i0)
+    j0 = np.where(np.abs(ys[np.clip(j0 - 1, 0, None)] - py) < np.abs(ys[j0] - py), j0 - 1, j0)
+    offs = np.array([-1, 0, 1])
+    ii = (i0[:, None] + offs[None, :])[:, :, None].repeat(3, 2)
+    jj = (j0[:, None] + offs[None, :])[:, None, :].repeat(3, 1)
+    if (np.abs(np.diff(xs[ii[:, :, 0]], axis=1) - h).max() > 1e-6 * h
+            or np.abs(np.diff(ys[jj[:, 0, :]], axis=1) - h).max() > 1e-6 * h):
+        raise ValueError("the marker kernels need a uniform mesh around the cylinder")
+    w = roma_kernel((xs[ii] - px[:, None, None]) / h) * roma_kernel(
+        (ys[jj] - py[:, None, None]) / h)
+    e_r = np.cos(theta) if component == 0 else np.sin(theta)
+    target = jet_profile(theta, cfg.q_max, cfg) * (RADIUS / r_m) * e_r
+    volume = np.full(n, (2 * math.pi * r_m / n) * h / h**2)
+    flat = (ii * x.shape[1] + jj).reshape(n, 9)
+    return Markers(flat.astype(np.int32), w.reshape(n, 9).astype(np.float32),
+                   volume.astype(np.float32), target.astype(np.float32))
+
+
+def _no_markers() -> Markers:
+    return Markers(np.zeros((0, 9), np.int32), np.zeros((0, 9), np.float32),
+                   np.zeros(0, np.float32), np.zeros(0, np.float32))
+
+
+INTERIOR_DEPTH = 2.0
+"""With markers, faces deeper than this many fine cells below the surface (beyond the
+kernels' reach) are forced to the interior jet field, which keeps the fluid inside the
+body at rest apart from the jet supply."""
 
 
 def face_coordinates(cfg: CylinderConfig):
@@ -110,8 +197,16 @@ def make_body(cfg: CylinderConfig) -> Body:
     local cell sizes, so its discrete divergence vanishes on any tensor-product mesh.
     """
     (xu, yu), (xv, yv), (xn, yn) = face_coordinates(cfg)
-    mask_u = (np.hypot(xu, yu) < RADIUS).astype(np.float32)
-    mask_v = (np.hypot(xv, yv) < RADIUS).astype(np.float32)
+    inside_u = (np.hypot(xu, yu) < RADIUS).astype(np.float32)
+    inside_v = (np.hypot(xv, yv) < RADIUS).astype(np.float32)
+    if cfg.ib == "markers":
+        deep = RADIUS - INTERIOR_DEPTH * cfg.h
+        mask_u = (np.hypot(xu, yu) < deep).astype(np.float32)
+        mask_v = (np.hypot(xv, yv) < deep).astype(np.float32)
+        markers_u, markers_v = make_markers(xu, yu, 0, cfg), make_markers(xv, yv, 1, cfg)
+    else:
+        mask_u, mask_v = inside_u, inside_v
+        markers_u = markers_v = _no_markers()
     rn = np.hypot(xn, yn)
     fade = np.clip((rn - 0.25 * RADIUS) / (0.25 * RADIUS), 0.0, 1.0)
     psi = cfg.q_max * fade * _stream_function(np.arctan2(yn, xn), cfg)
@@ -119,4 +214,5 @@ def make_body(cfg: CylinderConfig) -> Body:
     jet_u = (psi[1:, 1:] - psi[1:, :-1]) / m.dy[None, :]
     jet_v = -(psi[1:, 1:] - psi[:-1, 1:]) / m.dx[:, None]
     return Body(mask_u, mask_v, (jet_u * mask_u).astype(np.float32),
-                (jet_v * mask_v).astype(np.float32), jet_thrust(cfg))
+                (jet_v * mask_v).astype(np.float32), jet_thrust(cfg), inside_u, inside_v,
+                markers_u, markers_v)

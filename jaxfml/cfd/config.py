@@ -18,6 +18,11 @@ from jaxfml.errors import ConfigError
 QOI_DT = 0.1
 """The quantity-of-interest (data, surrogate and control) interval Delta t."""
 
+DIFFUSION_NUMBER = 0.6
+"""Largest 8 nu dt / h^2 the time step allows. Adams-Bashforth 2 alone is stable up to 1
+for diffusion, but with convection on top its region narrows: 0.8 diverged on the
+confined cylinder at 80 cells/D (Re = 100), so the step keeps a wider margin."""
+
 
 @dataclasses.dataclass(frozen=True)
 class CylinderConfig:
@@ -44,6 +49,11 @@ class CylinderConfig:
       fine_x, fine_y: the fine box (uniform spacing h) around the cylinder and near wake,
         relative to the centre; unused on a uniform mesh.
       h_max: largest cell size of a stretched mesh.
+      ib: immersed boundary, ``"markers"`` (Lagrangian markers with multi-direct forcing,
+        docs/design.md, section 14) or ``"mask"`` (the first release's staircase of forced
+        faces).
+      ib_passes: forcing passes per step of the marker boundary.
+      ib_retraction: inward shift of the markers from the surface, in fine cells.
     """
 
     cells_per_d: int = 20
@@ -63,6 +73,9 @@ class CylinderConfig:
     fine_x: tuple[float, float] = (-1.0, 3.0)
     fine_y: tuple[float, float] = (-1.0, 1.0)
     h_max: float = 0.25
+    ib: str = "markers"
+    ib_passes: int = 3
+    ib_retraction: float = 0.3
 
     def __post_init__(self):
         validate_config(self)
@@ -92,9 +105,9 @@ class CylinderConfig:
     @property
     def substeps(self) -> int:
         """Solver steps per QoI interval: the smallest n with u_ref (0.1/n) / h <= cfl and
-        within 80% of the explicit diffusion limit, (0.1/n) 8 / (re_min h^2) <= 0.8."""
+        (0.1/n) 8 / (re_min h^2) <= :data:`DIFFUSION_NUMBER`."""
         convective = QOI_DT * self.u_ref / (self.cfl * self.h)
-        diffusive = QOI_DT * 8.0 / (0.8 * self.re_min * self.h**2)
+        diffusive = QOI_DT * 8.0 / (DIFFUSION_NUMBER * self.re_min * self.h**2)
         return max(1, math.ceil(max(convective, diffusive) - 1e-9))
 
     @property
@@ -118,6 +131,9 @@ class CylinderConfig:
         if self.uniform:
             for k in ("fine_x", "fine_y", "h_max"):
                 d.pop(k, None)
+        if self.ib == "mask":
+            for k in ("ib_passes", "ib_retraction"):
+                d.pop(k, None)
         return d
 
     @classmethod
@@ -131,9 +147,9 @@ class CylinderConfig:
         return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in full.items()})
 
 
-LEGACY = {"stretch": 1.0}
+LEGACY = {"stretch": 1.0, "ib": "mask"}
 """Values of the later fields that reproduce the solver of the first release (a uniform
-mesh); :meth:`CylinderConfig.to_dict` leaves them out."""
+mesh, the staircase boundary); :meth:`CylinderConfig.to_dict` leaves them out."""
 
 
 @functools.lru_cache(maxsize=64)
@@ -155,6 +171,12 @@ def validate_config(cfg: CylinderConfig) -> None:
     """Raises :class:`ConfigError` with a readable message for an unusable config."""
     if cfg.geometry not in ("freestream", "channel"):
         raise ConfigError(f"geometry must be 'freestream' or 'channel', got {cfg.geometry!r}")
+    if cfg.ib not in ("markers", "mask"):
+        raise ConfigError(f"ib must be 'markers' or 'mask', got {cfg.ib!r}")
+    if not (isinstance(cfg.ib_passes, int) and 1 <= cfg.ib_passes <= 10):
+        raise ConfigError(f"ib_passes must be an integer in 1..10, got {cfg.ib_passes!r}")
+    if not (math.isfinite(cfg.ib_retraction) and 0.0 <= cfg.ib_retraction <= 1.0):
+        raise ConfigError(f"ib_retraction must be in [0, 1] cells, got {cfg.ib_retraction}")
     if not (math.isfinite(cfg.stretch) and 1.0 <= cfg.stretch <= 1.1):
         raise ConfigError(f"stretch must be in [1, 1.1] (growth per cell), got {cfg.stretch}")
     if not isinstance(cfg.cells_per_d, int) or cfg.cells_per_d < 4:

@@ -52,8 +52,8 @@ def make_box_probe(cfg: CylinderConfig, box=((-1.5, 2.5), (-1.5, 1.5))) -> Calla
     w_v = np.zeros(cfg.shape, np.float32)
     w_v[il + 1:ir + 1, jb:jt + 1] = 1.0
     w_v[:, [jb, jt]] *= 0.5
-    w_u = jnp.asarray(w_u * (1 - b.mask_u))
-    w_v = jnp.asarray(w_v * (1 - b.mask_v))
+    w_u = jnp.asarray(w_u * (1 - b.inside_u))
+    w_v = jnp.asarray(w_v * (1 - b.inside_v))
 
     def vertical(u, v, p, nu, i):
         """Per-cell (sigma . e_x - u u, sigma_yx - v u) on the x-face i, rows ``rows``."""

@@ -77,7 +77,7 @@ def case_row(cfg: CylinderConfig, re: float, t_end: float, cache_dir, **spin) ->
                        "cl_rms": float(np.sqrt(np.mean(cl[i, half] ** 2))),
                        "u_mean": float(u[i, half].mean())}
                 for i, name in enumerate(LAWS)}
-    return {"re": float(re), "cells_per_d": cfg.cells_per_d, "stretch": cfg.stretch,
+    return {"re": float(re), "cells_per_d": cfg.cells_per_d, "stretch": cfg.stretch, "ib": cfg.ib,
             "grid": list(cfg.shape), "cells": int(np.prod(cfg.shape)),
             "h_min": m.h_min, "jet_cells": float(np.radians(cfg.jet_width_deg) * 0.5 / m.h_min),
             "dt": cfg.dt, "developed": bool(developed[0]), "t_end": t_end, "laws": laws_out}
@@ -88,7 +88,7 @@ def _table(rows: list[dict]) -> str:
     for r in rows:
         if r["re"] not in finest or r["h_min"] < finest[r["re"]]["h_min"]:
             finest[r["re"]] = r
-    head = ["Re", "cells/D (fine)", "stretch", "grid", "cells", "cells per jet",
+    head = ["Re", "cells/D (fine)", "stretch", "boundary", "grid", "cells", "cells per jet",
             "C_D uncontrolled", "dC_D vs finest"]
     head += [f"{name} reduction" for name in list(LAWS)[1:]]
     head += ["max |d reduction| vs finest"]
@@ -101,12 +101,16 @@ def _table(rows: list[dict]) -> str:
                   for a, k in zip(red, list(LAWS)[1:], strict=True))
         r["dcd_vs_finest_pct"] = 100 * (base / fbase - 1)
         r["max_dreduction_vs_finest"] = gap
-        cells = [f"{r['re']:g}", str(r["cells_per_d"]), f"{r['stretch']:.3f}",
+        cells = [f"{r['re']:g}", str(r["cells_per_d"]), f"{r['stretch']:.3f}", r["ib"],
                  f"{r['grid'][0]}x{r['grid'][1]}", str(r["cells"]), f"{r['jet_cells']:.1f}",
                  f"{base:.4f}", f"{r['dcd_vs_finest_pct']:+.2f}%"]
         cells += [f"{x:.2f}%" for x in red] + [f"{gap:.2f} pts"]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
+
+
+def _case(re, cells, stretch, ib, t_end) -> tuple:
+    return (round(float(re), 6), int(cells), round(float(stretch), 9), ib, round(t_end, 6))
 
 
 def run_grid_study(out_dir, configs: list[CylinderConfig], reynolds, t_end: float = 100.0,
@@ -118,13 +122,13 @@ def run_grid_study(out_dir, configs: list[CylinderConfig], reynolds, t_end: floa
     rows = []
     if path.exists():
         rows = json.loads(path.read_text())["rows"]
-    done = {(r["re"], tuple(r["grid"]), r["cells_per_d"], r["stretch"], r["t_end"]) for r in rows}
+    done = {_case(r["re"], r["cells_per_d"], r["stretch"], r["ib"], r["t_end"]) for r in rows}
     for re in reynolds:
         for cfg in configs:
-            if (float(re), tuple(cfg.shape), cfg.cells_per_d, cfg.stretch, t_end) in done:
+            if _case(re, cfg.cells_per_d, cfg.stretch, cfg.ib, t_end) in done:
                 continue
             rows.append(case_row(cfg, float(re), t_end, cache_dir, **spin))
-            rows.sort(key=lambda r: (r["re"], -r["h_min"]))
+            rows.sort(key=lambda r: (r["re"], r["stretch"] == 1.0, -r["h_min"]))
             table = _table(rows)
             laws = {k: v._asdict() for k, v in LAWS.items()}
             atomic_write_json(path, {"rows": rows, "laws": laws})

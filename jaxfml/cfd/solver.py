@@ -273,6 +273,18 @@ def check_inputs(cfg: CylinderConfig, control, re) -> None:
         check_re(re, cfg)
 
 
+def _interp(mk: body_lib.Markers, w: jnp.ndarray) -> jnp.ndarray:
+    """Velocity at the markers [M] from a face field ``w`` [nx, ny]."""
+    return jnp.sum(w.reshape(-1)[mk.idx] * mk.weight, axis=1)
+
+
+def _spread(mk: body_lib.Markers, du: jnp.ndarray, shape: tuple[int, int]) -> jnp.ndarray:
+    """Face-field change [nx, ny] that spreads the marker velocity changes ``du`` [M]."""
+    vals = (mk.weight * (mk.volume * du)[:, None]).reshape(-1)
+    return jnp.zeros(shape[0] * shape[1], du.dtype).at[mk.idx.reshape(-1)].add(
+        vals).reshape(shape)
+
+
 def make_step(cfg: CylinderConfig, diagnostics: bool = True) -> Callable:
     """Returns ``step(state, control, re) -> (state, StepInfo)`` advancing one dt.
 
@@ -288,6 +300,10 @@ def make_step(cfg: CylinderConfig, diagnostics: bool = True) -> Callable:
     body = body_lib.make_body(cfg)
     chi_u, chi_v = jnp.asarray(body.mask_u), jnp.asarray(body.mask_v)
     jet_u, jet_v = jnp.asarray(body.jet_u), jnp.asarray(body.jet_v)
+    in_u, in_v = jnp.asarray(body.inside_u), jnp.asarray(body.inside_v)
+    mk_u, mk_v = (body_lib.Markers(*map(jnp.asarray, mk)) for mk in (body.markers_u,
+                                                                       body.markers_v))
+    passes = cfg.ib_passes if cfg.ib == "markers" else 0
     area_u = jnp.asarray(np.outer(m.dxu, m.dy), jnp.float32)
     area_v = jnp.asarray(np.outer(m.dx, m.dyv), jnp.float32)
     inv_hx = jnp.asarray(1.0 / m.dx, jnp.float32)[:, None]
@@ -312,9 +328,12 @@ def make_step(cfg: CylinderConfig, diagnostics: bool = True) -> Callable:
         u_out = u0[-1] - dt * OUTFLOW_SPEED * (u0[-1] - u0[-2]) / float(m.dx[-1])
         u_out = u_out + (inflow_flux - jnp.sum(u_out * dy_out)) / height
         u_star = jnp.where(last_col[:, None], u_out[None, :], u_star)
-        corr_u = chi_u * (control * jet_u - u_star)
-        corr_v = chi_v * (control * jet_v - v_star)
-        u_ib, v_ib = u_star + corr_u, v_star + corr_v
+        u_ib = u_star + chi_u * (control * jet_u - u_star)
+        v_ib = v_star + chi_v * (control * jet_v - v_star)
+        for _ in range(passes):  # multi-direct forcing (Luo et al. 2007; Breugem 2012)
+            u_ib = u_ib + _spread(mk_u, control * mk_u.target - _interp(mk_u, u_ib), (nx, ny))
+            v_ib = v_ib + _spread(mk_v, control * mk_v.target - _interp(mk_v, v_ib), (nx, ny))
+        corr_u, corr_v = u_ib - u_star, v_ib - v_star
         phi = jax.named_call(poisson, name="pressure")(ops.divergence(u_ib, v_ib) / dt)
         px, py = ops.grad(phi)
         u1, v1 = u_ib - dt * px, v_ib - dt * py
@@ -325,8 +344,8 @@ def make_step(cfg: CylinderConfig, diagnostics: bool = True) -> Callable:
             return new
         cfl = jnp.max(jnp.abs(u1) * inv_hx + jnp.abs(v1) * inv_hy) * dt
         impulse = jnp.stack([jnp.sum(corr_u * area_u), jnp.sum(corr_v * area_v)])
-        m_old = jnp.stack([jnp.sum(chi_u * u0 * area_u), jnp.sum(chi_v * v0 * area_v)])
-        m_new = jnp.stack([jnp.sum(chi_u * u1 * area_u), jnp.sum(chi_v * v1 * area_v)])
+        m_old = jnp.stack([jnp.sum(in_u * u0 * area_u), jnp.sum(in_v * v0 * area_v)])
+        m_new = jnp.stack([jnp.sum(in_u * u1 * area_u), jnp.sum(in_v * v1 * area_v)])
         thrust = jnp.asarray(body.jet_thrust, jnp.float32) * control**2
         force = (m_new - m_old - impulse) / dt + thrust
         info = StepInfo(force.astype(jnp.float32),
