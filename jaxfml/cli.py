@@ -123,6 +123,13 @@ def _simulate(args) -> None:
 def _validate_cfd(args) -> None:
     from jaxfml.cfd.validate import run_validation
 
+    if args.dfg:
+        from jaxfml.cfd.validate import run_dfg
+
+        res = tuple(int(x) for x in args.resolutions.split(","))
+        run_dfg(args.out, res, tuple(args.boundaries.split(",")), t_end=args.t_end)
+        print((Path(args.out) / "dfg.md").read_text())
+        return
     if args.stability:
         from jaxfml.cfd.validate import run_stability
 
@@ -533,6 +540,10 @@ def main(argv=None) -> None:
     p.add_argument("--stability", default=None, metavar="RE,RE,...",
                    help="instead: run these Re from a sudden start to --t-end")
     p.add_argument("--cells-per-d", type=_count, default=20, help="resolution for --stability")
+    p.add_argument("--dfg", action="store_true",
+                   help="instead: the Schaefer-Turek 2D-2 and 2D-1 channel benchmarks at "
+                        "--resolutions, run for --t-end from a sudden start")
+    p.add_argument("--boundaries", default="markers,mask", help="immersed boundaries for --dfg")
     p.add_argument("--t-end", type=_duration, default=200.0)
     p.add_argument("--out", default="runs/validate_cfd")
     p.add_argument("--cache", default="runs/cache")

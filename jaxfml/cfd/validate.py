@@ -8,13 +8,17 @@ finest grid. Results go to ``report.json`` and ``report.md`` in the output folde
 
 from __future__ import annotations
 
+import dataclasses
+import json
 from pathlib import Path
 
+import jax.numpy as jnp
 import numpy as np
 
 from jaxfml.cfd import diagnostics
 from jaxfml.cfd.config import QOI_DT, CylinderConfig
 from jaxfml.cfd.developed import developed_states, spin_up
+from jaxfml.cfd.solver import initial_state, jitted_trajectory
 from jaxfml.io import atomic_write_json, atomic_write_text
 
 REFERENCE = {
@@ -102,3 +106,79 @@ def run_stability(out_dir, reynolds=(300.0, 500.0, 1000.0), cells_per_d=20, t_en
     atomic_write_json(out / "stability.json", {"rows": rows})
     atomic_write_text(out / "stability.md", "\n".join(lines) + "\n")
     return {"rows": rows}
+
+
+DFG_BOUNDS = {"2D-2": {"cd_max": (3.22, 3.24), "cl_max": (0.99, 1.01), "st": (0.295, 0.305)},
+              "2D-1": {"cd": (5.57, 5.59), "cl": (0.0104, 0.0110)}}
+"""Schaefer & Turek (1996) benchmark bounds for the confined cylinder (the ``channel``
+case): 2D-2 at Re = 100 (periodic shedding) and 2D-1 at Re = 20 (steady)."""
+
+
+def dfg_case(cfg: CylinderConfig, test: str, t_end: float) -> dict:
+    """One DFG benchmark run from a sudden start: 2D-2 statistics over the last five
+    shedding periods (C_D max, C_L max, St), or the final 2D-1 steady coefficients."""
+    re = 100.0 if test == "2D-2" else 20.0
+    n = int(round(t_end / QOI_DT))
+    state = initial_state(cfg, perturb=0.3 if test == "2D-2" else 0.0)
+    _, s = jitted_trajectory(cfg)(state, jnp.zeros(n, jnp.float32), jnp.float32(re))
+    cd, cl = np.asarray(s.cd, float), np.asarray(s.cl, float)
+    row = {"test": test, "re": re, "cells_per_d": cfg.cells_per_d, "ib": cfg.ib,
+           "grid": list(cfg.shape), "dt": cfg.dt, "t_end": t_end,
+           "finite": bool(np.all(np.isfinite(cd)))}
+    if not row["finite"]:
+        return row
+    if test == "2D-2":
+        st = diagnostics.shedding_stats(cd, cl, QOI_DT, 5)
+        t_up = diagnostics.upward_crossings(cl, QOI_DT)
+        i0 = int(np.ceil(t_up[-6] / QOI_DT))
+        row.update(cd_max=float(cd[i0:].max()), cl_max=float(cl[i0:].max()),
+                   cl_min=float(cl[i0:].min()), st=st.strouhal, cd_mean=st.cd_mean)
+    else:
+        back = cd[max(len(cd) - 51, 0)]  # five time units earlier
+        row.update(cd=float(cd[-1]), cl=float(cl[-1]),
+                   steady=bool(abs(cd[-1] - back) < 1e-3 * abs(cd[-1])))
+    bounds = DFG_BOUNDS[test]
+    row["inside"] = [k for k, (lo, hi) in bounds.items() if lo <= row[k] <= hi]
+    return row
+
+
+def run_dfg(out_dir, resolutions=(20, 40), boundaries=("markers", "mask"),
+            tests=("2D-2", "2D-1"), t_end: float = 100.0) -> dict:
+    """Runs the DFG cases not yet in ``out_dir/dfg.json``, rewriting ``dfg.{json,md}``
+    after each; returns the report."""
+    from jaxfml import presets
+
+    out = Path(out_dir)
+    path = out / "dfg.json"
+    rows = json.loads(path.read_text())["rows"] if path.exists() else []
+    done = {(r["test"], r["cells_per_d"], r["ib"], r["t_end"]) for r in rows}
+    for test in tests:
+        for ib in boundaries:
+            for n in resolutions:
+                if (test, n, ib, t_end) in done:
+                    continue
+                cfg = dataclasses.replace(presets.case_config("channel", cells_per_d=n), ib=ib,
+                                          re_min=20.0 if test == "2D-1" else 100.0)
+                rows.append(dfg_case(cfg, test, t_end))
+                atomic_write_json(path, {"rows": rows, "bounds": DFG_BOUNDS})
+                atomic_write_text(out / "dfg.md", _dfg_table(rows))
+    return {"rows": rows}
+
+
+def _dfg_table(rows) -> str:
+    lines = ["| test | boundary | cells/D | grid | C_D (max) | C_L (max) | St | inside bounds |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        if not r["finite"]:
+            cells = ["diverged"] * 3 + ["-"]
+        elif r["test"] == "2D-2":
+            cells = [f"{r['cd_max']:.4f}", f"{r['cl_max']:.4f}", f"{r['st']:.4f}",
+                     ", ".join(r["inside"]) or "none"]
+        else:
+            cells = [f"{r['cd']:.4f}", f"{r['cl']:.4f}", "-", ", ".join(r["inside"]) or "none"]
+        lines.append(f"| {r['test']} | {r['ib']} | {r['cells_per_d']} | "
+                     f"{r['grid'][0]}x{r['grid'][1]} | " + " | ".join(cells) + " |")
+    b = DFG_BOUNDS
+    lines.append(f"| bounds | | | | {b['2D-2']['cd_max']} / {b['2D-1']['cd']} | "
+                 f"{b['2D-2']['cl_max']} / {b['2D-1']['cl']} | {b['2D-2']['st']} | |")
+    return "\n".join(lines) + "\n"
