@@ -150,3 +150,33 @@ def test_grid_study_laws(tmp_path, small_cfg):
     again = run_grid_study(tmp_path, [small_cfg], [120.0], t_end=1.0, cache_dir=tmp_path, **spin)
     assert len(again["rows"]) == 1
     assert again["rows"] == json.loads((tmp_path / "study.json").read_text())["rows"]
+
+
+def _rhs_error(cells: int, nu: float = 0.01) -> float:
+    """Max error of the discrete convection + diffusion of u for a smooth divergence-free
+    field, over the faces with |x|, |y| <= 2 (away from the boundary ghosts), on a mesh
+    stretched around a fine box, the growth refined with the cell (1.1^(8/n))."""
+    from jaxfml.cfd.body import face_coordinates
+    from jaxfml.cfd.solver import _make_ops
+
+    cfg = CylinderConfig(cells_per_d=cells, x_range=(-4.0, 6.0), y_range=(-4.0, 4.0),
+                         stretch=1.1 ** (8 / cells), fine_x=(-1.0, 1.0), fine_y=(-1.0, 1.0),
+                         h_max=0.6 * 8 / cells, re_min=100.0, re_max=100.0)
+    (xu, yu), (xv, yv), _ = face_coordinates(cfg)
+    a = 0.3
+    u = 1.0 + a * np.sin(xu) * np.cos(yu)
+    v = -a * np.cos(xv) * np.sin(yv)
+    ru, _ = _make_ops(cfg).rhs(jnp.asarray(u, jnp.float32), jnp.asarray(v, jnp.float32), nu)
+    sx, cx, sy, cy = np.sin(xu), np.cos(xu), np.sin(yu), np.cos(yu)
+    uu, vv = 1.0 + a * sx * cy, -a * cx * sy
+    exact = -(uu * a * cx * cy + vv * (-a * sx * sy)) - 2 * nu * a * sx * cy
+    inner = (np.abs(xu) <= 2.0) & (np.abs(yu) <= 2.0)
+    return float(np.max(np.abs(np.asarray(ru, np.float64) - exact)[inner]))
+
+
+def test_momentum_operator_is_second_order_on_stretched_meshes():
+    """Manufactured solution: the measured order of the convection-diffusion operator over
+    three meshes, in and outside the fine box, is at least 1.5."""
+    errors = [_rhs_error(n) for n in (8, 16, 32)]
+    orders = np.log2(np.asarray(errors[:-1]) / np.asarray(errors[1:]))
+    assert np.all(orders >= 1.5), (errors, orders)

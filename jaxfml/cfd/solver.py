@@ -140,11 +140,36 @@ def initial_state(cfg: CylinderConfig, perturb: float = 0.0) -> FlowState:
                      zeros, zeros, jnp.float32(0.0), jnp.float32(0.0))
 
 
-def _quick(m1, c0, p1, p2, vel):
-    """QUICK value at the face between cells c0 and p1 given advecting velocity ``vel``."""
-    pos = 0.75 * c0 + 0.375 * p1 - 0.125 * m1
-    neg = 0.75 * p1 + 0.375 * c0 - 0.125 * p2
+def _quick(m1, c0, p1, p2, vel, w):
+    """QUICK value at the face between c0 and p1 given advecting velocity ``vel``: the
+    quadratic through the two upwind values and the downwind one, with the weights
+    ``w = (pos [3], neg [3])`` of :func:`_quick_weights` ((-1/8, 3/4, 3/8) when uniform)."""
+    (a0, a1, a2), (b0, b1, b2) = w
+    pos = a0 * m1 + a1 * c0 + a2 * p1
+    neg = b0 * c0 + b1 * p1 + b2 * p2
     return jnp.where(vel >= 0, pos, neg)
+
+
+def _lagrange(p0, p1, p2, x):
+    """Weights of the quadratic through nodes p0, p1, p2 evaluated at x (arrays)."""
+    return ((x - p1) * (x - p2) / ((p0 - p1) * (p0 - p2)),
+            (x - p0) * (x - p2) / ((p1 - p0) * (p1 - p2)),
+            (x - p0) * (x - p1) / ((p2 - p0) * (p2 - p1)))
+
+
+def _quick_weights(pos: np.ndarray, at: np.ndarray, axis: int):
+    """QUICK weights for faces at ``at`` [n] between nodes pos[k + 1] and pos[k + 2] of the
+    padded node positions ``pos`` [n + 3], shaped to broadcast along ``axis``."""
+    n = len(at)
+    m1, c0, p1, p2 = (pos[k:k + n] for k in range(4))
+    shape = (n, 1) if axis == 0 else (1, n)
+    cast = lambda ws: tuple(jnp.asarray(w.reshape(shape), jnp.float32) for w in ws)
+    return cast(_lagrange(m1, c0, p1, at)), cast(_lagrange(c0, p1, p2, at))
+
+
+def _linear_weight(left: np.ndarray, right: np.ndarray, at: np.ndarray) -> np.ndarray:
+    """Weight of the right value in the linear interpolant at ``at``."""
+    return (at - left) / (right - left)
 
 
 class _Ops(NamedTuple):
@@ -168,6 +193,23 @@ def _make_ops(cfg: CylinderConfig) -> _Ops:
     # ghosts beyond a boundary mirror the first interior value, so their distance is the
     # first cell's size (the value is irrelevant where the ghost is a zero gradient).
     dx_next = f32(np.append(m.dx[1:], m.dx[-1]))  # u-face i to i+1
+    # Positions of the padded values (pad_u / pad_v layouts below; mirror ghosts at the
+    # walls and the inlet, evenly spaced ghosts downstream) and the QUICK weights of the
+    # four flux families, so that the face values are exact quadratics on any mesh.
+    xe, ye, xc, yc = m.xe, m.ye, m.xc, m.yc
+    ux = np.concatenate([xe[0] - m.dx[0] * np.array([2.0, 1.0]), xe,
+                         xe[-1] + m.dx[-1] * np.array([1.0, 2.0])])
+    uy = np.concatenate([2 * ye[0] - yc[1::-1], yc, 2 * ye[-1] - yc[:-3:-1]])
+    vx = np.concatenate([2 * xe[0] - xc[1::-1], xc, xc[-1] + m.dx[-1] * np.array([1.0, 2.0])])
+    vy = np.concatenate([2 * ye[0] - ye[2:0:-1], ye, 2 * ye[-1] - ye[-2:-4:-1]])
+    w_fx = _quick_weights(ux[1:], xc, 0)
+    w_fy = _quick_weights(uy, ye, 1)
+    w_gy = _quick_weights(vy[1:], yc, 1)
+    w_gx = _quick_weights(vx, xe, 0)
+    # Advecting velocities at the corners: v between cells i, i+1 at x = xe[i+1]; u
+    # between cells k, k+1 at y = ye[k+1].
+    a_vc = f32(_linear_weight(vx[2:nx + 2], vx[3:nx + 3], xe[1:]))[:, None]
+    a_uc = f32(_linear_weight(uy[2:ny + 2], uy[3:ny + 3], ye[1:]))[None, :]
     dyc = f32(np.concatenate([[m.dy[0]], np.diff(m.yc), [m.dy[-1]]]))  # u: j-1 to j
     dxc = f32(np.concatenate([[m.dx[0]], np.diff(m.xc), [m.dx[-1]]]))  # v: i-1 to i
     dy_next = f32(np.append(m.dy[1:], m.dy[-1]))  # v-face k to k+1
@@ -207,11 +249,12 @@ def _make_ops(cfg: CylinderConfig) -> _Ops:
         # u momentum: x-fluxes at cell centres c = 0..nx-1.
         a = up[:, 2:-2]
         vel = 0.5 * (a[2:nx + 2] + a[3:nx + 3])
-        fx = vel * _quick(a[1:nx + 1], a[2:nx + 2], a[3:nx + 3], a[4:nx + 4], vel)
+        fx = vel * _quick(a[1:nx + 1], a[2:nx + 2], a[3:nx + 3], a[4:nx + 4], vel, w_fx)
         # y-fluxes at corners (face i, node j), j = 0..ny.
-        vc = 0.5 * (vp[2:nx + 2, 2:ny + 3] + vp[3:nx + 3, 2:ny + 3])
+        vc = vp[2:nx + 2, 2:ny + 3] + a_vc * (vp[3:nx + 3, 2:ny + 3] - vp[2:nx + 2, 2:ny + 3])
         b = up[3:nx + 3]
-        fy = vc * _quick(b[:, 0:ny + 1], b[:, 1:ny + 2], b[:, 2:ny + 3], b[:, 3:ny + 4], vc)
+        fy = vc * _quick(b[:, 0:ny + 1], b[:, 1:ny + 2], b[:, 2:ny + 3], b[:, 3:ny + 4], vc,
+                         w_fy)
         conv_u = -(jnp.diff(fx, axis=0, append=fx[-1:]) / dxu[:, None]
                    + jnp.diff(fy, axis=1) / dy[None, :])
         flux_x = (up[3:nx + 4, 2:ny + 2] - up[2:nx + 3, 2:ny + 2]) / jnp.concatenate(
@@ -222,11 +265,12 @@ def _make_ops(cfg: CylinderConfig) -> _Ops:
         # v momentum: y-fluxes at cell centres c = 0..ny-1.
         d = vp[2:nx + 2]
         vel = 0.5 * (d[:, 2:ny + 2] + d[:, 3:ny + 3])
-        gy = vel * _quick(d[:, 1:ny + 1], d[:, 2:ny + 2], d[:, 3:ny + 3], d[:, 4:ny + 4], vel)
+        gy = vel * _quick(d[:, 1:ny + 1], d[:, 2:ny + 2], d[:, 3:ny + 3], d[:, 4:ny + 4], vel,
+                          w_gy)
         # x-fluxes at corners (node i, face k), i = 0..nx.
-        uc = 0.5 * (up[2:nx + 3, 2:ny + 2] + up[2:nx + 3, 3:ny + 3])
+        uc = up[2:nx + 3, 2:ny + 2] + a_uc * (up[2:nx + 3, 3:ny + 3] - up[2:nx + 3, 2:ny + 2])
         e = vp[:, 3:ny + 3]
-        gx = uc * _quick(e[0:nx + 1], e[1:nx + 2], e[2:nx + 3], e[3:nx + 4], uc)
+        gx = uc * _quick(e[0:nx + 1], e[1:nx + 2], e[2:nx + 3], e[3:nx + 4], uc, w_gx)
         conv_v = -(jnp.diff(gx, axis=0) / dx[:, None]
                    + jnp.diff(gy, axis=1, append=gy[:, -1:]) / dyv[None, :])
         flux_x = (vp[2:nx + 3, 3:ny + 3] - vp[1:nx + 2, 3:ny + 3]) / dxc[:, None]
