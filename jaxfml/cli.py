@@ -134,12 +134,13 @@ def _validate_cfd(args) -> None:
         from jaxfml.cfd.validate import run_stability
 
         reyn = tuple(float(x) for x in args.stability.split(","))
-        run_stability(args.out, reyn, args.cells_per_d, args.t_end, cache_dir=args.cache)
+        run_stability(args.out, reyn, args.cells_per_d, args.t_end, cache_dir=args.cache,
+                      ib=args.ib, stretched=args.stretched)
         print((Path(args.out) / "stability.md").read_text())
         return
     res = tuple(int(x) for x in args.resolutions.split(","))
     reyn = tuple(float(x) for x in args.reynolds.split(","))
-    report = run_validation(args.out, res, reyn, cache_dir=args.cache)
+    report = run_validation(args.out, res, reyn, cache_dir=args.cache, ib=args.ib)
     print((Path(args.out) / "report.md").read_text())
     print(json.dumps({"cases": len(report["rows"])}))
 
@@ -544,6 +545,10 @@ def main(argv=None) -> None:
                    help="instead: the Schaefer-Turek 2D-2 and 2D-1 channel benchmarks at "
                         "--resolutions, run for --t-end from a sudden start")
     p.add_argument("--boundaries", default="markers,mask", help="immersed boundaries for --dfg")
+    p.add_argument("--ib", choices=("markers", "mask"), default="markers",
+                   help="immersed boundary of the validation and --stability runs")
+    p.add_argument("--stretched", action="store_true",
+                   help="--stability on the stretched mesh family (--cells-per-d fine cells)")
     p.add_argument("--t-end", type=_duration, default=200.0)
     p.add_argument("--out", default="runs/validate_cfd")
     p.add_argument("--cache", default="runs/cache")

@@ -4,11 +4,10 @@ Discretisation (staggered MAC grid on a tensor-product mesh, uniform or stretche
 :mod:`jaxfml.cfd.mesh`; jax-cfd layout: u at offset (1, 1/2), v at (1/2, 1), p at
 (1/2, 1/2)):
 
-* Finite volumes: convection in flux form, face values by QUICK (Leonard 1979) with its
-  uniform-mesh weights (exact where the mesh is uniform, around the body and the near
-  wake; first order in the growth rate where it stretches), advecting velocities by
-  linear interpolation; diffusion by the 5-point Laplacian with the local spacings. Both
-  explicit.
+* Finite volumes: convection in flux form, face values by QUICK (Leonard 1979) with the
+  mesh's own quadratic weights, advecting velocities by linear interpolation; diffusion by
+  the 5-point Laplacian with the local spacings. Both explicit, second order on smooth
+  stretched meshes.
 * Time: second-order Adams-Bashforth for convection and diffusion with one incremental
   projection per step: u* = u^n + dt (3/2 R^n - 1/2 R^{n-1} - grad p^n) (explicit Euler
   on the first step), direct forcing u** = u* + chi (u_s - u*) on faces inside the body,

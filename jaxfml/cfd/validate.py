@@ -36,18 +36,20 @@ def case_stats(cfg: CylinderConfig, re: float, cache_dir) -> dict:
     _, hist, dev = developed_states(cfg, [re], cache_dir=cache_dir)
     h = hist[0]
     st = diagnostics.shedding_stats(h[:, 0], h[:, 1], QOI_DT, 5)
-    return {"cells_per_d": cfg.cells_per_d, "re": re, "grid": list(cfg.shape),
+    return {"cells_per_d": cfg.cells_per_d, "re": re, "ib": cfg.ib, "grid": list(cfg.shape),
             "dt": cfg.dt, "t_end": h.shape[0] * QOI_DT, "developed": bool(dev[0]),
             "cd_mean": st.cd_mean, "cl_amp": st.cl_amp, "strouhal": st.strouhal}
 
 
 def run_validation(out_dir, resolutions=(10, 20, 30), reynolds=(100, 200),
-                   cache_dir="runs/cache") -> dict:
-    """Runs every case and writes ``report.json`` / ``report.md``; returns the report."""
+                   cache_dir="runs/cache", ib: str = "markers") -> dict:
+    """Runs every case (uniform meshes, boundary ``ib``) and writes ``report.json`` /
+    ``report.md``; returns the report."""
     rows = []
     for re in reynolds:
         for n in resolutions:
-            cfg = CylinderConfig(cells_per_d=n, re_min=min(reynolds), re_max=max(reynolds))
+            cfg = CylinderConfig(cells_per_d=n, re_min=min(reynolds), re_max=max(reynolds),
+                                 ib=ib)
             rows.append(case_stats(cfg, float(re), cache_dir))
             _write(out_dir, rows)
     return _write(out_dir, rows)
@@ -79,14 +81,21 @@ def _write(out_dir, rows) -> dict:
 
 
 def run_stability(out_dir, reynolds=(300.0, 500.0, 1000.0), cells_per_d=20, t_end=200.0,
-                  cache_dir="runs/cache") -> dict:
-    """Sudden start to ``t_end`` for each Re (one vmapped batch) at ``cells_per_d``.
+                  cache_dir="runs/cache", ib: str = "markers", stretched: bool = False) -> dict:
+    """Sudden start to ``t_end`` for each Re (one vmapped batch) at ``cells_per_d``, on a
+    uniform mesh or (``stretched``) the :func:`jaxfml.presets.stretched_cfd` family member.
 
     Reports the largest Courant number and divergence seen, and the shedding statistics
     of the last five periods; writes ``stability.json`` / ``stability.md``.
     """
     reynolds = tuple(float(r) for r in reynolds)
-    cfg = CylinderConfig(cells_per_d=cells_per_d, re_min=min(reynolds), re_max=max(reynolds))
+    if stretched:
+        from jaxfml.presets import stretched_cfd
+
+        cfg = stretched_cfd(cells_per_d, re_min=min(reynolds), re_max=max(reynolds), ib=ib)
+    else:
+        cfg = CylinderConfig(cells_per_d=cells_per_d, re_min=min(reynolds),
+                             re_max=max(reynolds), ib=ib)
     ck = Path(cache_dir) / f"stability_{cfg.key()}_{'_'.join(f'{r:g}' for r in reynolds)}.npz"
     _, hist, _, extremes = spin_up(cfg, reynolds, t_min=t_end, t_max=t_end, checkpoint=ck,
                                    return_extremes=True)
@@ -94,6 +103,7 @@ def run_stability(out_dir, reynolds=(300.0, 500.0, 1000.0), cells_per_d=20, t_en
     for re, h, cfl, div in zip(reynolds, hist, extremes[0], extremes[1], strict=True):
         st = diagnostics.shedding_stats(h[:, 0], h[:, 1], QOI_DT, 5)
         rows.append({"re": re, "cells_per_d": cells_per_d, "grid": list(cfg.shape),
+                     "mesh": "stretched" if stretched else "uniform", "ib": ib,
                      "dt": cfg.dt, "t_end": h.shape[0] * QOI_DT, "max_cfl": float(cfl),
                      "max_div": float(div), "finite": bool(np.all(np.isfinite(h))),
                      "cd_mean": st.cd_mean, "cl_amp": st.cl_amp, "strouhal": st.strouhal})
