@@ -140,7 +140,8 @@ def _validate_cfd(args) -> None:
         return
     res = tuple(int(x) for x in args.resolutions.split(","))
     reyn = tuple(float(x) for x in args.reynolds.split(","))
-    report = run_validation(args.out, res, reyn, cache_dir=args.cache, ib=args.ib)
+    report = run_validation(args.out, res, reyn, cache_dir=args.cache, ib=args.ib,
+                            stretched=args.stretched)
     print((Path(args.out) / "report.md").read_text())
     print(json.dumps({"cases": len(report["rows"])}))
 
@@ -548,7 +549,8 @@ def main(argv=None) -> None:
     p.add_argument("--ib", choices=("markers", "mask"), default="markers",
                    help="immersed boundary of the validation and --stability runs")
     p.add_argument("--stretched", action="store_true",
-                   help="--stability on the stretched mesh family (--cells-per-d fine cells)")
+                   help="the stretched mesh family (fine cells/D from --resolutions, or "
+                        "--cells-per-d for --stability) instead of uniform meshes")
     p.add_argument("--t-end", type=_duration, default=200.0)
     p.add_argument("--out", default="runs/validate_cfd")
     p.add_argument("--cache", default="runs/cache")

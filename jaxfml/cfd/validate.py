@@ -36,20 +36,28 @@ def case_stats(cfg: CylinderConfig, re: float, cache_dir) -> dict:
     _, hist, dev = developed_states(cfg, [re], cache_dir=cache_dir)
     h = hist[0]
     st = diagnostics.shedding_stats(h[:, 0], h[:, 1], QOI_DT, 5)
-    return {"cells_per_d": cfg.cells_per_d, "re": re, "ib": cfg.ib, "grid": list(cfg.shape),
+    return {"cells_per_d": cfg.cells_per_d, "re": re, "ib": cfg.ib, "stretch": cfg.stretch,
+            "grid": list(cfg.shape),
             "dt": cfg.dt, "t_end": h.shape[0] * QOI_DT, "developed": bool(dev[0]),
             "cd_mean": st.cd_mean, "cl_amp": st.cl_amp, "strouhal": st.strouhal}
 
 
 def run_validation(out_dir, resolutions=(10, 20, 30), reynolds=(100, 200),
-                   cache_dir="runs/cache", ib: str = "markers") -> dict:
-    """Runs every case (uniform meshes, boundary ``ib``) and writes ``report.json`` /
-    ``report.md``; returns the report."""
+                   cache_dir="runs/cache", ib: str = "markers", stretched: bool = False) -> dict:
+    """Runs every case (boundary ``ib``) and writes ``report.json`` / ``report.md``;
+    returns the report. Uniform meshes share one Re range; ``stretched`` meshes are the
+    :func:`jaxfml.presets.stretched_cfd` members with re_min = Re, the configs of
+    ``jaxfml grid-study``, whose developed states they reuse."""
+    from jaxfml.presets import stretched_cfd
+
     rows = []
     for re in reynolds:
         for n in resolutions:
-            cfg = CylinderConfig(cells_per_d=n, re_min=min(reynolds), re_max=max(reynolds),
-                                 ib=ib)
+            if stretched:
+                cfg = stretched_cfd(n, re_min=float(re), re_max=max(float(re), 1000.0), ib=ib)
+            else:
+                cfg = CylinderConfig(cells_per_d=n, re_min=min(reynolds),
+                                     re_max=max(reynolds), ib=ib)
             rows.append(case_stats(cfg, float(re), cache_dir))
             _write(out_dir, rows)
     return _write(out_dir, rows)
