@@ -130,6 +130,12 @@ def _validate_cfd(args) -> None:
         run_dfg(args.out, res, tuple(args.boundaries.split(",")), t_end=args.t_end)
         print((Path(args.out) / "dfg.md").read_text())
         return
+    if args.dfg_checks:
+        from jaxfml.cfd.validate import run_dfg_checks
+
+        run_dfg_checks(args.out, args.cells_per_d, args.ib, t_end=args.t_end)
+        print((Path(args.out) / "dfg_checks.md").read_text())
+        return
     if args.stability:
         from jaxfml.cfd.validate import run_stability
 
@@ -546,6 +552,9 @@ def main(argv=None) -> None:
                    help="instead: the Schaefer-Turek 2D-2 and 2D-1 channel benchmarks at "
                         "--resolutions, run for --t-end from a sudden start")
     p.add_argument("--boundaries", default="markers,mask", help="immersed boundaries for --dfg")
+    p.add_argument("--dfg-checks", action="store_true",
+                   help="instead: 2D-2 with the outflow moved, half the time step and the "
+                        "control-volume force, at --cells-per-d with --ib")
     p.add_argument("--ib", choices=("markers", "mask"), default="markers",
                    help="immersed boundary of the validation and --stability runs")
     p.add_argument("--stretched", action="store_true",

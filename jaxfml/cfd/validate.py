@@ -200,3 +200,52 @@ def _dfg_table(rows) -> str:
     lines.append(f"| bounds | | | | {b['2D-2']['cd_max']} / {b['2D-1']['cd']} | "
                  f"{b['2D-2']['cl_max']} / {b['2D-1']['cl']} | {b['2D-2']['st']} | |")
     return "\n".join(lines) + "\n"
+
+
+def run_dfg_checks(out_dir, cells_per_d: int = 20, ib: str = "mask",
+                   t_end: float = 100.0) -> dict:
+    """Sensitivity of the 2D-2 result to what is not resolution: the outflow 30 D instead of
+    20 D downstream, half the time step, and the force read from an independent
+    control-volume balance instead of the momentum exchange (mean C_D and C_L over the
+    last shedding period). Writes ``dfg_checks.{json,md}``."""
+    import jax
+
+    from jaxfml import presets
+    from jaxfml.cfd.forces import make_box_probe
+    from jaxfml.cfd.solver import make_step
+
+    base = dataclasses.replace(presets.case_config("channel", cells_per_d=cells_per_d), ib=ib)
+    variants = {"base": base, "outflow at 30 D": dataclasses.replace(base, x_range=(-2.0, 30.0)),
+                "half time step": dataclasses.replace(base, cfl=0.5 * base.cfl)}
+    rows = []
+    for name, cfg in variants.items():
+        r = dfg_case(cfg, "2D-2", t_end)
+        rows.append({"variant": name, **{k: r.get(k) for k in ("cd_max", "cl_max", "st", "dt")}})
+    state = initial_state(base, perturb=0.3)
+    n = int(round(t_end / QOI_DT))
+    state, s = jitted_trajectory(base)(state, jnp.zeros(n, jnp.float32), jnp.float32(100.0))
+    period = 1.0 / diagnostics.shedding_stats(np.asarray(s.cd), np.asarray(s.cl), QOI_DT,
+                                              5).strouhal
+    step, probe = jax.jit(make_step(base)), jax.jit(make_box_probe(base))
+    re = jnp.float32(100.0)
+    m0 = probe(state, re).momentum
+    k = int(round(period / base.dt))
+    exchange, surface = [], []
+    for _ in range(k):
+        state, info = step(state, jnp.float32(0.0), re)
+        terms = probe(state, re)
+        exchange.append(np.asarray(info.force))
+        surface.append(np.asarray(terms.surface))
+    cv = 2 * (np.mean(surface, 0) - np.asarray(terms.momentum - m0) / (k * base.dt))
+    me = 2 * np.mean(exchange, 0)
+    force = {"period": period, "momentum_exchange": me.tolist(), "control_volume": cv.tolist()}
+    out = Path(out_dir)
+    atomic_write_json(out / "dfg_checks.json", {"rows": rows, "force": force,
+                                                "cells_per_d": cells_per_d, "ib": ib})
+    lines = ["| variant | dt | C_D max | C_L max | St |", "|---|---|---|---|---|"]
+    lines += [f"| {r['variant']} | {r['dt']:.4g} | {r['cd_max']:.4f} | {r['cl_max']:.4f} | "
+              f"{r['st']:.4f} |" for r in rows]
+    lines += ["", f"Mean over one period ({period:.3f}): momentum exchange C_D {me[0]:.4f}, "
+              f"C_L {me[1]:+.4f}; control volume C_D {cv[0]:.4f}, C_L {cv[1]:+.4f}."]
+    atomic_write_text(out / "dfg_checks.md", "\n".join(lines) + "\n")
+    return {"rows": rows, "force": force}
