@@ -1,7 +1,7 @@
 import pytest
 
 from jaxfml.cfd import CylinderConfig
-from jaxfml.cfd.validate import REFERENCE, case_stats
+from jaxfml.cfd.validate import DFG_BOUNDS, REFERENCE, case_stats, run_dfg
 
 COARSE_ALLOWANCE = {"cd": 0.0, "st": 0.002, "cl_amp": 0.03}
 """How far outside the shared Re = 100 reference band a 10 cells/D run may fall (the grid
@@ -12,9 +12,31 @@ the band itself is the one `jaxfml validate-cfd` and the README use."""
 @pytest.mark.slow
 def test_re100_coarse_grid_in_reference_ranges(tmp_path):
     """Developed Re = 100 shedding at 10 cells/D (about 2 minutes on 2 cores)."""
-    row = case_stats(CylinderConfig(cells_per_d=10, re_max=200.0), 100.0, tmp_path)
+    row = case_stats(CylinderConfig(cells_per_d=10, re_max=200.0, ib="mask"), 100.0, tmp_path)
     assert row["developed"]
     for key, stat in (("cd", "cd_mean"), ("st", "strouhal"), ("cl_amp", "cl_amp")):
         lo, hi = REFERENCE[100][key]
         tol = COARSE_ALLOWANCE[key]
         assert lo - tol <= row[stat] <= hi + tol, (key, row[stat])
+
+
+def test_dfg_rows_are_written_and_resumed(tmp_path):
+    """The benchmark driver on a short 2D-1 run: one row per case, the table names the
+    bounds, and a rerun adds nothing."""
+    out = run_dfg(tmp_path, (20,), ("markers",), ("2D-1",), t_end=0.5)
+    assert len(out["rows"]) == 1 and out["rows"][0]["finite"]
+    assert "(5.57, 5.59)" in (tmp_path / "dfg.md").read_text()
+    again = run_dfg(tmp_path, (20,), ("markers",), ("2D-1",), t_end=0.5)
+    assert again["rows"] == out["rows"]
+
+
+@pytest.mark.slow
+def test_dfg_2d1_markers_near_the_benchmark(tmp_path):
+    """Steady confined cylinder at Re = 20, 20 cells/D (about a minute): the marker
+    boundary's drag within 0.5% of the Schaefer-Turek bounds, the staircase's further."""
+    rows = run_dfg(tmp_path, (20,), ("markers", "mask"), ("2D-1",), t_end=60.0)["rows"]
+    lo, hi = DFG_BOUNDS["2D-1"]["cd"]
+    mid = 0.5 * (lo + hi)
+    markers, mask = (next(r for r in rows if r["ib"] == ib) for ib in ("markers", "mask"))
+    assert markers["steady"] and lo * 0.995 <= markers["cd"] <= hi * 1.005, markers
+    assert abs(mask["cd"] - mid) > abs(markers["cd"] - mid)
