@@ -127,7 +127,8 @@ def _validate_cfd(args) -> None:
         from jaxfml.cfd.validate import run_dfg
 
         res = tuple(int(x) for x in args.resolutions.split(","))
-        run_dfg(args.out, res, tuple(args.boundaries.split(",")), t_end=args.t_end)
+        run_dfg(args.out, res, tuple(args.boundaries.split(",")), t_end=args.t_end,
+                stretched=args.stretched)
         print((Path(args.out) / "dfg.md").read_text())
         return
     if args.dfg_checks:

@@ -141,6 +141,7 @@ def dfg_case(cfg: CylinderConfig, test: str, t_end: float) -> dict:
     _, s = jitted_trajectory(cfg)(state, jnp.zeros(n, jnp.float32), jnp.float32(re))
     cd, cl = np.asarray(s.cd, float), np.asarray(s.cl, float)
     row = {"test": test, "re": re, "cells_per_d": cfg.cells_per_d, "ib": cfg.ib,
+           "stretch": cfg.stretch,
            "grid": list(cfg.shape), "dt": cfg.dt, "t_end": t_end,
            "finite": bool(np.all(np.isfinite(cd)))}
     if not row["finite"]:
@@ -160,32 +161,44 @@ def dfg_case(cfg: CylinderConfig, test: str, t_end: float) -> dict:
     return row
 
 
-def run_dfg(out_dir, resolutions=(20, 40), boundaries=("markers", "mask"),
-            tests=("2D-2", "2D-1"), t_end: float = 100.0) -> dict:
-    """Runs the DFG cases not yet in ``out_dir/dfg.json``, rewriting ``dfg.{json,md}``
-    after each; returns the report."""
+def dfg_config(cells_per_d: int, ib: str, test: str, stretched: bool = False):
+    """The channel config of a DFG case: uniform, or (``stretched``) uniform at
+    ``cells_per_d`` in [-1, 3] x [-1, 1] around the cylinder and growing towards the walls
+    and the outflow with the :data:`jaxfml.presets.STRETCHED` family's scaling."""
     from jaxfml import presets
 
+    cfg = presets.case_config("channel", cells_per_d=cells_per_d)
+    kw = dict(ib=ib, re_min=20.0 if test == "2D-1" else 100.0)
+    if stretched:
+        f = presets.STRETCHED["cells_per_d"] / cells_per_d
+        kw.update(stretch=presets.STRETCHED["stretch"] ** f, h_max=0.05 * f,
+                  fine_x=presets.STRETCHED["fine_x"], fine_y=presets.STRETCHED["fine_y"])
+    return dataclasses.replace(cfg, **kw)
+
+
+def run_dfg(out_dir, resolutions=(20, 40), boundaries=("markers", "mask"),
+            tests=("2D-2", "2D-1"), t_end: float = 100.0, stretched: bool = False) -> dict:
+    """Runs the DFG cases not yet in ``out_dir/dfg.json``, rewriting ``dfg.{json,md}``
+    after each; returns the report."""
     out = Path(out_dir)
     path = out / "dfg.json"
     rows = json.loads(path.read_text())["rows"] if path.exists() else []
-    done = {(r["test"], r["cells_per_d"], r["ib"], r["t_end"]) for r in rows}
+    done = {(r["test"], r["cells_per_d"], r["ib"], r["t_end"], r.get("stretch", 1.0) > 1)
+            for r in rows}
     for test in tests:
         for ib in boundaries:
             for n in resolutions:
-                if (test, n, ib, t_end) in done:
+                if (test, n, ib, t_end, stretched) in done:
                     continue
-                cfg = dataclasses.replace(presets.case_config("channel", cells_per_d=n), ib=ib,
-                                          re_min=20.0 if test == "2D-1" else 100.0)
-                rows.append(dfg_case(cfg, test, t_end))
+                rows.append(dfg_case(dfg_config(n, ib, test, stretched), test, t_end))
                 atomic_write_json(path, {"rows": rows, "bounds": DFG_BOUNDS})
                 atomic_write_text(out / "dfg.md", _dfg_table(rows))
     return {"rows": rows}
 
 
 def _dfg_table(rows) -> str:
-    lines = ["| test | boundary | cells/D | grid | C_D (max) | C_L (max) | St | inside bounds |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = ["| test | boundary | cells/D | mesh | grid | C_D (max) | C_L (max) | St | "
+             "inside bounds |", "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         if not r["finite"]:
             cells = ["diverged"] * 3 + ["-"]
@@ -194,10 +207,11 @@ def _dfg_table(rows) -> str:
                      ", ".join(r["inside"]) or "none"]
         else:
             cells = [f"{r['cd']:.4f}", f"{r['cl']:.4f}", "-", ", ".join(r["inside"]) or "none"]
-        lines.append(f"| {r['test']} | {r['ib']} | {r['cells_per_d']} | "
+        mesh = "uniform" if r.get("stretch", 1.0) == 1.0 else f"stretched {r['stretch']:.3f}"
+        lines.append(f"| {r['test']} | {r['ib']} | {r['cells_per_d']} | {mesh} | "
                      f"{r['grid'][0]}x{r['grid'][1]} | " + " | ".join(cells) + " |")
     b = DFG_BOUNDS
-    lines.append(f"| bounds | | | | {b['2D-2']['cd_max']} / {b['2D-1']['cd']} | "
+    lines.append(f"| bounds | | | | | {b['2D-2']['cd_max']} / {b['2D-1']['cd']} | "
                  f"{b['2D-2']['cl_max']} / {b['2D-1']['cl']} | {b['2D-2']['st']} | |")
     return "\n".join(lines) + "\n"
 
