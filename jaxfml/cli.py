@@ -127,8 +127,8 @@ def _validate_cfd(args) -> None:
         from jaxfml.cfd.validate import run_dfg
 
         res = tuple(int(x) for x in args.resolutions.split(","))
-        run_dfg(args.out, res, tuple(args.boundaries.split(",")), t_end=args.t_end,
-                stretched=args.stretched)
+        run_dfg(args.out, res, tuple(args.boundaries.split(",")),
+                tuple(args.tests.split(",")), t_end=args.t_end, stretched=args.stretched)
         print((Path(args.out) / "dfg.md").read_text())
         return
     if args.dfg_checks:
@@ -553,6 +553,7 @@ def main(argv=None) -> None:
                    help="instead: the Schaefer-Turek 2D-2 and 2D-1 channel benchmarks at "
                         "--resolutions, run for --t-end from a sudden start")
     p.add_argument("--boundaries", default="markers,mask", help="immersed boundaries for --dfg")
+    p.add_argument("--tests", default="2D-2,2D-1", help="benchmark cases for --dfg")
     p.add_argument("--dfg-checks", action="store_true",
                    help="instead: 2D-2 with the outflow moved, half the time step and the "
                         "control-volume force, at --cells-per-d with --ib")
