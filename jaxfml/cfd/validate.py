@@ -19,6 +19,7 @@ from jaxfml.cfd import diagnostics
 from jaxfml.cfd.config import QOI_DT, CylinderConfig
 from jaxfml.cfd.developed import developed_states, spin_up
 from jaxfml.cfd.solver import initial_state, jitted_trajectory
+from jaxfml.errors import ConfigError
 from jaxfml.io import atomic_write_json, atomic_write_text
 
 REFERENCE = {
@@ -180,6 +181,11 @@ def run_dfg(out_dir, resolutions=(20, 40), boundaries=("markers", "mask"),
             tests=("2D-2", "2D-1"), t_end: float = 100.0, stretched: bool = False) -> dict:
     """Runs the DFG cases not yet in ``out_dir/dfg.json``, rewriting ``dfg.{json,md}``
     after each; returns the report."""
+    bad = [t for t in tests if t not in DFG_BOUNDS] + [b for b in boundaries
+                                                       if b not in ("markers", "mask")]
+    if bad:
+        raise ConfigError(f"unknown DFG test or boundary {bad}; tests {tuple(DFG_BOUNDS)}, "
+                          "boundaries ('markers', 'mask')")
     out = Path(out_dir)
     path = out / "dfg.json"
     rows = json.loads(path.read_text())["rows"] if path.exists() else []
