@@ -180,3 +180,31 @@ def test_momentum_operator_is_second_order_on_stretched_meshes():
     errors = [_rhs_error(n) for n in (8, 16, 32)]
     orders = np.log2(np.asarray(errors[:-1]) / np.asarray(errors[1:]))
     assert np.all(orders >= 1.5), (errors, orders)
+
+
+def test_stretched_mesh_gradient_and_vmap(stretched_cfg):
+    """On a stretched mesh with markers: d<C_D>/du matches a central difference and a
+    vmap over Re matches single runs; a second call does not recompile."""
+    from jaxfml.cfd import make_trajectory
+
+    cfg = stretched_cfg
+    state, _ = jitted_trajectory(cfg)(initial_state(cfg, perturb=0.3), jnp.zeros(20), 100.0)
+    traj = make_trajectory(cfg)
+
+    def mean_cd(u):
+        return jnp.mean(traj(state, jnp.full((3,), u), jnp.float32(100.0))[1].cd)
+
+    g = float(jax.jit(jax.grad(mean_cd))(jnp.float32(0.2)))
+    f = jax.jit(mean_cd)
+    eps = 0.05
+    fd = (float(f(jnp.float32(0.2 + eps))) - float(f(jnp.float32(0.2 - eps)))) / (2 * eps)
+    assert abs(g - fd) < 0.05 * abs(fd) + 1e-3, (g, fd)
+    res = jnp.asarray([100.0, 140.0], jnp.float32)
+    batched = jax.jit(jax.vmap(traj, in_axes=(None, None, 0)))
+    out = batched(state, jnp.zeros(2), res)[1].cd
+    for i, re in enumerate(res):
+        one = jax.jit(traj)(state, jnp.zeros(2), re)[1].cd
+        np.testing.assert_allclose(np.asarray(out[i]), np.asarray(one), rtol=1e-4)
+    before = batched._cache_size()
+    batched(state, jnp.ones(2) * 0.1, res)
+    assert batched._cache_size() == before
