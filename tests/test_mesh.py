@@ -208,3 +208,13 @@ def test_stretched_mesh_gradient_and_vmap(stretched_cfg):
     before = batched._cache_size()
     batched(state, jnp.ones(2) * 0.1, res)
     assert batched._cache_size() == before
+
+
+def test_grid_study_shedding_stats_ignore_a_lift_offset():
+    from jaxfml.cfd.grid_study import _shedding
+
+    t = np.arange(500) * 0.1
+    cl = 0.4 + 0.3 * np.sin(2 * np.pi * 0.2 * t)
+    out = _shedding(np.ones_like(t), cl)
+    assert abs(out["cl_amp"] - 0.3) < 0.01 and abs(out["strouhal"] - 0.2) < 0.002
+    assert np.isnan(_shedding(np.ones(5), np.zeros(5))["strouhal"])

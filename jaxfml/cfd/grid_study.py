@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxfml.cfd import diagnostics
 from jaxfml.cfd.config import QOI_DT, CylinderConfig
 from jaxfml.cfd.developed import developed_states
 from jaxfml.cfd.solver import make_interval
@@ -57,6 +58,16 @@ def make_law_run(cfg: CylinderConfig, n: int) -> Callable:
     return run
 
 
+def _shedding(cd: np.ndarray, cl: np.ndarray) -> dict:
+    """C_L amplitude and Strouhal number of a window (crossings of C_L about its mean, so
+    that a lift offset from the jets does not hide them); NaN without two whole periods."""
+    try:
+        st = diagnostics.shedding_stats(cd, cl - cl.mean(), QOI_DT)
+    except ValueError:
+        return {"cl_amp": float("nan"), "strouhal": float("nan")}
+    return {"cl_amp": st.cl_amp, "strouhal": st.strouhal}
+
+
 def case_row(cfg: CylinderConfig, re: float, t_end: float, cache_dir, **spin) -> dict:
     """One (mesh, Re) row: mean C_D of every law over the last half and its reduction."""
     state, _, developed = developed_states(cfg, [re], cache_dir=cache_dir, **spin)
@@ -75,6 +86,7 @@ def case_row(cfg: CylinderConfig, re: float, t_end: float, cache_dir, **spin) ->
     laws_out = {name: {"cd_mean": float(mean_cd[i]),
                        "reduction_pct": float(100 * (1 - mean_cd[i] / base)),
                        "cl_rms": float(np.sqrt(np.mean(cl[i, half] ** 2))),
+                       **_shedding(cd[i, half], cl[i, half]),
                        "u_mean": float(u[i, half].mean())}
                 for i, name in enumerate(LAWS)}
     return {"re": float(re), "cells_per_d": cfg.cells_per_d, "stretch": cfg.stretch, "ib": cfg.ib,
