@@ -162,9 +162,7 @@ def _grid_study(args) -> None:
     if not args.stretched and not args.uniform:
         raise ConfigError("give at least one mesh (--stretched or --uniform)")
     for re in args.reynolds:
-        # Each Re runs with re_min = Re, so that dt follows that Re's own limits.
-        configs = [presets.stretched_cfd(n, re_min=re, re_max=max(re, 1000.0))
-                   for n in args.stretched]
+        configs = [presets.study_cfd(n, re) for n in args.stretched]
         configs += [CylinderConfig(cells_per_d=n, re_min=re, re_max=max(re, 500.0),
                                    ib=args.uniform_ib) for n in args.uniform]
         run_grid_study(args.out, configs, [re], args.t_end, cache_dir=args.cache)

@@ -17,11 +17,29 @@ from jaxfml.fml.train import TrainConfig
 PRESETS = ("tiny", "quick", "paper")
 MODELS = ("fml1", "fml2")
 
+STRETCHED = dict(cells_per_d=52, stretch=1.04, h_max=0.25, fine_x=(-1.0, 3.0),
+                 fine_y=(-1.0, 1.0))
+"""The stretched mesh family at its reference resolution: 52 cells/D (8.2 cells across each
+jet) in the box [-1, 3] x [-1, 1] around the cylinder and near wake, growing 4% per cell
+to at most 0.25 D."""
+
+
+def stretched_cfd(cells_per_d: int, re_min: float = 100.0, re_max: float = 1000.0,
+                  **kw) -> CylinderConfig:
+    """A member of the :data:`STRETCHED` family at ``cells_per_d`` fine cells per D: the
+    growth ratio and the largest cell are scaled with the fine cell (ratio^(52/n),
+    h_max 52/n), so that the family refines the whole mesh, not only the fine box."""
+    f = STRETCHED["cells_per_d"] / cells_per_d
+    base = dict(STRETCHED, cells_per_d=int(cells_per_d), stretch=STRETCHED["stretch"] ** f,
+                h_max=STRETCHED["h_max"] * f)
+    return CylinderConfig(**{**base, "re_min": re_min, "re_max": re_max, **kw})
+
+
 _CFD = {
     "tiny": dict(cells_per_d=8, x_range=(-3.0, 6.0), y_range=(-3.0, 3.0), re_min=100.0,
                  re_max=150.0),
     "quick": dict(cells_per_d=14, re_min=100.0, re_max=500.0, ib="mask"),
-    "paper": None,  # the default stretched mesh, set below
+    "paper": dict(STRETCHED, re_min=100.0, re_max=1000.0),
 }
 _RE = {"fml1": {"tiny": (120.0, 120.0), "quick": (300.0, 300.0), "paper": (300.0, 300.0)},
        "fml2": {"tiny": (100.0, 150.0), "quick": (100.0, 500.0), "paper": (100.0, 500.0)}}
@@ -54,28 +72,16 @@ _FINER_GRIDS = (20, 30)
 resolve its Re (the 20 cells/D default, then 30)."""
 
 
-STRETCHED = dict(cells_per_d=52, stretch=1.04, h_max=0.25, fine_x=(-1.0, 3.0),
-                 fine_y=(-1.0, 1.0))
-"""The stretched mesh family at its reference resolution: 52 cells/D (8.2 cells across each
-jet) in the box [-1, 3] x [-1, 1] around the cylinder and near wake, growing 4% per cell
-to at most 0.25 D."""
-
-
-def stretched_cfd(cells_per_d: int, re_min: float = 100.0, re_max: float = 1000.0,
-                  **kw) -> CylinderConfig:
-    """A member of the :data:`STRETCHED` family at ``cells_per_d`` fine cells per D: the
-    growth ratio and the largest cell are scaled with the fine cell (ratio^(52/n),
-    h_max 52/n), so that the family refines the whole mesh, not only the fine box."""
-    f = STRETCHED["cells_per_d"] / cells_per_d
-    base = dict(STRETCHED, cells_per_d=int(cells_per_d), stretch=STRETCHED["stretch"] ** f,
-                h_max=STRETCHED["h_max"] * f)
-    return CylinderConfig(**{**base, "re_min": re_min, "re_max": re_max, **kw})
+def study_cfd(cells_per_d: int, re: float, **kw) -> CylinderConfig:
+    """The stretched member the grid study runs at ``re``: re_min = Re, so that dt follows
+    that Re's own limits (``jaxfml grid-study`` and ``validate-cfd --stretched`` share it,
+    and with it the developed states)."""
+    return stretched_cfd(cells_per_d, re_min=float(re), re_max=max(float(re), 1000.0), **kw)
 
 
 DEFAULT_GRID = stretched_cfd(52)
 """The default CFD mesh (README "Controlled-flow grid study"): the :data:`STRETCHED`
 family at 52 fine cells/D, Re 100-1000; the ``paper`` preset runs on it."""
-_CFD["paper"] = dict(STRETCHED, re_min=100.0, re_max=1000.0)
 
 
 CASES = {

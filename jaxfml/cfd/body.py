@@ -138,8 +138,8 @@ def face_coordinates(cfg: CylinderConfig):
       jax-cfd's offset (1, 0.5); y-face (i, j) at (xc[i], ye[j + 1]), offset (0.5, 1).
     """
     m = cfg.mesh()
-    xe, ye = m.xe - cfg.center[0], m.ye - cfg.center[1]
-    xc, yc = 0.5 * (xe[1:] + xe[:-1]), 0.5 * (ye[1:] + ye[:-1])
+    (cx, cy) = cfg.center
+    xe, ye, xc, yc = m.xe - cx, m.ye - cy, m.xc - cx, m.yc - cy
     grid = lambda a, b: np.meshgrid(a, b, indexing="ij")
     return grid(xe[1:], yc), grid(xc, ye[1:]), grid(xe, ye)
 

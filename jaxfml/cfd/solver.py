@@ -188,13 +188,10 @@ def _make_ops(cfg: CylinderConfig) -> _Ops:
     wall_u = 0.0 if cfg.geometry == "channel" else 1.0
     f32 = lambda a: jnp.asarray(a, jnp.float32)
     dx, dy, dxu, dyv = f32(m.dx), f32(m.dy), f32(m.dxu), f32(m.dyv)
-    # Distances between neighbouring values of each component along each axis; the
-    # ghosts beyond a boundary mirror the first interior value, so their distance is the
-    # first cell's size (the value is irrelevant where the ghost is a zero gradient).
-    dx_next = f32(np.append(m.dx[1:], m.dx[-1]))  # u-face i to i+1
     # Positions of the padded values (pad_u / pad_v layouts below; mirror ghosts at the
-    # walls and the inlet, evenly spaced ghosts downstream) and the QUICK weights of the
-    # four flux families, so that the face values are exact quadratics on any mesh.
+    # walls and the inlet, evenly spaced ghosts downstream), from which the QUICK weights
+    # of the four flux families (exact quadratics on any mesh) and the diffusive
+    # distances follow.
     xe, ye, xc, yc = m.xe, m.ye, m.xc, m.yc
     ux = np.concatenate([xe[0] - m.dx[0] * np.array([2.0, 1.0]), xe,
                          xe[-1] + m.dx[-1] * np.array([1.0, 2.0])])
@@ -209,9 +206,11 @@ def _make_ops(cfg: CylinderConfig) -> _Ops:
     # between cells k, k+1 at y = ye[k+1].
     a_vc = f32(_linear_weight(vx[2:nx + 2], vx[3:nx + 3], xe[1:]))[:, None]
     a_uc = f32(_linear_weight(uy[2:ny + 2], uy[3:ny + 3], ye[1:]))[None, :]
-    dyc = f32(np.concatenate([[m.dy[0]], np.diff(m.yc), [m.dy[-1]]]))  # u: j-1 to j
-    dxc = f32(np.concatenate([[m.dx[0]], np.diff(m.xc), [m.dx[-1]]]))  # v: i-1 to i
-    dy_next = f32(np.append(m.dy[1:], m.dy[-1]))  # v-face k to k+1
+    # Distances between neighbouring values (ghosts included) for the diffusive fluxes:
+    # u along x (faces -1..nx) and y (cells -1..ny), v along x (cells -1..nx) and y
+    # (faces -1..ny).
+    du_x, du_y = f32(np.diff(ux[2:nx + 4])), f32(np.diff(uy[1:ny + 3]))
+    dv_x, dv_y = f32(np.diff(vx[1:nx + 3])), f32(np.diff(vy[2:ny + 4]))
 
     # Ghost cells are built with jnp.pad and selects rather than concatenations so that
     # XLA fuses them into the stencils that read them.
@@ -256,9 +255,8 @@ def _make_ops(cfg: CylinderConfig) -> _Ops:
                          w_fy)
         conv_u = -(jnp.diff(fx, axis=0, append=fx[-1:]) / dxu[:, None]
                    + jnp.diff(fy, axis=1) / dy[None, :])
-        flux_x = (up[3:nx + 4, 2:ny + 2] - up[2:nx + 3, 2:ny + 2]) / jnp.concatenate(
-            [dx[:1], dx_next])[:, None]
-        flux_y = (up[3:nx + 3, 2:ny + 3] - up[3:nx + 3, 1:ny + 2]) / dyc[None, :]
+        flux_x = (up[3:nx + 4, 2:ny + 2] - up[2:nx + 3, 2:ny + 2]) / du_x[:, None]
+        flux_y = (up[3:nx + 3, 2:ny + 3] - up[3:nx + 3, 1:ny + 2]) / du_y[None, :]
         lap_u = (jnp.diff(flux_x, axis=0) / dxu[:, None]
                  + jnp.diff(flux_y, axis=1) / dy[None, :])
         # v momentum: y-fluxes at cell centres c = 0..ny-1.
@@ -272,9 +270,8 @@ def _make_ops(cfg: CylinderConfig) -> _Ops:
         gx = uc * _quick(e[0:nx + 1], e[1:nx + 2], e[2:nx + 3], e[3:nx + 4], uc, w_gx)
         conv_v = -(jnp.diff(gx, axis=0) / dx[:, None]
                    + jnp.diff(gy, axis=1, append=gy[:, -1:]) / dyv[None, :])
-        flux_x = (vp[2:nx + 3, 3:ny + 3] - vp[1:nx + 2, 3:ny + 3]) / dxc[:, None]
-        flux_y = (vp[2:nx + 2, 3:ny + 4] - vp[2:nx + 2, 2:ny + 3]) / jnp.concatenate(
-            [dy[:1], dy_next])[None, :]
+        flux_x = (vp[2:nx + 3, 3:ny + 3] - vp[1:nx + 2, 3:ny + 3]) / dv_x[:, None]
+        flux_y = (vp[2:nx + 2, 3:ny + 4] - vp[2:nx + 2, 2:ny + 3]) / dv_y[None, :]
         lap_v = (jnp.diff(flux_x, axis=0) / dx[:, None]
                  + jnp.diff(flux_y, axis=1) / dyv[None, :])
         return conv_u + nu * lap_u, conv_v + nu * lap_v

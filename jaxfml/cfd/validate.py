@@ -12,13 +12,16 @@ import dataclasses
 import json
 from pathlib import Path
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxfml import presets
 from jaxfml.cfd import diagnostics
 from jaxfml.cfd.config import QOI_DT, CylinderConfig
 from jaxfml.cfd.developed import developed_states, spin_up
-from jaxfml.cfd.solver import initial_state, jitted_trajectory
+from jaxfml.cfd.forces import make_box_probe
+from jaxfml.cfd.solver import initial_state, jitted_trajectory, make_step
 from jaxfml.errors import ConfigError
 from jaxfml.io import atomic_write_json, atomic_write_text
 
@@ -49,13 +52,11 @@ def run_validation(out_dir, resolutions=(10, 20, 30), reynolds=(100, 200),
     returns the report. Uniform meshes share one Re range; ``stretched`` meshes are the
     :func:`jaxfml.presets.stretched_cfd` members with re_min = Re, the configs of
     ``jaxfml grid-study``, whose developed states they reuse."""
-    from jaxfml.presets import stretched_cfd
-
     rows = []
     for re in reynolds:
         for n in resolutions:
             if stretched:
-                cfg = stretched_cfd(n, re_min=float(re), re_max=max(float(re), 1000.0), ib=ib)
+                cfg = presets.study_cfd(n, re, ib=ib)
             else:
                 cfg = CylinderConfig(cells_per_d=n, re_min=min(reynolds),
                                      re_max=max(reynolds), ib=ib)
@@ -99,9 +100,7 @@ def run_stability(out_dir, reynolds=(300.0, 500.0, 1000.0), cells_per_d=20, t_en
     """
     reynolds = tuple(float(r) for r in reynolds)
     if stretched:
-        from jaxfml.presets import stretched_cfd
-
-        cfg = stretched_cfd(cells_per_d, re_min=min(reynolds), re_max=max(reynolds), ib=ib)
+        cfg = presets.stretched_cfd(cells_per_d, re_min=min(reynolds), re_max=max(reynolds), ib=ib)
     else:
         cfg = CylinderConfig(cells_per_d=cells_per_d, re_min=min(reynolds),
                              re_max=max(reynolds), ib=ib)
@@ -131,16 +130,28 @@ DFG_BOUNDS = {"2D-2": {"cd_max": (3.22, 3.24), "cl_max": (0.99, 1.01), "st": (0.
               "2D-1": {"cd": (5.57, 5.59), "cl": (0.0104, 0.0110)}}
 """Schaefer & Turek (1996) benchmark bounds for the confined cylinder (the ``channel``
 case): 2D-2 at Re = 100 (periodic shedding) and 2D-1 at Re = 20 (steady)."""
+DFG_RE = {"2D-2": 100.0, "2D-1": 20.0}
+
+
+def _dfg_run(cfg: CylinderConfig, test: str, t_end: float):
+    """Sudden start to ``t_end`` at the test's Re: (final state, C_D [T], C_L [T])."""
+    re = DFG_RE[test]
+    n = int(round(t_end / QOI_DT))
+    state = initial_state(cfg, perturb=0.3 if test == "2D-2" else 0.0)
+    state, s = jitted_trajectory(cfg)(state, jnp.zeros(n, jnp.float32), jnp.float32(re))
+    return state, np.asarray(s.cd, float), np.asarray(s.cl, float)
 
 
 def dfg_case(cfg: CylinderConfig, test: str, t_end: float) -> dict:
     """One DFG benchmark run from a sudden start: 2D-2 statistics over the last five
     shedding periods (C_D max, C_L max, St), or the final 2D-1 steady coefficients."""
-    re = 100.0 if test == "2D-2" else 20.0
-    n = int(round(t_end / QOI_DT))
-    state = initial_state(cfg, perturb=0.3 if test == "2D-2" else 0.0)
-    _, s = jitted_trajectory(cfg)(state, jnp.zeros(n, jnp.float32), jnp.float32(re))
-    cd, cl = np.asarray(s.cd, float), np.asarray(s.cl, float)
+    _, cd, cl = _dfg_run(cfg, test, t_end)
+    return _dfg_row(cfg, test, t_end, cd, cl)
+
+
+def _dfg_row(cfg: CylinderConfig, test: str, t_end: float, cd: np.ndarray,
+             cl: np.ndarray) -> dict:
+    re = DFG_RE[test]
     row = {"test": test, "re": re, "cells_per_d": cfg.cells_per_d, "ib": cfg.ib,
            "stretch": cfg.stretch,
            "grid": list(cfg.shape), "dt": cfg.dt, "t_end": t_end,
@@ -166,10 +177,8 @@ def dfg_config(cells_per_d: int, ib: str, test: str, stretched: bool = False):
     """The channel config of a DFG case: uniform, or (``stretched``) uniform at
     ``cells_per_d`` in [-1, 3] x [-1, 1] around the cylinder and growing towards the walls
     and the outflow with the :data:`jaxfml.presets.STRETCHED` family's scaling."""
-    from jaxfml import presets
-
     cfg = presets.case_config("channel", cells_per_d=cells_per_d)
-    kw = dict(ib=ib, re_min=20.0 if test == "2D-1" else 100.0)
+    kw = dict(ib=ib, re_min=DFG_RE[test])
     if stretched:
         f = presets.STRETCHED["cells_per_d"] / cells_per_d
         kw.update(stretch=presets.STRETCHED["stretch"] ** f, h_max=0.05 * f,
@@ -228,24 +237,16 @@ def run_dfg_checks(out_dir, cells_per_d: int = 20, ib: str = "mask",
     20 D downstream, half the time step, and the force read from an independent
     control-volume balance instead of the momentum exchange (mean C_D and C_L over the
     last shedding period). Writes ``dfg_checks.{json,md}``."""
-    import jax
-
-    from jaxfml import presets
-    from jaxfml.cfd.forces import make_box_probe
-    from jaxfml.cfd.solver import make_step
-
     base = dataclasses.replace(presets.case_config("channel", cells_per_d=cells_per_d), ib=ib)
     variants = {"base": base, "outflow at 30 D": dataclasses.replace(base, x_range=(-2.0, 30.0)),
                 "half time step": dataclasses.replace(base, cfl=0.5 * base.cfl)}
     rows = []
     for name, cfg in variants.items():
-        r = dfg_case(cfg, "2D-2", t_end)
+        end, cd, cl = _dfg_run(cfg, "2D-2", t_end)
+        r = _dfg_row(cfg, "2D-2", t_end, cd, cl)
         rows.append({"variant": name, **{k: r.get(k) for k in ("cd_max", "cl_max", "st", "dt")}})
-    state = initial_state(base, perturb=0.3)
-    n = int(round(t_end / QOI_DT))
-    state, s = jitted_trajectory(base)(state, jnp.zeros(n, jnp.float32), jnp.float32(100.0))
-    period = 1.0 / diagnostics.shedding_stats(np.asarray(s.cd), np.asarray(s.cl), QOI_DT,
-                                              5).strouhal
+        if cfg is base:
+            state, period = end, 1.0 / r["st"]
     step, probe = jax.jit(make_step(base)), jax.jit(make_box_probe(base))
     re = jnp.float32(100.0)
     m0 = probe(state, re).momentum
