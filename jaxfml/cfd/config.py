@@ -21,7 +21,8 @@ QOI_DT = 0.1
 DIFFUSION_NUMBER = 0.6
 """Largest 8 nu dt / h^2 the time step allows. Adams-Bashforth 2 alone is stable up to 1
 for diffusion, but with convection on top its region narrows: 0.8 diverged on the
-confined cylinder at 80 cells/D (Re = 100), so the step keeps a wider margin."""
+confined cylinder at 80 cells/D (Re = 100; a one-off run with the earlier limit), so the
+step keeps a wider margin."""
 
 
 @dataclasses.dataclass(frozen=True)
