@@ -9,6 +9,7 @@ from jaxfml.cfd.body import (
     jet_profile,
     jet_thrust,
     make_body,
+    marker_system,
     roma_kernel,
 )
 
@@ -105,3 +106,30 @@ def test_markers_read_a_linear_field_exactly_and_carry_the_jet_flux():
     ds = 2 * math.pi * r_m / len(theta)
     np.testing.assert_allclose(radial[theta > 0].sum() * ds, cfg.q_max, rtol=0.02)
     np.testing.assert_allclose(radial[theta < 0].sum() * ds, -cfg.q_max, rtol=0.02)
+
+
+def test_marker_forcing_imposes_the_target_velocity():
+    """One forcing step leaves the interpolated velocity at the markers equal to the target
+    (to the 0.2 % the ridge leaves of a smooth slip), where three fixed-point passes of
+    multi-direct forcing leave a tenth of the slip."""
+    cfg = CylinderConfig(cells_per_d=20, re_max=300.0)
+    b = make_body(cfg)
+    (xu, yu), _, _ = face_coordinates(cfg)
+    mk = b.markers_u
+    field = (1.0 + 0.4 * xu - 0.2 * yu ** 2).ravel()
+    target = 0.7 * mk.target
+    interp = lambda f: (f[mk.idx] * mk.weight).sum(1)
+
+    def spread(du):
+        out = np.zeros_like(field)
+        np.add.at(out, mk.idx.reshape(-1), (mk.weight * (mk.volume * du)[:, None]).reshape(-1))
+        return out
+
+    slip0 = np.abs(target - interp(field)).max()
+    exact = field + spread(mk.solve.astype(np.float64) @ (target - interp(field)))
+    assert np.abs(target - interp(exact)).max() < 5e-3 * slip0
+    passes = field.copy()
+    for _ in range(3):
+        passes = passes + spread(target - interp(passes))
+    assert np.abs(target - interp(passes)).max() > 0.05 * slip0
+    assert np.linalg.eigvals(marker_system(mk.idx, mk.weight, mk.volume)).real.max() < 0.52

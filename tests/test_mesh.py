@@ -42,7 +42,7 @@ def test_uniform_config_keeps_its_key_and_record():
     cfg = CylinderConfig(cells_per_d=14, re_min=100.0, re_max=500.0, ib="mask")
     d = cfg.to_dict()
     assert "stretch" not in d and "fine_x" not in d and "ib" not in d
-    assert "ib_passes" not in d
+    assert "ib_retraction" not in d
     assert CylinderConfig.from_dict(d) == cfg
     s = CylinderConfig(**STRETCHED)
     assert s.to_dict()["stretch"] == 1.1 and CylinderConfig.from_dict(s.to_dict()) == s

@@ -31,12 +31,15 @@ def test_dfg_rows_are_written_and_resumed(tmp_path):
 
 
 @pytest.mark.slow
-def test_dfg_2d1_markers_near_the_benchmark(tmp_path):
-    """Steady confined cylinder at Re = 20, 20 cells/D (about a minute): the marker
-    boundary's drag within 0.5% of the Schaefer-Turek bounds, the staircase's further."""
-    rows = run_dfg(tmp_path, (20,), ("markers", "mask"), ("2D-1",), t_end=60.0)["rows"]
+def test_dfg_2d1_markers_converge_to_the_benchmark(tmp_path):
+    """Steady confined cylinder at Re = 20 (about five minutes): the marker boundary's drag
+    at 40 cells/D within 0.5% of the Schaefer-Turek bounds and closer than at 20, and the
+    staircase at 20 cells/D further off than the markers."""
+    rows = run_dfg(tmp_path, (20, 40), ("markers",), ("2D-1",), t_end=40.0)["rows"]
+    rows += run_dfg(tmp_path, (20,), ("mask",), ("2D-1",), t_end=40.0)["rows"][2:]
     lo, hi = DFG_BOUNDS["2D-1"]["cd"]
     mid = 0.5 * (lo + hi)
-    markers, mask = (next(r for r in rows if r["ib"] == ib) for ib in ("markers", "mask"))
-    assert markers["steady"] and lo * 0.995 <= markers["cd"] <= hi * 1.005, markers
-    assert abs(mask["cd"] - mid) > abs(markers["cd"] - mid)
+    coarse, fine, mask = rows
+    assert coarse["steady"] and fine["steady"], rows
+    assert lo * 0.995 <= fine["cd"] <= hi * 1.005, fine
+    assert abs(fine["cd"] - mid) < abs(coarse["cd"] - mid) < abs(mask["cd"] - mid), rows

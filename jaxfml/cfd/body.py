@@ -59,17 +59,40 @@ class Markers(NamedTuple):
     to 1) and spreads a velocity change dU_l back as u[idx_lk] += w_lk * volume_l * dU_l,
     volume_l = (arc length x h) / h^2, the ratio of the marker's volume to a cell's.
 
+    The forcing imposes the marker velocities exactly: the velocity changes dU solve
+    A dU = U_target - U with A = E E^T diag(volume) [M, M] (E the interpolation), so the
+    interpolated velocity equals the target after spreading. Fixed-point passes
+    dU = U_target - U (multi-direct forcing) converge slowly here: A's eigenvalues lie in
+    (0, 0.51], so three passes leave 12-46 % of the slip (docs/design.md, section 14).
+
     Attributes:
       idx: [M, 9] flat indices of the faces under each marker.
       weight: [M, 9] kernel weights.
       volume: [M] marker volume over cell area.
       target: [M] this component of the surface velocity per unit control.
+      solve: [M, M] (A + ridge I)^-1, see :data:`MARKER_RIDGE`.
     """
 
     idx: np.ndarray
     weight: np.ndarray
     volume: np.ndarray
     target: np.ndarray
+    solve: np.ndarray
+
+
+MARKER_RIDGE = 1e-3
+"""Tikhonov shift of the marker system A (whose eigenvalues lie in about [0.004, 0.51]):
+it bounds the forcing of the few marker-scale oscillating modes the grid barely sees."""
+
+
+def marker_system(idx: np.ndarray, weight: np.ndarray, volume: np.ndarray) -> np.ndarray:
+    """A = E E^T diag(volume) [M, M]: the interpolated velocity change at every marker per
+    unit velocity change spread from each marker (float64)."""
+    faces, col = np.unique(idx, return_inverse=True)
+    rows = np.repeat(np.arange(idx.shape[0]), idx.shape[1])
+    e = np.zeros((idx.shape[0], len(faces)))
+    np.add.at(e, (rows, col.reshape(-1)), weight.reshape(-1).astype(np.float64))
+    return (e @ e.T) * volume[None, :].astype(np.float64)
 
 
 def roma_kernel(r: np.ndarray) -> np.ndarray:
@@ -114,13 +137,17 @@ def make_markers(x: np.ndarray, y: np.ndarray, component: int,
     target = jet_profile(theta, cfg.q_max, cfg) * (RADIUS / r_m) * e_r
     volume = np.full(n, (2 * math.pi * r_m / n) * h / h**2)
     flat = (ii * x.shape[1] + jj).reshape(n, 9)
-    return Markers(flat.astype(np.int32), w.reshape(n, 9).astype(np.float32),
-                   volume.astype(np.float32), target.astype(np.float32))
+    w = w.reshape(n, 9)
+    a = marker_system(flat, w, volume)
+    solve = np.linalg.inv(a + MARKER_RIDGE * np.eye(n))
+    return Markers(flat.astype(np.int32), w.astype(np.float32), volume.astype(np.float32),
+                   target.astype(np.float32), solve.astype(np.float32))
 
 
 def _no_markers() -> Markers:
     return Markers(np.zeros((0, 9), np.int32), np.zeros((0, 9), np.float32),
-                   np.zeros(0, np.float32), np.zeros(0, np.float32))
+                   np.zeros(0, np.float32), np.zeros(0, np.float32),
+                   np.zeros((0, 0), np.float32))
 
 
 INTERIOR_DEPTH = 2.0

@@ -50,10 +50,9 @@ class CylinderConfig:
       fine_x, fine_y: the fine box (uniform spacing h) around the cylinder and near wake,
         relative to the centre; unused on a uniform mesh.
       h_max: largest cell size of a stretched mesh.
-      ib: immersed boundary, ``"markers"`` (Lagrangian markers with multi-direct forcing,
-        docs/design.md, section 14) or ``"mask"`` (the first release's staircase of forced
-        faces).
-      ib_passes: forcing passes per step of the marker boundary.
+      ib: immersed boundary, ``"markers"`` (Lagrangian markers whose velocities are
+        imposed exactly, docs/design.md, section 14) or ``"mask"`` (the first release's
+        staircase of forced faces).
       ib_retraction: inward shift of the markers from the surface, in fine cells.
     """
 
@@ -75,7 +74,6 @@ class CylinderConfig:
     fine_y: tuple[float, float] = (-1.0, 1.0)
     h_max: float = 0.25
     ib: str = "markers"
-    ib_passes: int = 3
     ib_retraction: float = 0.3
 
     def __post_init__(self):
@@ -133,8 +131,7 @@ class CylinderConfig:
             for k in ("fine_x", "fine_y", "h_max"):
                 d.pop(k, None)
         if self.ib == "mask":
-            for k in ("ib_passes", "ib_retraction"):
-                d.pop(k, None)
+            d.pop("ib_retraction", None)
         return d
 
     @classmethod
@@ -174,8 +171,6 @@ def validate_config(cfg: CylinderConfig) -> None:
         raise ConfigError(f"geometry must be 'freestream' or 'channel', got {cfg.geometry!r}")
     if cfg.ib not in ("markers", "mask"):
         raise ConfigError(f"ib must be 'markers' or 'mask', got {cfg.ib!r}")
-    if not (isinstance(cfg.ib_passes, int) and 1 <= cfg.ib_passes <= 10):
-        raise ConfigError(f"ib_passes must be an integer in 1..10, got {cfg.ib_passes!r}")
     if not (math.isfinite(cfg.ib_retraction) and 0.0 <= cfg.ib_retraction <= 1.0):
         raise ConfigError(f"ib_retraction must be in [0, 1] cells, got {cfg.ib_retraction}")
     if not (math.isfinite(cfg.stretch) and 1.0 <= cfg.stretch <= 1.1):

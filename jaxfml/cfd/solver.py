@@ -325,6 +325,12 @@ def _spread(mk: body_lib.Markers, du: jnp.ndarray, shape: tuple[int, int]) -> jn
         vals).reshape(shape)
 
 
+def _marker_change(mk: body_lib.Markers, w: jnp.ndarray, control) -> jnp.ndarray:
+    """Marker velocity changes [M] whose spreading makes the interpolated velocity of ``w``
+    equal the target: dU = (A + ridge I)^-1 (U_target - U) (:class:`body_lib.Markers`)."""
+    return mk.solve @ (control * mk.target - _interp(mk, w))
+
+
 def make_step(cfg: CylinderConfig, diagnostics: bool = True) -> Callable:
     """Returns ``step(state, control, re) -> (state, StepInfo)`` advancing one dt.
 
@@ -343,7 +349,7 @@ def make_step(cfg: CylinderConfig, diagnostics: bool = True) -> Callable:
     in_u, in_v = jnp.asarray(body.inside_u), jnp.asarray(body.inside_v)
     mk_u, mk_v = (body_lib.Markers(*map(jnp.asarray, mk)) for mk in (body.markers_u,
                                                                        body.markers_v))
-    passes = cfg.ib_passes if cfg.ib == "markers" else 0
+    markers = cfg.ib == "markers"
     area_u = jnp.asarray(np.outer(m.dxu, m.dy), jnp.float32)
     area_v = jnp.asarray(np.outer(m.dx, m.dyv), jnp.float32)
     inv_hx = jnp.asarray(1.0 / m.dx, jnp.float32)[:, None]
@@ -370,9 +376,9 @@ def make_step(cfg: CylinderConfig, diagnostics: bool = True) -> Callable:
         u_star = jnp.where(last_col[:, None], u_out[None, :], u_star)
         u_ib = u_star + chi_u * (control * jet_u - u_star)
         v_ib = v_star + chi_v * (control * jet_v - v_star)
-        for _ in range(passes):  # multi-direct forcing (Luo et al. 2007; Breugem 2012)
-            u_ib = u_ib + _spread(mk_u, control * mk_u.target - _interp(mk_u, u_ib), (nx, ny))
-            v_ib = v_ib + _spread(mk_v, control * mk_v.target - _interp(mk_v, v_ib), (nx, ny))
+        if markers:
+            u_ib = u_ib + _spread(mk_u, _marker_change(mk_u, u_ib, control), (nx, ny))
+            v_ib = v_ib + _spread(mk_v, _marker_change(mk_v, v_ib, control), (nx, ny))
         corr_u, corr_v = u_ib - u_star, v_ib - v_star
         phi = jax.named_call(poisson, name="pressure")(ops.divergence(u_ib, v_ib) / dt)
         px, py = ops.grad(phi)
