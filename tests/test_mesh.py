@@ -150,6 +150,10 @@ def test_grid_study_laws(tmp_path, small_cfg):
     again = run_grid_study(tmp_path, [small_cfg], [120.0], t_end=1.0, cache_dir=tmp_path, **spin)
     assert len(again["rows"]) == 1
     assert again["rows"] == json.loads((tmp_path / "study.json").read_text())["rows"]
+    # A row of the same mesh from another solver config is stale: rerun and replaced.
+    other = dataclasses.replace(small_cfg, ib_retraction=0.2)
+    third = run_grid_study(tmp_path, [other], [120.0], t_end=1.0, cache_dir=tmp_path, **spin)
+    assert [r["key"] for r in third["rows"]] == [other.key()]
 
 
 def _rhs_error(cells: int, nu: float = 0.01) -> float:

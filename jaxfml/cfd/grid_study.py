@@ -90,7 +90,7 @@ def case_row(cfg: CylinderConfig, re: float, t_end: float, cache_dir, **spin) ->
                        "u_mean": float(u[i, half].mean())}
                 for i, name in enumerate(LAWS)}
     return {"re": float(re), "cells_per_d": cfg.cells_per_d, "stretch": cfg.stretch, "ib": cfg.ib,
-            "grid": list(cfg.shape), "cells": int(np.prod(cfg.shape)),
+            "key": cfg.key(), "grid": list(cfg.shape), "cells": int(np.prod(cfg.shape)),
             "h_min": m.h_min, "jet_cells": float(np.radians(cfg.jet_width_deg) * 0.5 / m.h_min),
             "dt": cfg.dt, "developed": bool(developed[0]), "t_end": t_end, "laws": laws_out}
 
@@ -128,17 +128,21 @@ def _case(re, cells, stretch, ib, t_end) -> tuple:
 def run_grid_study(out_dir, configs: list[CylinderConfig], reynolds, t_end: float = 100.0,
                    cache_dir="runs/cache", **spin) -> dict:
     """Runs every (config, Re) case not already in ``out_dir/study.json`` and rewrites the
-    report after each; returns it."""
+    report after each; returns it. A row is done when its config key matches (so a row of
+    the same mesh written by a different solver config is rerun and replaced)."""
     out = Path(out_dir)
     path = out / "study.json"
     rows = []
     if path.exists():
         rows = json.loads(path.read_text())["rows"]
-    done = {_case(r["re"], r["cells_per_d"], r["stretch"], r["ib"], r["t_end"]) for r in rows}
+    done = {(r.get("key"), round(r["re"], 6), round(r["t_end"], 6)) for r in rows}
     for re in reynolds:
         for cfg in configs:
-            if _case(re, cfg.cells_per_d, cfg.stretch, cfg.ib, t_end) in done:
+            if (cfg.key(), round(float(re), 6), round(t_end, 6)) in done:
                 continue
+            case = _case(re, cfg.cells_per_d, cfg.stretch, cfg.ib, t_end)
+            rows = [r for r in rows if _case(r["re"], r["cells_per_d"], r["stretch"], r["ib"],
+                                             r["t_end"]) != case]
             rows.append(case_row(cfg, float(re), t_end, cache_dir, **spin))
             rows.sort(key=lambda r: (r["re"], r["stretch"] == 1.0, -r["h_min"]))
             table = _table(rows)

@@ -153,7 +153,7 @@ def _dfg_row(cfg: CylinderConfig, test: str, t_end: float, cd: np.ndarray,
              cl: np.ndarray) -> dict:
     re = DFG_RE[test]
     row = {"test": test, "re": re, "cells_per_d": cfg.cells_per_d, "ib": cfg.ib,
-           "stretch": cfg.stretch,
+           "stretch": cfg.stretch, "key": cfg.key(),
            "grid": list(cfg.shape), "dt": cfg.dt, "t_end": t_end,
            "finite": bool(np.all(np.isfinite(cd)))}
     if not row["finite"]:
@@ -188,8 +188,9 @@ def dfg_config(cells_per_d: int, ib: str, test: str, stretched: bool = False):
 
 def run_dfg(out_dir, resolutions=(20, 40), boundaries=("markers", "mask"),
             tests=("2D-2", "2D-1"), t_end: float = 100.0, stretched: bool = False) -> dict:
-    """Runs the DFG cases not yet in ``out_dir/dfg.json``, rewriting ``dfg.{json,md}``
-    after each; returns the report."""
+    """Runs the DFG cases not yet in ``out_dir/dfg.json`` with the same config key (a row
+    of the same case from a different solver config is rerun and replaced), rewriting
+    ``dfg.{json,md}`` after each; returns the report."""
     bad = [t for t in tests if t not in DFG_BOUNDS] + [b for b in boundaries
                                                        if b not in ("markers", "mask")]
     if bad:
@@ -198,14 +199,17 @@ def run_dfg(out_dir, resolutions=(20, 40), boundaries=("markers", "mask"),
     out = Path(out_dir)
     path = out / "dfg.json"
     rows = json.loads(path.read_text())["rows"] if path.exists() else []
-    done = {(r["test"], r["cells_per_d"], r["ib"], r["t_end"], r.get("stretch", 1.0) > 1)
-            for r in rows}
     for test in tests:
         for ib in boundaries:
             for n in resolutions:
-                if (test, n, ib, t_end, stretched) in done:
+                cfg = dfg_config(n, ib, test, stretched)
+                same = lambda r: (r["test"], r["key"], r["t_end"]) == (test, cfg.key(), t_end)
+                if any(same(r) for r in rows if "key" in r):
                     continue
-                rows.append(dfg_case(dfg_config(n, ib, test, stretched), test, t_end))
+                rows = [r for r in rows if (r["test"], r["cells_per_d"], r["ib"], r["t_end"],
+                                            r.get("stretch", 1.0) > 1)
+                        != (test, n, ib, t_end, stretched)]
+                rows.append(dfg_case(cfg, test, t_end))
                 atomic_write_json(path, {"rows": rows, "bounds": DFG_BOUNDS})
                 atomic_write_text(out / "dfg.md", _dfg_table(rows))
     return {"rows": rows}
