@@ -30,6 +30,16 @@ def _positive(text: str) -> float:
     return x
 
 
+def _mixture(text: str):
+    from jaxfml.data.excitation import parse_mixture
+    from jaxfml.errors import ConfigError
+
+    try:
+        return parse_mixture(text)
+    except ConfigError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from exc
+
+
 def _count(text: str) -> int:
     n = _number(text, int)
     if n < 1:
@@ -170,10 +180,15 @@ def _grid_study(args) -> None:
 
 
 def _dir(kind: str, args) -> str:
-    """Default output folder of a stage: ``runs/<kind>/<model>_<preset>[_c<cells>][_q<q>]``."""
+    """Default output folder of a stage: ``runs/<kind>/<model>_<preset>[_c<cells>][_q<q>]``,
+    with ``_x<kind><weight>-...`` for an excitation mixture other than the paper's."""
     from jaxfml.presets import run_name
 
-    return f"runs/{kind}/{run_name(args.preset, args.model, args.q_max, args.cells_per_d)}"
+    name = run_name(args.preset, args.model, args.q_max, args.cells_per_d)
+    mixture = getattr(args, "excitation", None)
+    if mixture:
+        name += "_x" + "-".join(f"{e.kind}{e.weight:g}" for e in mixture)
+    return f"runs/{kind}/{name}"
 
 
 def _generate(args) -> None:
@@ -181,7 +196,7 @@ def _generate(args) -> None:
     from jaxfml.data import generate, load_dataset
 
     cfg = presets.data_config(args.preset, args.model, seed=args.seed, q_max=args.q_max,
-                              cells_per_d=args.cells_per_d)
+                              cells_per_d=args.cells_per_d, excitation=args.excitation)
     out = Path(args.out or _dir("data", args))
     generate(cfg, out, cache_dir=args.cache)
     ds = load_dataset(out)
@@ -197,7 +212,8 @@ def _train_fml(args) -> None:
     data = load_dataset(args.data or _dir("data", args),
                         expect=presets.data_config(args.preset, args.model, seed=args.seed,
                                                    q_max=args.q_max,
-                                                   cells_per_d=args.cells_per_d))
+                                                   cells_per_d=args.cells_per_d,
+                                                   excitation=args.excitation))
     import dataclasses
 
     train = presets.train_config(args.preset, args.model)
@@ -633,6 +649,11 @@ def main(argv=None) -> None:
             p.add_argument("--episodes", type=_count, default=None, help="override the preset")
             p.add_argument("--ppo", action="append", metavar="KEY=VALUE",
                            help="override a PPOConfig field (repeatable), e.g. seeds=2")
+        if name in ("generate", "train-fml"):
+            p.add_argument("--excitation", type=_mixture, default=None,
+                           metavar="KIND:WEIGHT,...",
+                           help="excitation mixture of iid, hold, band, feedback (default: the "
+                                "paper's iid); changes folder names")
         if name == "train-fml":
             p.add_argument("--data", default=None, help="data set folder")
             p.add_argument("--steps", type=_count, default=None, help="override the preset")

@@ -133,10 +133,13 @@ def run_name(preset: str, model: str, q_max: float | None = None,
 
 
 def data_config(preset: str, model: str, seed: int = 0, q_max: float | None = None,
-                cells_per_d: int | None = None) -> DataConfig:
+                cells_per_d: int | None = None, excitation=None) -> DataConfig:
+    """The preset's data config; ``excitation`` (a mixture of
+    :class:`jaxfml.data.excitation.Excitation`) replaces the paper's i.i.d. signal."""
     _check(preset, model)
+    extra = {} if excitation is None else {"excitation": tuple(excitation)}
     return DataConfig(cfd=cfd_config(preset, q_max, cells_per_d), re_range=_RE[model][preset],
-                      seed=seed, **_DATA[preset])
+                      seed=seed, **_DATA[preset], **extra)
 
 
 def closed_loop_cfd(preset: str, re: float, q_max: float | None = None,

@@ -97,6 +97,8 @@ def test_ppo_overrides_are_typed_and_checked():
 
 
 BAD_ARGUMENTS = [
+    (["generate", "--excitation", "iid:0.5,chirp"], "argument --excitation: excitation kind"),
+    (["train-fml", "--excitation", "hold:-1"], "argument --excitation: excitation 'hold': weight"),
     (["control", "--re", "0"], "argument --re: must be > 0"),
     (["control", "--re", "-5"], "argument --re: must be > 0"),
     (["control", "--re", "nan"], "argument --re: must be finite"),

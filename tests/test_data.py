@@ -29,13 +29,14 @@ def tiny_data(tiny_cfg, tmp_path_factory):
 
 
 def test_plan_is_deterministic_and_in_range(tiny_cfg):
-    re0, k0, u0 = plan(tiny_cfg, 3)
-    re1, k1, u1 = plan(tiny_cfg, 3)
-    assert re0 == re1 and k0 == k1 and np.array_equal(u0, u1)
+    re0, k0, s0 = plan(tiny_cfg, 3)
+    re1, k1, s1 = plan(tiny_cfg, 3)
+    u0, u1 = s0.offset, s1.offset
+    assert s0.open_loop and re0 == re1 and k0 == k1 and np.array_equal(u0, u1)
     assert 100.0 <= re0 <= 150.0 and abs(re0 * 100 - round(re0 * 100)) < 1e-6
     assert 0 <= k0 <= tiny_cfg.n_phase
     assert u0.shape == (tiny_cfg.n_step,) and np.abs(u0).max() <= 1.0
-    others = np.stack([plan(tiny_cfg, j)[2] for j in range(4)])
+    others = np.stack([plan(tiny_cfg, j)[2].offset for j in range(4)])
     assert len({tuple(r) for r in others}) == 4  # every trajectory has its own controls
 
 
@@ -45,7 +46,7 @@ def test_generated_layout(tiny_cfg, tiny_data):
     assert np.all(np.isfinite(ds.V)) and np.all(ds.V[:, :, 0] > 0)  # drag is positive
     np.testing.assert_array_equal(ds.index, np.arange(4))
     for j in range(4):
-        np.testing.assert_array_equal(ds.u[j], plan(tiny_cfg, j)[2])
+        np.testing.assert_array_equal(ds.u[j], plan(tiny_cfg, j)[2].offset)
         assert ds.re[j] == plan(tiny_cfg, j)[0]
     cfg = json.loads((tiny_data[0] / "config.json").read_text())
     assert cfg["format"] == "jaxfml.dataset.v1" and "version" in cfg

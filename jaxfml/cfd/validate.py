@@ -203,8 +203,8 @@ def run_dfg(out_dir, resolutions=(20, 40), boundaries=("markers", "mask"),
         for ib in boundaries:
             for n in resolutions:
                 cfg = dfg_config(n, ib, test, stretched)
-                same = lambda r: (r["test"], r["key"], r["t_end"]) == (test, cfg.key(), t_end)
-                if any(same(r) for r in rows if "key" in r):
+                case = (test, cfg.key(), t_end)
+                if any((r["test"], r["key"], r["t_end"]) == case for r in rows if "key" in r):
                     continue
                 rows = [r for r in rows if (r["test"], r["cells_per_d"], r["ib"], r["t_end"],
                                             r.get("stretch", 1.0) > 1)

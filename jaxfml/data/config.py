@@ -9,12 +9,14 @@ import math
 import numbers
 
 from jaxfml.cfd.config import QOI_DT, CylinderConfig
+from jaxfml.data.excitation import PAPER, Excitation
 from jaxfml.errors import ConfigError
 
 
 @dataclasses.dataclass(frozen=True)
 class DataConfig:
-    """N_sim trajectories of T_sim under i.i.d. U[-1, 1] control held for each 0.1.
+    """N_sim trajectories of T_sim, each under a control signal drawn from a mixture of
+    excitation families (default: the paper's i.i.d. U[-1, 1] held for each 0.1).
 
     Attributes:
       cfd: solver config.
@@ -32,6 +34,8 @@ class DataConfig:
         and shared (0 disables rounding).
       spin_up_t_min, spin_up_t_max: bounds of the sudden-start spin-up to developed
         shedding (:func:`jaxfml.cfd.developed.spin_up`).
+      excitation: the mixture of :class:`jaxfml.data.excitation.Excitation` families each
+        trajectory's signal is drawn from.
     """
 
     cfd: CylinderConfig
@@ -44,6 +48,7 @@ class DataConfig:
     re_quantum: float = 0.01
     spin_up_t_min: float = 60.0
     spin_up_t_max: float = 400.0
+    excitation: tuple[Excitation, ...] = PAPER
 
     def __post_init__(self):
         lo, hi = self.re_range
@@ -61,6 +66,10 @@ class DataConfig:
                 raise ConfigError(f"{name} must be finite and >= 0, got {getattr(self, name)}")
         if self.t_sim < 1.0 or abs(round(self.t_sim / QOI_DT) * QOI_DT - self.t_sim) > 1e-9:
             raise ConfigError(f"t_sim must be a multiple of {QOI_DT} and >= 1, got {self.t_sim}")
+        if not (isinstance(self.excitation, tuple) and self.excitation
+                and all(isinstance(e, Excitation) for e in self.excitation)):
+            raise ConfigError("excitation must be a non-empty tuple of Excitation, got "
+                              f"{self.excitation!r}")
         if self.spin_up_t_min > self.spin_up_t_max:
             raise ConfigError(f"spin_up_t_min {self.spin_up_t_min} > spin_up_t_max "
                               f"{self.spin_up_t_max}")
@@ -78,8 +87,14 @@ class DataConfig:
         return -(-self.n_sim // self.chunk)
 
     def to_dict(self) -> dict:
+        """Every field; the excitation only when it is not the paper's, so that data sets
+        made before mixtures existed keep their keys."""
         d = dataclasses.asdict(self)
         d["cfd"] = self.cfd.to_dict()
+        if self.excitation == PAPER:
+            del d["excitation"]
+        else:
+            d["excitation"] = [e.to_dict() for e in self.excitation]
         return d
 
     @classmethod
@@ -87,6 +102,8 @@ class DataConfig:
         d = dict(d)
         d["cfd"] = CylinderConfig.from_dict(d["cfd"])
         d["re_range"] = tuple(d["re_range"])
+        d["excitation"] = tuple(Excitation.from_dict(e) for e in d["excitation"]) \
+            if "excitation" in d else PAPER
         return cls(**d)
 
     def key(self) -> str:

@@ -1,16 +1,21 @@
 """Training-data generation (paper section 3.2), resumable chunk by chunk.
 
 For trajectory j: Re_j (fixed or ~ U(lo, hi)), a phase offset k_j ~ U{0..n_phase} and
-controls u_j ~ U[-1, 1]^N are drawn from jax.random keys derived from fold_in(seed, j).
-The flow starts from the developed uncontrolled state at Re_j, runs k_j uncontrolled
-intervals, then N controlled ones; we keep V_0..V_N and u_0..u_{N-1} from the start of
-control. Chunks of trajectories run as one vmapped batch (sharded over the batch axis when
-several devices exist) and are written whole, atomically; a rerun skips finished chunks,
-and a trajectory that diverges is reported and left out, never written as NaN.
+its control signal (a family of the config's excitation mixture,
+:mod:`jaxfml.data.excitation`; the paper's u_j ~ U[-1, 1]^N by default) are drawn from
+jax.random keys derived from fold_in(seed, j). The flow starts from the developed
+uncontrolled state at Re_j, runs k_j uncontrolled intervals, then N controlled ones; we
+keep V_0..V_N and the applied u_0..u_{N-1} from the start of control. Chunks whose
+signals are all open loop run the controls as given; a chunk with a feedback member runs
+every member through the closed-loop law of :class:`jaxfml.data.excitation.Signal`.
+Chunks of trajectories run as one vmapped batch (sharded over the batch axis when several
+devices exist) and are written whole, atomically; a rerun skips finished chunks, and a
+trajectory that diverges is reported and left out, never written as NaN.
 """
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 from pathlib import Path
@@ -22,8 +27,10 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from tqdm.auto import tqdm
 
 import jaxfml
+from jaxfml.cfd.config import CylinderConfig
 from jaxfml.cfd.developed import developed_states
-from jaxfml.cfd.solver import jitted_trajectory
+from jaxfml.cfd.solver import jitted_trajectory, make_interval
+from jaxfml.data import excitation
 from jaxfml.data.config import DataConfig
 from jaxfml.data.dataset import (
     FORMAT,
@@ -42,10 +49,11 @@ SEGMENT = 100
 
 
 def plan(cfg: DataConfig, j: int):
-    """Re, phase offset and controls of trajectory ``j``.
+    """Re, phase offset and control signal of trajectory ``j``.
 
     Returns:
-      (re: float, k_phase: int, controls: float32 [N_step]).
+      (re: float, k_phase: int, signal: :class:`jaxfml.data.excitation.Signal` whose
+      ``offset`` [N_step] is the control itself for open-loop families).
     """
     key = jax.random.fold_in(jax.random.PRNGKey(cfg.seed), j)
     re_key, phase_key, control_key = jax.random.split(key, 3)
@@ -54,9 +62,38 @@ def plan(cfg: DataConfig, j: int):
     if cfg.re_quantum > 0 and hi > lo:
         re = float(np.clip(np.round(re / cfg.re_quantum) * cfg.re_quantum, lo, hi))
     k = int(jax.random.randint(phase_key, (), 0, cfg.n_phase + 1))
-    u = np.asarray(jax.random.uniform(control_key, (cfg.n_step,), minval=-1.0, maxval=1.0),
-                   np.float32)
-    return re, k, u
+    _, signal = excitation.draw(cfg.excitation, control_key, cfg.n_step)
+    return re, k, signal
+
+
+@functools.lru_cache(maxsize=None)
+def jitted_law_trajectory(cfd: CylinderConfig, n_delay: int):
+    """Cached jit of the batched closed-loop run ``run(state, carry, seg, law, re) ->
+    (state, carry, samples, u)`` over one segment of intervals.
+
+    ``carry = (u_prev [B], cl_hist [B, n_delay + 1])`` (the newest C_L first) passes
+    between segments; ``seg = (offset [B, S], active [B, S])`` (u = 0 where not active,
+    the uncontrolled phase offset); ``law = (gain [B], delay [B], smooth [B])``.
+    """
+    interval = make_interval(cfd)
+
+    def run(state, carry, seg, law, re):
+        gain, delay, smooth = law
+
+        def body(c, x):
+            st, u_prev, hist = c
+            offset, active = x
+            target = jnp.clip(offset - gain * hist[delay], -1.0, 1.0)
+            u = active * (smooth * u_prev + (1.0 - smooth) * target)
+            st, sample = interval(st, u, re)
+            hist = jnp.concatenate([sample.cl[None], hist[:-1]])
+            return (st, u, hist), (sample, u)
+
+        (state, u_prev, hist), (samples, u) = jax.lax.scan(
+            body, (state, *carry), (seg[0], seg[1]))
+        return state, (u_prev, hist), samples, u
+
+    return jax.jit(jax.vmap(run))
 
 
 def _shard(tree, batch: int):
@@ -76,16 +113,37 @@ def run_chunk(cfg: DataConfig, members: list[int], cache_dir, progress: bool = F
                                       t_min=cfg.spin_up_t_min, t_max=cfg.spin_up_t_max)
     b, n, kmax = len(members), cfg.n_step, cfg.n_phase
     controls = np.zeros((b, kmax + n), np.float32)
-    for i, (_, k, u) in enumerate(plans):
-        controls[i, k:k + n] = u
-    traj = jitted_trajectory(cfg.cfd, batched=True)
+    active = np.zeros((b, kmax + n), np.float32)
+    for i, (_, k, sig) in enumerate(plans):
+        controls[i, k:k + n] = sig.offset
+        active[i, k:k + n] = 1.0
+    open_loop = all(p[2].open_loop for p in plans)
     state = _shard(state, b)
     re_j = _shard(jnp.asarray(res, jnp.float32), b)
+    if open_loop:
+        traj = jitted_trajectory(cfg.cfd, batched=True)
+    else:
+        n_delay = excitation.max_delay(cfg.excitation)
+        law_run = jitted_law_trajectory(cfg.cfd, n_delay)
+        law = tuple(_shard(jnp.asarray([getattr(p[2], f) for p in plans], dt), b)
+                    for f, dt in (("gain", jnp.float32), ("delay", jnp.int32),
+                                  ("smooth", jnp.float32)))
+        newest_first = [np.pad(h[::-1, 1], (0, max(0, n_delay + 1 - len(h))), mode="edge")
+                        for h in hist]
+        cl0 = np.stack([c[:n_delay + 1] for c in newest_first]).astype(np.float32)
+        carry = (_shard(jnp.zeros(b, jnp.float32), b), _shard(jnp.asarray(cl0), b))
     rec = [np.stack([h[-1] for h in hist])[:, None, :]]
+    applied = []
     bad = np.zeros(b, bool)
     for s0 in range(0, kmax + n, SEGMENT):
         seg = _shard(jnp.asarray(controls[:, s0:s0 + SEGMENT]), b)
-        state, samples = traj(state, seg, re_j)
+        if open_loop:
+            state, samples = traj(state, seg, re_j)
+            applied.append(controls[:, s0:s0 + SEGMENT])
+        else:
+            act = _shard(jnp.asarray(active[:, s0:s0 + SEGMENT]), b)
+            state, carry, samples, u_seg = law_run(state, carry, (seg, act), law, re_j)
+            applied.append(np.asarray(u_seg))
         cd, cl = np.asarray(samples.cd), np.asarray(samples.cl)
         bad |= ~(np.all(np.asarray(samples.finite), axis=1) & np.all(np.isfinite(cd), axis=1)
                  & np.all(np.asarray(samples.cfl) <= 1.0, axis=1))
@@ -95,9 +153,10 @@ def run_chunk(cfg: DataConfig, members: list[int], cache_dir, progress: bool = F
     for i in np.nonzero(bad)[0]:
         log.warning("trajectory %d (Re = %.2f) diverged; left out of the data set",
                     members[i], res[i])
+    applied = np.concatenate(applied, axis=1)
     V = np.stack([rec[i, plans[i][1]:plans[i][1] + n + 1] for i in keep]).reshape(-1, n + 1, 2)
-    u = np.stack([plans[i][2] for i in keep]).reshape(-1, n)
-    return {"V": V.astype(np.float32), "u": u, "re": res[keep],
+    u = np.stack([applied[i, plans[i][1]:plans[i][1] + n] for i in keep]).reshape(-1, n)
+    return {"V": V.astype(np.float32), "u": u.astype(np.float32), "re": res[keep],
             "index": np.asarray(members, np.int64)[keep],
             "failed": np.asarray(members, np.int64)[bad]}
 
