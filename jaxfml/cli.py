@@ -239,6 +239,16 @@ def _validate_fml(args) -> None:
              n_traj=args.runs, cache_dir=args.cache,
              cases=presets.validation_cases(args.preset, args.model))
     print((out / f"open_loop_{args.model}.md").read_text())
+    if args.closed_loop:
+        from jaxfml.fml.validate import closed_loop_validate
+
+        res = ((presets.type1_reynolds(args.preset),) if args.model == "fml1"
+               else presets.type2_reynolds(args.preset))
+        cases = [(re, presets.closed_loop_cfd(args.preset, re, args.q_max, args.cells_per_d))
+                 for re in res]
+        closed_loop_validate(args.model_dir or _dir("fml", args), cases, args.model, out,
+                             cache_dir=args.cache, spin=presets.spin_up_kwargs(args.preset))
+        print((out / f"closed_loop_{args.model}.md").read_text())
 
 
 def _data_study(args) -> None:
@@ -610,6 +620,9 @@ def main(argv=None) -> None:
             p.add_argument("--runs", type=_count, default=4, help="CFD runs per Re")
         if name == "validate-fml":
             p.add_argument("--model-dir", default=None)
+            p.add_argument("--closed-loop", action="store_true",
+                           help="also the error along CFD runs under lift feedback laws "
+                                "(T = 120 each, windows of T = 2 and 20)")
         if name == "data-study":
             p.add_argument("--data", default=None)
             p.add_argument("--sizes", default="4,8,16", help="N_sim values")

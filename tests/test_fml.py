@@ -142,3 +142,33 @@ def test_windowed_errors_vanish_on_the_models_own_trajectory():
     assert err["cd_rel_l2"] == pytest.approx(0.01 / 1.01, rel=0.2)
     with pytest.raises(ValueError, match="n_M"):
         windowed_errors(model, params, norm, v, u[:59], 10, [1], cl_amp=0.3)
+
+
+def test_closed_loop_validation_reports_every_law_and_reuses_its_runs(tmp_path, small_cfg,
+                                                                      monkeypatch):
+    """Errors of a (shipped) G along the feedback-law CFD runs on a small grid: one row per
+    law, the recorded controls follow each law, and a second call reads the cached runs."""
+    from jaxfml import presets
+    from jaxfml.fml import validate as val
+
+    spin = dict(t_min=2.0, t_max=3.0)
+    model_dir = presets.assets("quick") / "fml" / "fml1_quick"
+    rep = val.closed_loop_validate(model_dir, [(120.0, small_cfg)], "fml1", tmp_path,
+                                   cache_dir=tmp_path, spin=spin, t_run=4.0, skip=0.5,
+                                   horizons=(0.5, 1.0))
+    assert [r["law"] for r in rep["rows"]] == list(val.FEEDBACK_LAWS)
+    assert rep["rows"][0]["reduction_pct"] == 0.0
+    for r in rep["rows"]:
+        assert all(np.isfinite(r[k]) and r[k] >= 0 for k in r if k.startswith(("cd_", "cl_")))
+    runs = val.law_runs(small_cfg, 120.0, 4.0, tmp_path, spin)
+    for name, law in val.FEEDBACK_LAWS.items():
+        v, u = runs[name]
+        assert v.shape == (41, 2) and u.shape == (40,)
+        expect = law.smooth * u[:-1] + (1 - law.smooth) * np.clip(-law.gain * v[1:-1, 1], -1, 1)
+        np.testing.assert_allclose(u[1:], expect, atol=1e-6)
+    monkeypatch.setattr(val, "developed_states", None)  # a rerun must not touch the CFD
+    again = val.closed_loop_validate(model_dir, [(120.0, small_cfg)], "fml1", tmp_path,
+                                     cache_dir=tmp_path, spin=spin, t_run=4.0, skip=0.5,
+                                     horizons=(0.5, 1.0))
+    assert again["rows"] == rep["rows"]
+    assert "lift law k=1" in (tmp_path / "closed_loop_fml1.md").read_text()

@@ -1,9 +1,17 @@
-"""Open-loop validation of G against fresh CFD runs (paper section 5.2, figs. 5-6).
+"""Validation of G against fresh CFD runs: open loop (paper section 5.2, figs. 5-6) and
+along closed-loop runs.
 
-For each case, new random controls (a seed disjoint from the training data) drive the CFD
-from a developed state; G is marched from the same first n_M + 1 values of (C_D, C_L) and
-n_M controls over the horizon. Errors: relative L2 and max error of C_D (relative to the
-mean C_D) and L2 (rms) and max error of C_L relative to the C_L amplitude of the reference.
+Open loop: for each case, new random controls (a seed disjoint from the training data)
+drive the CFD from a developed state; G is marched from the same first n_M + 1 values of
+(C_D, C_L) and n_M controls over the horizon. Errors: relative L2 and max error of C_D
+(relative to the mean C_D) and L2 (rms) and max error of C_L relative to the C_L amplitude
+of the reference.
+
+Closed loop: the CFD runs under fixed feedback laws (:data:`FEEDBACK_LAWS`, the lift
+feedback that reduces drag most among the classical baselines) from the developed state,
+and G is marched with the recorded controls over windows of T = 2 and T = 20 started every
+1.0 (:func:`windowed_errors`): the error where controllers take the flow, which random
+open-loop controls do not visit.
 """
 
 from __future__ import annotations
@@ -16,6 +24,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxfml.cfd.config import QOI_DT, CylinderConfig
+from jaxfml.cfd.developed import SpinUpConfig, developed_states
+from jaxfml.cfd.grid_study import Law, make_law_run
 from jaxfml.data.config import DataConfig
 from jaxfml.data.dataset import DatasetError, chunk_meta, read_chunk
 from jaxfml.data.generate import run_chunk
@@ -146,3 +157,96 @@ def _figure(curves, n_m: int, path) -> None:
     for ax in axes[-1]:
         ax.set_xlabel("t (from the start of the initial history)")
     save(fig, path)
+
+
+FEEDBACK_LAWS = {"uncontrolled": Law(0.0, 0.0, 0.0), "lift law k=0.5": Law(0.0, 0.5, 0.5),
+                 "lift law k=1": Law(0.0, 1.0, 0.5)}
+"""u_n = 0.5 u_{n-1} + 0.5 clip(-k C_L(t_n), -1, 1) (the controllers' action smoothing)
+with k = 0.5 and 1, and no control."""
+
+
+def law_runs(cfd: CylinderConfig, re: float, t_run: float, cache_dir, spin: dict) -> dict:
+    """CFD runs of :data:`FEEDBACK_LAWS` (one vmapped batch) from the developed state at
+    ``re``, cached in ``cache_dir`` by the config, Re, length and spin-up.
+
+    Returns:
+      {law: (v [N + 1, 2] (C_D, C_L) from the start, u [N] controls)}.
+    """
+    n = int(round(t_run / QOI_DT))
+    path = Path(cache_dir) / f"lawruns_{cfd.key()}_re{re:.3f}_n{n}_{SpinUpConfig(**spin).key()}.npz"
+    if path.exists():
+        try:
+            with np.load(path) as f:
+                return {k: (f[f"v{i}"], f[f"u{i}"]) for i, k in enumerate(FEEDBACK_LAWS)}
+        except Exception as exc:
+            raise DatasetError(f"corrupted closed-loop record {path}: {exc}; delete it") from exc
+    state, hist, _ = developed_states(cfd, [re], cache_dir=cache_dir, **spin)
+    laws = Law(*(jnp.asarray(v, jnp.float32) for v in zip(*FEEDBACK_LAWS.values(),
+                                                          strict=True)))
+    batch = jax.tree_util.tree_map(
+        lambda x: jnp.broadcast_to(x, (len(FEEDBACK_LAWS),) + x.shape[1:]), state)
+    run = jax.jit(jax.vmap(make_law_run(cfd, n), in_axes=(0, 0, None)))
+    cd, cl, u = map(np.asarray, run(batch, laws, jnp.float32(re)))
+    if not np.all(np.isfinite(cd)):
+        raise FloatingPointError(f"a feedback-law run at Re = {re:g} left finite values")
+    v0 = np.asarray(hist[0][-1], np.float32)
+    out = {k: (np.concatenate([v0[None], np.stack([cd[i], cl[i]], -1)]).astype(np.float32),
+               u[i].astype(np.float32)) for i, k in enumerate(FEEDBACK_LAWS)}
+    arrays = {f"{a}{i}": rec[j] for i, rec in enumerate(out.values())
+              for j, a in enumerate("vu")}
+    atomic_save_npz(path, **arrays)
+    return out
+
+
+def closed_loop_validate(model_dir, cases, model_name: str, out_dir, cache_dir="runs/cache",
+                         spin: dict | None = None, t_run: float = 120.0, skip: float = 20.0,
+                         horizons=(2.0, 20.0)) -> dict:
+    """Error of G along the :data:`FEEDBACK_LAWS` runs of each case; writes
+    ``closed_loop_<model>.{json,md}``.
+
+    Args:
+      cases: [(re, cfd config)] to run.
+      t_run: length of each CFD run; windows start every 1.0 from ``skip`` (after the
+        switch-on transient) and end inside the run.
+      horizons: window lengths T.
+
+    Returns:
+      the report: rows of (Re, law, drag reduction of the run, C_D rel. L2 and C_L rms /
+      uncontrolled amplitude per horizon).
+    """
+    model, params, norm, _ = load_fml(model_dir)
+    n_m = model.config.n_m
+    spin = spin or {}
+    rows = []
+    for re, cfd in cases:
+        runs = law_runs(cfd, float(re), t_run, cache_dir, spin)
+        k0 = int(round(skip / QOI_DT))
+        base_v = runs["uncontrolled"][0][k0:]
+        amp = max(0.5 * float(base_v[:, 1].max() - base_v[:, 1].min()), 1e-6)
+        base_cd = float(base_v[:, 0].mean())
+        for name, (v, u) in runs.items():
+            row = {"re": float(re), "law": name,
+                   "reduction_pct": 100 * (1 - float(v[k0:, 0].mean()) / base_cd)}
+            for t in horizons:
+                h = int(round(t / QOI_DT))
+                starts = np.arange(max(k0, n_m), len(v) - h - 1, int(round(1.0 / QOI_DT)))
+                err = windowed_errors(model, params, norm, v, u, h, starts, amp)
+                row[f"cd_rel_l2_T{t:g}"] = err["cd_rel_l2"]
+                row[f"cl_rms_over_amp_T{t:g}"] = err["cl_rms_over_amp"]
+            rows.append(row)
+    report = {"model": model_name, "model_dir": str(model_dir), "t_run": t_run, "skip": skip,
+              "horizons": list(horizons), "rows": rows}
+    out = Path(out_dir)
+    atomic_write_json(out / f"closed_loop_{model_name}.json", report)
+    head = ["Re", "CFD run", "its drag reduction"]
+    for t in horizons:
+        head += [f"C_D error, T = {t:g}", f"C_L error / amp, T = {t:g}"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        cells = [f"{r['re']:g}", r["law"], f"{r['reduction_pct']:.1f}%"]
+        for t in horizons:
+            cells += [f"{100 * r[f'cd_rel_l2_T{t:g}']:.2f}%",
+                      f"{100 * r[f'cl_rms_over_amp_T{t:g}']:.1f}%"]
+        lines.append("| " + " | ".join(cells) + " |")
+    atomic_write_text(out / f"closed_loop_{model_name}.md", "\n".join(lines) + "\n")
+    return report
