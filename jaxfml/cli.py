@@ -319,7 +319,7 @@ def _train_ppo(args) -> None:
 
 
 DEFAULT_CONTROLLERS = {"fml1": "constant,lift_p,lift_pd,ppo,mpc",
-                       "fml2": "constant,lift_p,lift_pd,mpc"}
+                       "fml2": "constant,lift_p,lift_pd,ppo,mpc"}
 """Closed-loop runs of ``jaxfml control`` (the uncontrolled baseline always runs)."""
 SURROGATE_HISTORY = 200
 """Samples of each Re's developed history the surrogate predictions start from."""
@@ -540,14 +540,12 @@ def _reproduce(args) -> None:
         if not (root / "validate_fml" / f"open_loop_{m}.json").exists():
             main(["validate-fml", *common, "--model", m, "--model-dir", str(fml), "--out",
                   str(root / "validate_fml")])
-    fml1 = str(root / "fml" / "fml1")
-    ppo = root / "ppo" / "fml1"
-    if not _policy_matches(ppo, fml1):
-        main(["train-ppo", *common, "--model", "fml1", "--fml-dir", fml1, "--out", str(ppo)])
-    main(["control", *common, "--model", "fml1", "--fml-dir", fml1, "--ppo-dir", str(ppo),
-          "--out", str(root / "control" / "type1")])
-    main(["control", *common, "--model", "fml2", "--fml-dir", str(root / "fml" / "fml2"),
-          "--out", str(root / "control" / "type2")])
+    for m, kind in (("fml1", "type1"), ("fml2", "type2")):
+        fml, ppo = str(root / "fml" / m), root / "ppo" / m
+        if not _policy_matches(ppo, fml):
+            main(["train-ppo", *common, "--model", m, "--fml-dir", fml, "--out", str(ppo)])
+        main(["control", *common, "--model", m, "--fml-dir", fml, "--ppo-dir", str(ppo),
+              "--out", str(root / "control" / kind)])
     print(f"reproduced preset {args.preset!r} in {root}")
 
 

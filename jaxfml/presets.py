@@ -35,9 +35,10 @@ def stretched_cfd(cells_per_d: int, re_min: float = 100.0, re_max: float = 1000.
     return CylinderConfig(**{**base, "re_min": re_min, "re_max": re_max, **kw})
 
 
+# tiny and quick keep the staircase boundary the shipped quick assets were made with.
 _CFD = {
     "tiny": dict(cells_per_d=8, x_range=(-3.0, 6.0), y_range=(-3.0, 3.0), re_min=100.0,
-                 re_max=150.0),
+                 re_max=150.0, ib="mask"),
     "quick": dict(cells_per_d=14, re_min=100.0, re_max=500.0, ib="mask"),
     "paper": dict(STRETCHED, re_min=100.0, re_max=1000.0),
 }

@@ -130,12 +130,15 @@ def test_reproduce_runs_type1_and_type2_and_resumes(tiny_run, capsys):
     assert set(type1["surrogate_reduction_pct"]) == {"zero", *type1["runs"]} - {"baseline"}
     type2 = json.loads((tiny_run / "control" / "type2" / "summary.json").read_text())
     assert set(type2) == {"110", "140"} and all(
-        set(r) == {"baseline", "constant", "lift_p", "lift_pd", "mpc", "margins"}
+        set(r) == {"baseline", "constant", "lift_p", "lift_pd", "ppo", "mpc", "margins"}
         for r in type2.values())
     m = type2["110"]["margins"]
     red = {n: type2["110"][n]["drag_reduction_pct"] for n in ("constant", "lift_p", "lift_pd")}
     assert m["baseline_best_pct"] == pytest.approx(max(red.values()))
     assert m["mpc_margin_pts"] == pytest.approx(type2["110"]["mpc"]["drag_reduction_pct"]
+                                                - max(red.values()))
+    # The Re-blind PPO policy is trained on FML-2 and scored against the same baselines.
+    assert m["ppo_margin_pts"] == pytest.approx(type2["110"]["ppo"]["drag_reduction_pct"]
                                                 - max(red.values()))
     assert (tiny_run / "control" / "type2" / "type2.png").stat().st_size > 10_000
     config = json.loads((tiny_run / "config.json").read_text())
