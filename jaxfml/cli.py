@@ -413,6 +413,10 @@ def _control(args) -> None:
     policy = None
     if "ppo" in names:
         info["ppo_dir"] = str(args.ppo_dir or _dir("ppo", args))
+        if not (Path(info["ppo_dir"]) / "policy.json").exists():
+            raise SystemExit(f"no PPO policy in {info['ppo_dir']}: train one with "
+                             f"`jaxfml train-ppo --model {args.model}`, pass --ppo-dir, or "
+                             "leave ppo out of --controllers")
         fn, pparams, pinfo = load_policy(info["ppo_dir"], n_m=n_m)
         policy = (fn, pparams, n_m)
         info["ppo_digest"] = digest(pparams, pinfo["obs_shift"], pinfo["obs_scale"],

@@ -136,6 +136,18 @@ def test_errors_while_running_are_one_line(tmp_path, capsys):
     assert err.count("\n") == 1
 
 
+def test_control_without_a_policy_says_how_to_get_one(tmp_path):
+    import pytest
+
+    from jaxfml import presets
+    from jaxfml.cli import run
+
+    fml2 = presets.assets("quick") / "fml" / "fml2_quick"
+    with pytest.raises(SystemExit, match="no PPO policy in .*train-ppo --model fml2"):
+        run(["control", "--preset", "quick", "--model", "fml2", "--fml-dir", str(fml2),
+             "--ppo-dir", str(tmp_path / "none"), "--out", str(tmp_path / "out")])
+
+
 def test_baseline_settings_can_come_from_another_sweep(tmp_path):
     import pytest
 
