@@ -32,7 +32,7 @@ def test_dfg_rows_are_written_and_resumed(tmp_path):
 
 @pytest.mark.slow
 def test_dfg_2d1_markers_converge_to_the_benchmark(tmp_path):
-    """Steady confined cylinder at Re = 20 (about five minutes): the marker boundary's drag
+    """Steady confined cylinder at Re = 20 (about three minutes): the marker boundary's drag
     at 40 cells/D within 0.5% of the Schaefer-Turek bounds and closer than at 20, and the
     staircase at 20 cells/D further off than the markers."""
     rows = run_dfg(tmp_path, (20, 40), ("markers",), ("2D-1",), t_end=40.0)["rows"]
