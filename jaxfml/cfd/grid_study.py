@@ -58,6 +58,26 @@ def make_law_run(cfg: CylinderConfig, n: int) -> Callable:
     return run
 
 
+def run_laws(cfg: CylinderConfig, state, laws: dict, re: float, n: int):
+    """The laws ``{name: Law}`` for ``n`` intervals from one developed ``state`` (leading
+    batch axis of 1), vmapped as one batch.
+
+    Returns:
+      (cd, cl, u), each [len(laws), n] numpy arrays.
+
+    Raises:
+      FloatingPointError: a run left finite values.
+    """
+    law = Law(*(jnp.asarray(v, jnp.float32) for v in zip(*laws.values(), strict=True)))
+    batch = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (len(laws),) + x.shape[1:]),
+                                   state)
+    run = jax.jit(jax.vmap(make_law_run(cfg, n), in_axes=(0, 0, None)))
+    cd, cl, u = map(np.asarray, run(batch, law, jnp.float32(re)))
+    if not np.all(np.isfinite(cd)):
+        raise FloatingPointError(f"non-finite drag at Re = {re:g} on {cfg.shape}")
+    return cd, cl, u
+
+
 def _shedding(cd: np.ndarray, cl: np.ndarray) -> dict:
     """C_L amplitude and Strouhal number of a window (crossings of C_L about its mean, so
     that a lift offset from the jets does not hide them); NaN without two whole periods."""
@@ -72,13 +92,7 @@ def case_row(cfg: CylinderConfig, re: float, t_end: float, cache_dir, **spin) ->
     """One (mesh, Re) row: mean C_D of every law over the last half and its reduction."""
     state, _, developed = developed_states(cfg, [re], cache_dir=cache_dir, **spin)
     n = int(round(t_end / QOI_DT))
-    laws = Law(*(jnp.asarray(v, jnp.float32) for v in zip(*LAWS.values(), strict=True)))
-    batch = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (len(LAWS),) + x.shape[1:]),
-                                   state)
-    run = jax.jit(jax.vmap(make_law_run(cfg, n), in_axes=(0, 0, None)))
-    cd, cl, u = map(np.asarray, run(batch, laws, jnp.float32(re)))
-    if not np.all(np.isfinite(cd)):
-        raise FloatingPointError(f"non-finite drag at Re = {re:g} on {cfg.shape}")
+    cd, cl, u = run_laws(cfg, state, LAWS, re, n)
     half = slice(n // 2, n)
     mean_cd = cd[:, half].mean(axis=1)
     base = float(mean_cd[0])

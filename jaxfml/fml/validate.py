@@ -26,7 +26,7 @@ import numpy as np
 
 from jaxfml.cfd.config import QOI_DT, CylinderConfig
 from jaxfml.cfd.developed import SpinUpConfig, developed_states
-from jaxfml.cfd.grid_study import Law, make_law_run
+from jaxfml.cfd.grid_study import Law, run_laws
 from jaxfml.data.config import DataConfig
 from jaxfml.data.dataset import DatasetError, chunk_meta, read_chunk
 from jaxfml.data.generate import run_chunk
@@ -181,14 +181,7 @@ def law_runs(cfd: CylinderConfig, re: float, t_run: float, cache_dir, spin: dict
         except Exception as exc:
             raise DatasetError(f"corrupted closed-loop record {path}: {exc}; delete it") from exc
     state, hist, _ = developed_states(cfd, [re], cache_dir=cache_dir, **spin)
-    laws = Law(*(jnp.asarray(v, jnp.float32) for v in zip(*FEEDBACK_LAWS.values(),
-                                                          strict=True)))
-    batch = jax.tree_util.tree_map(
-        lambda x: jnp.broadcast_to(x, (len(FEEDBACK_LAWS),) + x.shape[1:]), state)
-    run = jax.jit(jax.vmap(make_law_run(cfd, n), in_axes=(0, 0, None)))
-    cd, cl, u = map(np.asarray, run(batch, laws, jnp.float32(re)))
-    if not np.all(np.isfinite(cd)):
-        raise FloatingPointError(f"a feedback-law run at Re = {re:g} left finite values")
+    cd, cl, u = run_laws(cfd, state, FEEDBACK_LAWS, re, n)
     v0 = np.asarray(hist[0][-1], np.float32)
     out = {k: (np.concatenate([v0[None], np.stack([cd[i], cl[i]], -1)]).astype(np.float32),
                u[i].astype(np.float32)) for i, k in enumerate(FEEDBACK_LAWS)}
