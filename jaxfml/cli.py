@@ -47,6 +47,13 @@ def _count(text: str) -> int:
     return n
 
 
+def _whole(text: str) -> int:
+    n = _number(text, int)
+    if n < 0:
+        raise argparse.ArgumentTypeError(f"need an integer >= 0, got {text!r}")
+    return n
+
+
 def _seed(text: str) -> int:
     n = _number(text, int)
     if n < 0:
@@ -449,6 +456,32 @@ def _control(args) -> None:
     print(f"wrote {report}")
 
 
+def _refine(args) -> None:
+    import dataclasses
+
+    from jaxfml import presets
+    from jaxfml.data import load_dataset
+    from jaxfml.refine import Setup, refine
+
+    cfg = presets.refine_config(args.preset)
+    if args.rounds is not None:
+        cfg = dataclasses.replace(cfg, rounds=args.rounds)
+    if args.controllers:
+        cfg = dataclasses.replace(cfg, controllers=tuple(args.controllers.split(",")))
+    base = load_dataset(args.data or _dir("data", args))
+    fml_dir, ppo_dir = args.fml_dir or _dir("fml", args), args.ppo_dir or _dir("ppo", args)
+    eval_re = ((presets.type1_reynolds(args.preset),) if args.model == "fml1"
+               else presets.control_reynolds(args.preset, args.model))
+    setup = Setup(train=presets.train_config(args.preset, args.model),
+                  ppo=presets.ppo_config(args.preset), mpc=presets.mpc_config(args.preset),
+                  eval_re=eval_re, histories=_control_histories(args),
+                  spin_up=presets.spin_up_kwargs(args.preset))
+    out = Path(args.out or _dir("refine", args))
+    refine(base, fml_dir, ppo_dir, cfg, setup, out, cache_dir=args.cache)
+    print((out / "refine.md").read_text())
+    print(f"refined model and policy: {json.loads((out / 'final.json').read_text())}")
+
+
 def _mpc_study(args) -> None:
     from jaxfml import presets
     from jaxfml.fml.checkpoint import load_fml
@@ -503,26 +536,12 @@ def _demo(args) -> None:
     main(argv)
 
 
-def _policy_matches(policy_dir: Path, fml_dir) -> bool:
-    """A finished policy in ``policy_dir`` trained on the model now in ``fml_dir``."""
-    from jaxfml.fml.checkpoint import load_fml
-    from jaxfml.io import digest
-
-    try:
-        info = json.loads((policy_dir / "policy.json").read_text())
-    except (OSError, ValueError):
-        return False
-    if not (policy_dir / "surrogate_eval.json").exists():
-        return False
-    model, params, norm, _ = load_fml(fml_dir)
-    return info.get("fml_digest") == digest(params, norm, model.config.to_dict())
-
-
 def _reproduce(args) -> None:
     """Every stage from nothing into one folder; each stage resumes or skips finished work."""
     import dataclasses
 
     from jaxfml import presets
+    from jaxfml.control.train_ppo import policy_matches
     from jaxfml.io import atomic_write_json
 
     root = Path(args.out or f"runs/reproduce_{args.preset}")
@@ -533,6 +552,7 @@ def _reproduce(args) -> None:
         "fml": {m: presets.fml_config(args.preset, m).to_dict() for m in presets.MODELS},
         "train": presets.train_config(args.preset, "fml1").to_dict(),
         "ppo": presets.ppo_config(args.preset).to_dict(),
+        "refine": presets.refine_config(args.preset).to_dict(),
         "mpc": dataclasses.asdict(presets.mpc_config(args.preset)),
         "type1_re": presets.type1_reynolds(args.preset),
         "type2_re": list(presets.type2_reynolds(args.preset)),
@@ -546,10 +566,14 @@ def _reproduce(args) -> None:
                   str(root / "validate_fml")])
     for m, kind in (("fml1", "type1"), ("fml2", "type2")):
         fml, ppo = str(root / "fml" / m), root / "ppo" / m
-        if not _policy_matches(ppo, fml):
+        if not policy_matches(ppo, fml):
             main(["train-ppo", *common, "--model", m, "--fml-dir", fml, "--out", str(ppo)])
-        main(["control", *common, "--model", m, "--fml-dir", fml, "--ppo-dir", str(ppo),
-              "--out", str(root / "control" / kind)])
+        refined = root / "refine" / m
+        main(["refine", *common, "--model", m, "--data", str(root / "data" / m), "--fml-dir",
+              fml, "--ppo-dir", str(ppo), "--out", str(refined)])
+        final = json.loads((refined / "final.json").read_text())
+        main(["control", *common, "--model", m, "--fml-dir", final["fml_dir"], "--ppo-dir",
+              final["ppo_dir"], "--out", str(root / "control" / kind)])
     print(f"reproduced preset {args.preset!r} in {root}")
 
 
@@ -609,6 +633,9 @@ def main(argv=None) -> None:
                                  ("validate-fml", _validate_fml, "open-loop validation"),
                                  ("data-study", _data_study, "open-loop error vs data size"),
                                  ("train-ppo", _train_ppo, "PPO on the FML surrogate"),
+                                 ("refine", _refine,
+                                  "closed-loop data aggregation: controllers on the CFD, "
+                                  "their runs into the data, retrain"),
                                  ("mpc-study", _mpc_study,
                                   "MPC formulations on the surrogate and the CFD"),
                                  ("control", _control, "closed loop on the CFD")):
@@ -659,6 +686,15 @@ def main(argv=None) -> None:
                            help="default: all of jaxfml.mpc_study.VARIANTS")
             p.add_argument("--surrogate-only", action="store_true",
                            help="score on the surrogate only, no CFD runs")
+        if name == "refine":
+            p.add_argument("--data", default=None, help="the data set the model was made from")
+            p.add_argument("--fml-dir", default=None)
+            p.add_argument("--ppo-dir", default=None)
+            p.add_argument("--rounds", type=_whole, default=None,
+                           help="retrainings (default: the preset's); raising it extends a "
+                                "finished refinement")
+            p.add_argument("--controllers", default=None, metavar="NAME,NAME,...",
+                           help="run on the CFD each round (default: lift_p,ppo,mpc)")
         if name == "train-ppo":
             p.add_argument("--fml-dir", default=None)
             p.add_argument("--episodes", type=_count, default=None, help="override the preset")

@@ -5,11 +5,16 @@ controller receives only the QoI history (an :class:`~jaxfml.control.env.EnvStat
 recent (C_D, C_L) and u) and answers with u_n, which sets the jets for the next interval.
 No CFD runs inside the controller. Both the CFD interval and the controller are jitted;
 the loop is on the host so that each controller call is timed beside the CFD interval.
+
+:func:`controlled_runs` is the offline twin for data collection: a batch of runs, each
+with its own Re, start phase and exploration noise, with the controller inside one
+vmapped, jitted ``lax.scan`` (nothing is timed per call there).
 """
 
 from __future__ import annotations
 
 import json
+import logging
 import time
 from pathlib import Path
 from typing import Callable, NamedTuple
@@ -24,9 +29,14 @@ from jaxfml.cfd.developed import check_health, developed_states
 from jaxfml.cfd.diagnostics import vorticity_window
 from jaxfml.cfd.solver import make_interval
 from jaxfml.control.baselines import zero_controller
-from jaxfml.control.env import initial_state, push
+from jaxfml.control.env import initial_state, push, window_length
 from jaxfml.errors import ConfigError, RunFileError
 from jaxfml.io import atomic_save_npz, atomic_write_json
+
+log = logging.getLogger(__name__)
+
+SEGMENT = 100
+"""Intervals per jitted call of :func:`controlled_runs` (health is checked between)."""
 
 
 class LoopResult(NamedTuple):
@@ -211,3 +221,84 @@ def run_comparison(cfd: CylinderConfig, re: float, controllers: dict, n_m: int, 
                                              "surrogate_reduction_pct": surrogate or {},
                                              **(info or {})})
     return table
+
+
+def make_batched_loop(cfd: CylinderConfig, controller: Callable) -> Callable:
+    """Returns ``run(flow, qoi, plan, seg, ctrl_params, re) -> (flow, qoi, plan, samples,
+    u)``, jitted and vmapped over a batch (``ctrl_params`` shared by every member).
+
+    Each interval: u_c = controller(ctrl_params, qoi, plan), u = active * clip(u_c + eps,
+    -1, 1), the CFD advances 0.1 with u and (C_D, C_L, u) are pushed onto ``qoi``, so the
+    controller's history holds the applied control, noise included. ``seg = (eps [B, S],
+    active [B, S])``; ``active = 0`` runs the flow uncontrolled (a start phase).
+    """
+    interval = make_interval(cfd)
+
+    def run(flow, qoi, plan, seg, cp, re):
+        def body(c, x):
+            fl, q, p = c
+            eps, active = x
+            u_c, p = controller(cp, q, p)
+            u = active * jnp.clip(u_c + eps, -1.0, 1.0)
+            fl, sample = interval(fl, u, re)
+            q = push(q, jnp.stack([sample.cd, sample.cl]), u)
+            return (fl, q, p), (sample, u)
+
+        (flow, qoi, plan), (samples, u) = jax.lax.scan(body, (flow, qoi, plan), seg)
+        return flow, qoi, plan, samples, u
+
+    return jax.jit(jax.vmap(run, in_axes=(0, 0, 0, 0, None, 0)))
+
+
+def controlled_runs(cfd: CylinderConfig, controller: Callable, plan0, ctrl_params, n_m: int,
+                    res, k_phase, noise, cache_dir="runs/cache", spin_up: dict | None = None,
+                    progress: bool = False) -> dict:
+    """A batch of closed-loop CFD runs from the developed states at ``res``.
+
+    Member i runs ``k_phase[i]`` uncontrolled intervals, then ``N`` controlled ones with
+    u_n = clip(controller + noise[i, n], -1, 1).
+
+    Args:
+      res: [B] Reynolds numbers; k_phase: [B] uncontrolled intervals before control;
+      noise: [B, N] exploration noise added to each controlled interval's u.
+
+    Returns:
+      {"V": [B', N + 1, 2] (C_D, C_L) from the start of control, "u": [B', N] applied
+      controls, "keep": [B'] members kept, "failed": members that diverged (reported and
+      left out), "wall_s": CFD and controller time including compilation}.
+    """
+    res, k_phase = np.asarray(res, np.float64), np.asarray(k_phase, int)
+    noise = np.asarray(noise, np.float32)
+    b, n = noise.shape
+    tic = time.perf_counter()
+    flow, hist, _ = developed_states(cfd, res, cache_dir=cache_dir, progress=progress,
+                                     **(spin_up or {}))
+    w = window_length(n_m)
+    qoi = jax.tree_util.tree_map(lambda *x: jnp.stack(x),
+                                 *[initial_state(jnp.asarray(h[-w:], jnp.float32), n_m)
+                                   for h in hist])
+    plan = jnp.broadcast_to(jnp.asarray(plan0), (b, *np.shape(plan0)))
+    total = int(k_phase.max()) + n
+    eps, active = np.zeros((b, total), np.float32), np.zeros((b, total), np.float32)
+    for i, k in enumerate(k_phase):
+        eps[i, k:k + n], active[i, k:k + n] = noise[i], 1.0
+    run = make_batched_loop(cfd, controller)
+    re_j = jnp.asarray(res, jnp.float32)
+    rec = [np.stack([h[-1] for h in hist])[:, None, :]]
+    applied, bad = [], np.zeros(b, bool)
+    for s0 in tqdm(range(0, total, SEGMENT), desc="controlled runs", disable=not progress):
+        seg = (jnp.asarray(eps[:, s0:s0 + SEGMENT]), jnp.asarray(active[:, s0:s0 + SEGMENT]))
+        flow, qoi, plan, samples, u = run(flow, qoi, plan, seg, ctrl_params, re_j)
+        cd, cl = np.asarray(samples.cd), np.asarray(samples.cl)
+        bad |= ~(np.all(np.asarray(samples.finite), axis=1) & np.all(np.isfinite(cd), axis=1)
+                 & np.all(np.asarray(samples.cfl) <= 1.0, axis=1))
+        rec.append(np.stack([cd, cl], axis=-1))
+        applied.append(np.asarray(u))
+    rec, applied = np.concatenate(rec, axis=1), np.concatenate(applied, axis=1)
+    for i in np.nonzero(bad)[0]:
+        log.warning("controlled run %d (Re = %.2f) diverged; left out", i, res[i])
+    keep = np.nonzero(~bad)[0]
+    V = np.stack([rec[i, k_phase[i]:k_phase[i] + n + 1] for i in keep]).reshape(-1, n + 1, 2)
+    u = np.stack([applied[i, k_phase[i]:k_phase[i] + n] for i in keep]).reshape(-1, n)
+    return {"V": V.astype(np.float32), "u": u.astype(np.float32), "keep": keep,
+            "failed": np.nonzero(bad)[0], "wall_s": time.perf_counter() - tic}

@@ -247,6 +247,20 @@ def mpc_config(preset: str):
             "paper": PAPER}[preset]
 
 
+def refine_config(preset: str):
+    """Closed-loop data aggregation (:mod:`jaxfml.refine`): three rounds of seven noisy
+    runs per controller for ``quick`` (about a quarter of its data set per round), 15 for
+    ``paper``, one of each for ``tiny``."""
+    from jaxfml.refine import RefineConfig
+
+    _check(preset, "fml1")
+    return {"tiny": RefineConfig(rounds=1, n_explore=1, fml_steps=20, ppo_episodes=4,
+                                 ppo_seeds=1),
+            "quick": RefineConfig(),
+            "paper": RefineConfig(n_explore=15, fml_steps=20_000, ppo_episodes=5000,
+                                  ppo_seeds=4)}[preset]
+
+
 def control_reynolds(preset: str, model: str) -> tuple[float, ...]:
     """Re of the developed histories control episodes start from: FML-1 its Re; FML-2 the
     ends and middle of its range (Re stays hidden from the controllers)."""

@@ -135,3 +135,29 @@ def test_later_start_phase_continues_the_same_uncontrolled_flow(tmp_path):
     assert stats[0]["reduction_mean"] == pytest.approx(np.mean(reds))
     assert stats[0]["reduction_min"] == pytest.approx(min(reds))
     assert "Over the start phases" in text and "| +0.3 |" in text
+
+
+def test_controlled_runs_record_the_applied_law_noise_and_phase(tmp_path):
+    """Batched closed-loop runs with the controller inside the scan: the recorded u is the
+    lift law on the recorded C_L (smoothed on the applied u) plus the member's noise, and
+    a member started later continues the same uncontrolled flow first."""
+    from jaxfml.closed_loop import controlled_runs
+    from jaxfml.control.controllers import make_set
+
+    ctrl, plan0, gains = make_set(["lift_p"], baseline_settings={"lift_p": [-2.0, 0.0]})["lift_p"]
+    n = 5
+    noise = np.zeros((2, n), np.float32)
+    noise[1] = [0.3, -0.4, 0.2, 0.0, 0.5]
+    got = controlled_runs(CFD, ctrl, plan0, gains, 3, [120.0, 120.0], [0, 2], noise,
+                          cache_dir=tmp_path, spin_up=KW["spin_up"])
+    V, u = got["V"], got["u"]
+    assert V.shape == (2, n + 1, 2) and u.shape == (2, n) and got["keep"].tolist() == [0, 1]
+    for i in range(2):
+        prev = 0.0
+        for k in range(n):
+            want = np.clip(0.5 * prev + 0.5 * np.clip(-2.0 * V[i, k, 1], -1, 1), -1, 1)
+            assert u[i, k] == pytest.approx(np.clip(want + noise[i, k], -1, 1), abs=1e-5)
+            prev = u[i, k]
+    zero = run_closed_loop(CFD, 120.0, zero_controller()[0], None, 3,
+                           **dict(KW, t_end=0.2, cache_dir=tmp_path))
+    np.testing.assert_allclose(V[1, 0], [zero.cd[1], zero.cl[1]], rtol=1e-5)

@@ -157,3 +157,20 @@ def test_raising_n_sim_extends_the_data_set(tiny_cfg, tiny_data, tmp_path, monke
 def test_data_config_refuses_unusable_values(tiny_cfg, field, value):
     with pytest.raises(ConfigError, match=field):
         dataclasses.replace(tiny_cfg, **{field: value})
+
+
+def test_appended_trajectories_change_the_key_and_are_checked(tiny_cfg, tiny_data):
+    ds = load_dataset(tiny_data[0])
+    more = ds.append(ds.V[:2] * 1.01, ds.u[:2], ds.re[:2], ds.index[:2] + 100, "runs-a")
+    assert len(more.re) == len(ds.re) + 2 and more.sources == ("runs-a",)
+    assert ds.key() == tiny_cfg.key() and more.key() not in (ds.key(), tiny_cfg.key())
+    assert more.append(ds.V[:1], ds.u[:1], ds.re[:1], ds.index[:1], "runs-b").key() \
+        != more.key()
+    train, val = more.split(0.25)
+    assert train.sources == val.sources == ("runs-a",)
+    with pytest.raises(DatasetError, match="shapes"):
+        ds.append(ds.V[:2, :-1], ds.u[:2, :-1], ds.re[:2], ds.index[:2], "short")
+    bad = ds.V[:1].copy()
+    bad[0, 3, 1] = np.nan
+    with pytest.raises(DatasetError, match="non-finite"):
+        ds.append(bad, ds.u[:1], ds.re[:1], ds.index[:1], "nan")

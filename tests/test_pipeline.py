@@ -177,3 +177,70 @@ def test_report_scores_each_run_with_its_own_surrogate(tiny_run):
     assert errs["offset"]["cd_rel_l2"] > 1e-3
     assert surrogate_errors({**res, "fml_dir": str(tiny_run / "missing")},
                             {"baseline": run(v[:, 0])}) == {}
+
+
+def test_refine_rounds_measure_append_retrain_and_resume(tiny_run, monkeypatch):
+    """reproduce runs one round of closed-loop aggregation per model: round 0 measures the
+    first models on the CFD, round 1 the models retrained on those runs."""
+    import jaxfml.refine as refine_mod
+    from jaxfml.data.dataset import read_config
+
+    root = tiny_run / "refine" / "fml1"
+    report = json.loads((root / "refine.json").read_text())
+    cfg = presets.refine_config("tiny")
+    assert {(r["round"], r["controller"]) for r in report["rows"]} == {
+        (r, c) for r in (0, 1) for c in cfg.controllers}
+    for r in report["rows"]:
+        assert r["re"] == 120.0 and np.isfinite(r["cd_err"]) and r["cfd_wall_s"] > 0
+    final = json.loads((root / "final.json").read_text())
+    assert final["fml_dir"] == str(root / "round_01" / "fml")
+    # Round 1 continued from the first model (its normaliser kept) on the aggregated data.
+    _, p0, norm0, _ = load_fml(tiny_run / "fml" / "fml1")
+    _, p1, norm1, info1 = load_fml(final["fml_dir"])
+    for a, b in zip(norm0, norm1, strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    run_meta = json.loads((root / "round_01" / "fml" / "run.json").read_text())
+    assert "init_digest" in run_meta
+    base = read_config(tiny_run / "data" / "fml1")
+    assert info1["summary"]["data_key"] != base.key()
+    n_data = len(load_dataset(tiny_run / "data" / "fml1").re)
+    n_runs = sum(len(np.load(p)["re"]) for p in (root / "round_00").glob("runs_*.npz"))
+    assert info1["summary"]["n_train"] + info1["summary"]["n_val"] == n_data + n_runs
+    policy = json.loads((root / "round_01" / "ppo" / "policy.json").read_text())
+    assert policy["init_policy"] == str(tiny_run / "ppo" / "fml1")
+    # The noise-free run is first and u stays in bounds; the exploration runs are noisy.
+    with np.load(root / "round_00" / "runs_lift_p.npz") as f:
+        assert f["eval"].tolist() == [True, False] and f["noise"].tolist() == [0.0, cfg.noise]
+        assert np.abs(f["u"]).max() <= 1.0
+    # A rerun collects nothing on the CFD and writes the same report.
+    monkeypatch.setattr(refine_mod, "controlled_runs",
+                        lambda *a, **k: pytest.fail("a finished round ran the CFD again"))
+    main(["refine", "--preset", "tiny", "--model", "fml1", "--data",
+          str(tiny_run / "data" / "fml1"), "--fml-dir", str(tiny_run / "fml" / "fml1"),
+          "--ppo-dir", str(tiny_run / "ppo" / "fml1"), "--out", str(root), "--cache",
+          str(tiny_run / "cache")])
+    assert json.loads((root / "refine.json").read_text())["rows"] == report["rows"]
+
+
+def test_refine_refuses_runs_of_other_settings(tiny_run, tmp_path):
+    import dataclasses
+    import shutil
+
+    from jaxfml.refine import refine
+
+    root = tmp_path / "refine"
+    shutil.copytree(tiny_run / "refine" / "fml1" / "round_00", root / "round_00")
+    cfg = dataclasses.replace(presets.refine_config("tiny"), rounds=0, noise=0.5)
+    with pytest.raises(ValueError, match="other models or settings"):
+        refine(load_dataset(tiny_run / "data" / "fml1"), tiny_run / "fml" / "fml1",
+               tiny_run / "ppo" / "fml1", cfg, _tiny_setup(tiny_run), root,
+               cache_dir=tiny_run / "cache", progress=False)
+
+
+def _tiny_setup(tiny_run):
+    from jaxfml.refine import Setup
+
+    return Setup(train=presets.train_config("tiny", "fml1"), ppo=presets.ppo_config("tiny"),
+                 mpc=presets.mpc_config("tiny"), eval_re=(120.0,),
+                 histories=np.load(tiny_run / "ppo" / "fml1" / "histories.npz")["histories"],
+                 spin_up=presets.spin_up_kwargs("tiny"))

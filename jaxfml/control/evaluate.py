@@ -22,10 +22,10 @@ STARTS = 4
 """Episode starts of a surrogate score (spread evenly over the developed histories)."""
 
 
-def make_episode(env: Env, controller: Callable) -> Callable:
+def make_episode(env: Env, controller: Callable, length: int = EPISODE) -> Callable:
     """Returns ``episode(env_params, state0, ctrl_params, plan0) -> (cd, cl, u)``, each
-    [200]; ``controller(ctrl_params, state, plan) -> (u_n, plan)`` gives the control applied
-    as it is (``step_control``), the plan is carried (MPC's warm start)."""
+    [length]; ``controller(ctrl_params, state, plan) -> (u_n, plan)`` gives the control
+    applied as it is (``step_control``), the plan is carried (MPC's warm start)."""
 
     def episode(env_params, state0, ctrl_params, plan0):
         def body(c, _):
@@ -34,7 +34,7 @@ def make_episode(env: Env, controller: Callable) -> Callable:
             st, _, _ = env.step_control(env_params, st, u)
             return (st, plan), (st.v_window[-1], u)
 
-        _, (v, u) = jax.lax.scan(body, (state0, plan0), None, length=EPISODE)
+        _, (v, u) = jax.lax.scan(body, (state0, plan0), None, length=length)
         return v[:, 0], v[:, 1], u
 
     return episode

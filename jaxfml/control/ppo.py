@@ -177,7 +177,9 @@ def _obs_normaliser(shift, scale):
 
 
 def make_train(env: Env, cfg: PPOConfig, obs_shift, obs_scale):
-    """Returns ``train(key, env_params) -> TrainOut``, one jittable function.
+    """Returns ``train(key, env_params, params0=None) -> TrainOut``, one jittable function;
+    ``params0`` (the parameters of an earlier policy of the same networks) warm-starts it,
+    otherwise the networks are initialised from ``key``.
 
     ``obs_shift``, ``obs_scale`` [n_obs] normalise observations inside the networks (they
     are stored with the policy for deployment).
@@ -189,9 +191,10 @@ def make_train(env: Env, cfg: PPOConfig, obs_shift, obs_scale):
     batch = cfg.n_envs * EPISODE
     mb = batch // cfg.minibatches
 
-    def train(key, env_params):
+    def train(key, env_params, params0=None):
         init_key, key = jax.random.split(key)
-        params = net.init(init_key, jnp.zeros((env.obs_size,)))
+        params = (net.init(init_key, jnp.zeros((env.obs_size,))) if params0 is None
+                  else params0)
         opt_state = opt.init(params)
 
         def update(carry, _):

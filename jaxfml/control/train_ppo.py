@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import time
 from pathlib import Path
 
@@ -43,7 +44,7 @@ def reward_map(histories: np.ndarray) -> tuple[float, float]:
 
 
 def train_ppo(fml_dir, histories: np.ndarray, cfg: PPOConfig, out_dir, seed: int = 0,
-              mpc_cfg: MPCConfig | None = mpc_lib.DEFAULT) -> dict:
+              mpc_cfg: MPCConfig | None = mpc_lib.DEFAULT, init_policy=None) -> dict:
     """Trains ``cfg.seeds`` policies at once (vmapped) on the surrogate in ``fml_dir``, keeps
     the one with the best surrogate score and writes ``out_dir``.
 
@@ -53,6 +54,13 @@ def train_ppo(fml_dir, histories: np.ndarray, cfg: PPOConfig, out_dir, seed: int
     the comparison with zero control, the classical baselines (settings picked by their
     sweep on the same surrogate) and MPC, and a ``summary`` with ``baseline_best_pct``,
     ``ppo_pct``, ``mpc_pct`` and the margins.
+
+    ``init_policy`` (a policy folder) warm-starts every seed from that policy; its
+    networks and observation scaling must be those this model gives (the closed-loop
+    refinement keeps the normaliser, so they are).
+
+    Raises:
+      CheckpointError: ``init_policy`` has other networks, n_M or observation scaling.
     """
     if cfg.j_ref == 0.0 and cfg.j_scale == 1.0:
         j_ref, j_scale = reward_map(histories)
@@ -65,9 +73,12 @@ def train_ppo(fml_dir, histories: np.ndarray, cfg: PPOConfig, out_dir, seed: int
     train, net = make_train(env, cfg, shift, scale)
     env_params = SurrogateParams(params, norm, jnp.asarray(histories))
     keys = jax.random.split(jax.random.PRNGKey(seed), cfg.seeds)
+    params0, init_info = None, {}
+    if init_policy is not None:
+        params0, init_info = _warm_start(init_policy, cfg, n_m, shift, scale)
     t0 = time.perf_counter()
     result = jax.block_until_ready(
-        jax.jit(jax.vmap(train, in_axes=(0, None)))(keys, env_params))
+        jax.jit(jax.vmap(train, in_axes=(0, None, None)))(keys, env_params, params0))
     wall = time.perf_counter() - t0
     policy = make_policy(net, shift, scale)
     states = episode_starts(histories, n_m)
@@ -87,7 +98,7 @@ def train_ppo(fml_dir, histories: np.ndarray, cfg: PPOConfig, out_dir, seed: int
             "fml_dir": str(fml_dir), "fml_digest": digest(params, norm, model.config.to_dict()),
             "seed": seed, "kept_seed": best,
             "seed_reduction_pct": seed_pct, "wall_s_including_compile": wall,
-            "samples": cfg.episodes * EPISODE}
+            "samples": cfg.episodes * EPISODE, **init_info}
     atomic_write_json(out / "policy.json", info)
     atomic_save_npz(out / "histories.npz", histories=np.asarray(histories, np.float32))
     curves = np.asarray(result.returns)
@@ -111,6 +122,35 @@ def train_ppo(fml_dir, histories: np.ndarray, cfg: PPOConfig, out_dir, seed: int
     _plot_comparison(comp, out / "surrogate_eval.png")
     return {**summary, **{k: {m: v[m] for m in ("cd_mean", "reduction_pct", "cl_rms", "u_abs")}
                           for k, v in comp.items()}}
+
+
+def policy_matches(policy_dir, fml_dir) -> bool:
+    """A finished policy in ``policy_dir`` (its surrogate evaluation written) trained on
+    the model now in ``fml_dir``."""
+    policy_dir = Path(policy_dir)
+    try:
+        info = json.loads((policy_dir / "policy.json").read_text())
+    except (OSError, ValueError):
+        return False
+    if not (policy_dir / "surrogate_eval.json").exists():
+        return False
+    model, params, norm, _ = load_fml(fml_dir)
+    return info.get("fml_digest") == digest(params, norm, model.config.to_dict())
+
+
+def _warm_start(policy_dir, cfg: PPOConfig, n_m: int, shift, scale):
+    """Parameters of the policy in ``policy_dir`` to start training from, and the record of
+    where they came from."""
+    _, params, info = load_policy(policy_dir, n_m=n_m)
+    old = PPOConfig.from_dict(info["ppo"])
+    if (old.hidden, old.log_std_init) != (cfg.hidden, cfg.log_std_init):
+        raise CheckpointError(f"policy {policy_dir} has networks {old.hidden}, cannot "
+                              f"warm-start networks {cfg.hidden}")
+    if not (np.allclose(info["obs_shift"], shift) and np.allclose(info["obs_scale"], scale)):
+        raise CheckpointError(f"policy {policy_dir} scales its observations otherwise than "
+                              "this model's normaliser; train it from scratch")
+    return params, {"init_policy": str(policy_dir),
+                    "init_digest": digest(params, info["obs_shift"], info["obs_scale"])}
 
 
 def load_policy(policy_dir, n_m: int | None = None):

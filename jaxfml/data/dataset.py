@@ -17,6 +17,7 @@ finished chunks are kept and only the new ones are simulated.
 
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
 from typing import NamedTuple
@@ -38,7 +39,10 @@ class Dataset(NamedTuple):
       u: [N_sim, N_step] controls.
       re: [N_sim] Reynolds numbers (metadata).
       index: [N_sim] trajectory numbers.
-      config: the DataConfig it was made with.
+      config: the DataConfig it was made with (of the base data set, when trajectories
+        of other sources were appended).
+      sources: content keys of appended trajectory sets (closed-loop records), in order;
+        empty for a data set as generated.
     """
 
     V: np.ndarray
@@ -46,6 +50,32 @@ class Dataset(NamedTuple):
     re: np.ndarray
     index: np.ndarray
     config: DataConfig
+    sources: tuple[str, ...] = ()
+
+    def key(self) -> str:
+        """The config's key, or with appended sources a key of the config and them."""
+        if not self.sources:
+            return self.config.key()
+        blob = json.dumps([self.config.key(), *self.sources]).encode()
+        return hashlib.sha256(blob).hexdigest()[:12]
+
+    def append(self, V, u, re, index, source: str) -> "Dataset":
+        """This data set with trajectories of another source (same length) after it.
+
+        Raises:
+          DatasetError: trajectories of another length or non-finite values.
+        """
+        V, u = np.asarray(V, np.float32), np.asarray(u, np.float32)
+        if V.shape[1:] != self.V.shape[1:] or u.shape[1:] != self.u.shape[1:] \
+                or len(V) != len(u):
+            raise DatasetError(f"appended trajectories have shapes {V.shape}, {u.shape}; "
+                               f"the data set's are [n, {self.V.shape[1]}, 2], "
+                               f"[n, {self.u.shape[1]}]")
+        if not (np.all(np.isfinite(V)) and np.all(np.isfinite(u))):
+            raise DatasetError("appended trajectories contain non-finite values")
+        return Dataset(np.concatenate([self.V, V]), np.concatenate([self.u, u]),
+                       np.concatenate([self.re, re]), np.concatenate([self.index, index]),
+                       self.config, (*self.sources, source))
 
     def split(self, val_fraction: float, seed: int = 0) -> tuple["Dataset", "Dataset"]:
         """Train / validation split by whole trajectories."""
@@ -55,7 +85,7 @@ class Dataset(NamedTuple):
             raise DatasetError(f"cannot hold out {n_val} of {n} trajectories")
         order = np.random.default_rng(seed).permutation(n)
         take = lambda idx: Dataset(self.V[idx], self.u[idx], self.re[idx], self.index[idx],
-                                   self.config)
+                                   self.config, self.sources)
         return take(np.sort(order[n_val:])), take(np.sort(order[:n_val]))
 
 

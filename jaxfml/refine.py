@@ -1,0 +1,346 @@
+"""Closed-loop data aggregation: the surrogate learns where its controllers take the flow.
+
+Trained on open-loop excitation only, G is accurate where the data are and off where the
+controllers go (README, "Against the classical baselines"). Each round of
+:func:`refine` therefore (in the spirit of DAgger, Ross, Gordon & Bagnell 2011):
+
+1. runs every controller of the round on the CFD (:func:`jaxfml.closed_loop.controlled_runs`):
+   one noise-free run per evaluation Re from the developed state (the round's measurement)
+   and ``n_explore`` runs at Re drawn from the data set's range, each from a random start
+   phase with Gaussian exploration noise of standard deviation ``noise`` on every 0.1;
+2. measures, before anything is trained on them, the round's G along each noise-free run
+   (C_D relative L2 and C_L rms / amplitude over windows of T = 2) and the drag reduction
+   the surrogate predicts for it from the same start against the one the CFD gave;
+3. appends every run to the data set (files of the data chunk format), continues training
+   G from the round's model with its normaliser kept, warm-starts PPO from the round's
+   policy on the new model and sweeps the classical baselines on it again.
+
+Round r uses the models of round r (round 0: the ones given); after the last retraining a
+final collection measures the refined models. Every file is written atomically and every
+step resumes or is skipped when its output is there, so an interrupted refinement goes on
+where it stopped, and raising ``rounds`` extends a finished one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import logging
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxfml.cfd.config import QOI_DT
+from jaxfml.closed_loop import controlled_runs
+from jaxfml.control import baselines
+from jaxfml.control.controllers import NAMES, make_set
+from jaxfml.control.env import SurrogateParams, initial_state, make_surrogate_env, window_length
+from jaxfml.control.evaluate import make_episode
+from jaxfml.control.ppo import PPOConfig
+from jaxfml.control.train_ppo import load_policy, policy_matches, train_ppo
+from jaxfml.data.dataset import Dataset, DatasetError, chunk_meta, read_chunk
+from jaxfml.errors import ConfigError
+from jaxfml.fml.checkpoint import load_fml
+from jaxfml.fml.fit import fit
+from jaxfml.fml.train import TrainConfig
+from jaxfml.fml.validate import windowed_errors
+from jaxfml.io import atomic_save_npz, atomic_write_json, atomic_write_text, digest
+
+log = logging.getLogger(__name__)
+
+FORMAT = "jaxfml.refine.v1"
+HORIZON = 2.0
+"""Window of the FML error along each run (the T = 2 of the closed-loop check)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class RefineConfig:
+    """Attributes:
+      rounds: retrainings (round 0 runs the given models; round ``rounds`` measures the
+        last refined ones).
+      controllers: controllers run on the CFD each round (``NAMES`` of
+        :mod:`jaxfml.control.controllers`; baselines take the round's sweep settings).
+      n_explore: noisy runs per controller and round, at Re drawn from the data range.
+      noise: standard deviation of the Gaussian exploration noise added to u every 0.1.
+      fml_steps, fml_lr: optimizer steps and initial learning rate of each continuation
+        of G (the preset's batch, decay and loss otherwise).
+      ppo_episodes, ppo_seeds: budget of each warm-started PPO retraining.
+      seed: root of the Re, phase and noise draws.
+    """
+
+    rounds: int = 3
+    controllers: tuple[str, ...] = ("lift_p", "ppo", "mpc")
+    n_explore: int = 7
+    noise: float = 0.3
+    fml_steps: int = 5000
+    fml_lr: float = 2e-4
+    ppo_episodes: int = 2000
+    ppo_seeds: int = 2
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.rounds < 0 or self.n_explore < 0 or self.ppo_seeds < 1 or self.fml_steps < 1:
+            raise ConfigError(f"need rounds >= 0, n_explore >= 0, fml_steps and ppo_seeds "
+                              f">= 1: {self}")
+        if not (np.isfinite(self.noise) and 0 <= self.noise <= 2):
+            raise ConfigError(f"noise must be in [0, 2], got {self.noise}")
+        if not (np.isfinite(self.fml_lr) and self.fml_lr > 0):
+            raise ConfigError(f"fml_lr must be > 0, got {self.fml_lr}")
+        bad = [c for c in self.controllers if c not in NAMES]
+        if not self.controllers or bad:
+            raise ConfigError(f"unknown controller(s) {bad}; choose from {', '.join(NAMES)}")
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def key(self) -> str:
+        """Key of what one round's runs depend on (``rounds`` left out: extendable)."""
+        d = self.to_dict()
+        d.pop("rounds")
+        return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:12]
+
+
+@dataclasses.dataclass(frozen=True)
+class Setup:
+    """What the refinement runs on (from the preset).
+
+    Attributes:
+      train: the preset's training config (continuations change steps and lr).
+      ppo: the preset's PPO config (retrainings change episodes and seeds).
+      mpc: MPC settings.
+      eval_re: Re of the noise-free measurement runs.
+      histories: [H, L, 2] developed histories PPO trains from (the control Re).
+      spin_up: spin-up keyword arguments of the developed states.
+    """
+
+    train: TrainConfig
+    ppo: PPOConfig
+    mpc: object
+    eval_re: tuple[float, ...]
+    histories: np.ndarray
+    spin_up: dict = dataclasses.field(default_factory=dict)
+
+
+def _members(cfg: RefineConfig, data_cfg, setup: Setup, r: int, c: int):
+    """(re [B], k_phase [B], noise [B, N]) of controller ``c`` in round ``r``: first one
+    noise-free run from the developed state per evaluation Re, then the exploration runs."""
+    key = jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(cfg.seed), r), c)
+    re_key, phase_key, noise_key = jax.random.split(key, 3)
+    lo, hi = data_cfg.re_range
+    n, m = data_cfg.n_step, cfg.n_explore
+    re_x = np.asarray(jax.random.uniform(re_key, (m,), minval=lo, maxval=hi), np.float64)
+    if hi > lo and data_cfg.re_quantum > 0:
+        re_x = np.clip(np.round(re_x / data_cfg.re_quantum) * data_cfg.re_quantum, lo, hi)
+    re_x = re_x if hi > lo else np.full(m, lo)
+    k_x = np.asarray(jax.random.randint(phase_key, (m,), 0, data_cfg.n_phase + 1))
+    eps = cfg.noise * np.asarray(jax.random.normal(noise_key, (m, n)), np.float32)
+    e = len(setup.eval_re)
+    return (np.concatenate([np.asarray(setup.eval_re, np.float64), re_x]),
+            np.concatenate([np.zeros(e, int), k_x]),
+            np.concatenate([np.zeros((e, n), np.float32), eps]))
+
+
+def _controllers(cfg: RefineConfig, fml_dir, ppo_dir, mpc_cfg):
+    """The round's controller set from its model and policy folders."""
+    model, params, norm, _ = load_fml(fml_dir)
+    names = list(cfg.controllers)
+    policy, settings = None, None
+    if "ppo" in names:
+        fn, pparams, _ = load_policy(ppo_dir, n_m=model.config.n_m)
+        policy = (fn, pparams, model.config.n_m)
+    if any(n in baselines.FAMILIES for n in names):
+        rec = json.loads((Path(ppo_dir) / "surrogate_eval.json").read_text())
+        settings = rec["summary"]["baseline_settings"]
+    return model, params, norm, make_set(names, model=model, fml=(params, norm),
+                                         mpc_cfg=mpc_cfg, policy=policy,
+                                         baseline_settings=settings)
+
+
+def _source(cfg: RefineConfig, r: int, name: str, fml_digest: str) -> str:
+    blob = json.dumps([FORMAT, cfg.key(), r, name, fml_digest]).encode()
+    return hashlib.sha256(blob).hexdigest()[:12]
+
+
+def collect(cfg: RefineConfig, data_cfg, setup: Setup, r: int, model, fml_digest: str,
+            ctrls: dict, out, cache_dir="runs/cache", progress: bool = True) -> dict:
+    """Round ``r``'s CFD runs of every controller in ``ctrls`` (:func:`make_set`), written
+    to ``out/runs_<name>.npz`` in the data chunk format (plus ``eval``, ``noise``,
+    ``wall_s`` and ``source``), or read back.
+
+    Returns:
+      {name: arrays of that file}.
+
+    Raises:
+      DatasetError: a stored file made with other models or settings.
+    """
+    out = Path(out)
+    e = len(setup.eval_re)
+    recs = {}
+    for c, (name, (ctrl, plan0, cp)) in enumerate(ctrls.items()):
+        path = out / f"runs_{name}.npz"
+        source = _source(cfg, r, name, fml_digest)
+        if path.exists():
+            rec = read_chunk(path, data_cfg)
+            with np.load(path) as f:
+                rec.update({k: f[k] for k in ("eval", "noise", "wall_s", "source")})
+            if str(rec["source"]) != source:
+                raise DatasetError(f"{path} was collected with other models or settings; "
+                                   "delete the round's folder to rerun it")
+            recs[name] = rec
+            continue
+        res, k_phase, noise = _members(cfg, data_cfg, setup, r, c)
+        log.info("round %d: %s on the CFD, %d runs", r, name, len(res))
+        got = controlled_runs(data_cfg.cfd, ctrl, plan0, cp, model.config.n_m, res, k_phase,
+                              noise, cache_dir=cache_dir, spin_up=setup.spin_up,
+                              progress=progress)
+        keep, member = got["keep"], np.arange(len(res))
+        index = 10**6 * (r + 1) + 10**4 * c + member
+        rec = {"V": got["V"], "u": got["u"], "re": res[keep], "index": index[keep],
+               "failed": index[got["failed"]], "eval": (member < e)[keep],
+               "noise": np.where(member < e, 0.0, cfg.noise)[keep],
+               "wall_s": np.float64(got["wall_s"]), "source": np.asarray(source)}
+        meta = {**chunk_meta(data_cfg), "refine": {"round": r, "controller": name,
+                                                   "fml_digest": fml_digest,
+                                                   "config": cfg.to_dict()}}
+        atomic_save_npz(path, meta=np.asarray(json.dumps(meta)), **rec)
+        recs[name] = rec
+    return recs
+
+
+def measure(rec: dict, name: str, model, params, norm, ctrls: dict, setup: Setup, data_cfg,
+            cache_dir="runs/cache") -> list[dict]:
+    """Rows of one controller's noise-free runs in ``rec``: the CFD's drag reduction over
+    the second half of the run against the developed uncontrolled mean at that Re, the one
+    the round's surrogate predicts from the same start over the same window (against its
+    own zero control), and the surrogate's error along the CFD run."""
+    from jaxfml.cfd.developed import developed_states
+    from jaxfml.control.baselines import zero_controller
+
+    n_m, n = model.config.n_m, data_cfg.n_step
+    env = make_surrogate_env(model)
+    ctrl, plan0, cp = ctrls[name]
+    zero, zplan = zero_controller()
+    episode = jax.jit(make_episode(env, ctrl, length=n))
+    zero_ep = jax.jit(make_episode(env, zero, length=n))
+    h, half = int(round(HORIZON / QOI_DT)), n // 2
+    rows = []
+    for i in np.nonzero(rec["eval"])[0]:
+        re = float(rec["re"][i])
+        _, hist, _ = developed_states(data_cfg.cfd, [re], cache_dir=cache_dir, progress=False,
+                                      **setup.spin_up)
+        hist = np.asarray(hist[0], np.float32)
+        start = initial_state(jnp.asarray(hist[-window_length(n_m):]), n_m)
+        sp = SurrogateParams(params, norm, jnp.asarray(hist[None]))
+        cd_s = float(np.asarray(episode(sp, start, cp, plan0)[0])[half:].mean())
+        cd_0 = float(np.asarray(zero_ep(sp, start, None, zplan)[0])[half:].mean())
+        v, u = rec["V"][i], rec["u"][i]
+        base = float(hist[-min(len(hist), n):, 0].mean())
+        amp = max(0.5 * float(np.ptp(hist[-min(len(hist), 200):, 1])), 1e-6)
+        starts = np.arange(max(n_m, n // 4), n - h - 1, int(round(1.0 / QOI_DT)))
+        err = windowed_errors(model, params, norm, v, u, h, starts, amp)
+        rows.append({"controller": name, "re": re,
+                     "cfd_reduction_pct": 100.0 * (1.0 - float(v[1 + half:, 0].mean()) / base),
+                     "surrogate_reduction_pct": 100.0 * (1.0 - cd_s / cd_0),
+                     "cd_err": err["cd_rel_l2"], "cl_err": err["cl_rms_over_amp"],
+                     "u_abs": float(np.abs(u[half:]).mean()),
+                     "cfd_wall_s": float(rec["wall_s"])})
+    return rows
+
+
+def _aggregate(base: Dataset, rounds: list[dict]) -> Dataset:
+    data = base
+    for recs in rounds:
+        for rec in recs.values():
+            data = data.append(rec["V"], rec["u"], rec["re"], rec["index"], str(rec["source"]))
+    return data
+
+
+def refine(base: Dataset, fml_dir, ppo_dir, cfg: RefineConfig, setup: Setup, out,
+           cache_dir="runs/cache", progress: bool = True) -> dict:
+    """Runs (or finishes, or extends) the refinement into ``out``.
+
+    ``out/round_<r>/`` holds the round's CFD runs and, for r >= 1, ``fml/`` and ``ppo/``
+    (the models made from rounds 0..r-1); ``refine.json`` / ``refine.md`` / ``refine.png``
+    the per-round report; ``final.json`` names the last round's model and policy.
+
+    Returns:
+      the report (also in ``refine.json``).
+    """
+    out = Path(out)
+    data_cfg = base.config
+    dirs = [(Path(fml_dir), Path(ppo_dir))]
+    rows, collected = [], []
+    for r in range(cfg.rounds + 1):
+        rdir = out / f"round_{r:02d}"
+        f_dir, p_dir = dirs[r]
+        model, params, norm, ctrls = _controllers(cfg, f_dir, p_dir, setup.mpc)
+        recs = collect(cfg, data_cfg, setup, r, model,
+                       digest(params, norm, model.config.to_dict()), ctrls, rdir, cache_dir,
+                       progress)
+        for name, rec in recs.items():
+            rows += [{"round": r, **row} for row in measure(rec, name, model, params, norm,
+                                                             ctrls, setup, data_cfg,
+                                                             cache_dir)]
+        collected.append(recs)
+        report = _write_report(out, cfg, dirs, rows, base)
+        if r == cfg.rounds:
+            break
+        nxt = out / f"round_{r + 1:02d}"
+        train = dataclasses.replace(setup.train, steps=cfg.fml_steps, lr=cfg.fml_lr)
+        fit(_aggregate(base, collected), model.config, train, nxt / "fml", progress=progress,
+            init=(params, norm))
+        if not policy_matches(nxt / "ppo", nxt / "fml"):
+            ppo = dataclasses.replace(setup.ppo, episodes=cfg.ppo_episodes, seeds=cfg.ppo_seeds)
+            train_ppo(nxt / "fml", setup.histories, ppo, nxt / "ppo", seed=cfg.seed + r + 1,
+                      mpc_cfg=setup.mpc, init_policy=p_dir)
+        dirs.append((nxt / "fml", nxt / "ppo"))
+    atomic_write_json(out / "final.json", {"format": FORMAT, "fml_dir": str(dirs[-1][0]),
+                                           "ppo_dir": str(dirs[-1][1]), "rounds": cfg.rounds})
+    return report
+
+
+def _write_report(out: Path, cfg: RefineConfig, dirs, rows: list[dict], base: Dataset) -> dict:
+    report = {"format": FORMAT, "config": cfg.to_dict(), "data_key": base.config.key(),
+              "horizon": HORIZON, "models": [[str(a), str(b)] for a, b in dirs], "rows": rows}
+    atomic_write_json(out / "refine.json", report)
+    head = ["round", "controller", "Re", "CFD reduction", "surrogate predicted", "gap",
+            f"FML C_D error, T = {HORIZON:g}", f"C_L error / amp, T = {HORIZON:g}",
+            "mean abs u", "CFD s (round, controller)"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for w in rows:
+        lines.append(
+            f"| {w['round']} | {w['controller']} | {w['re']:g} | {w['cfd_reduction_pct']:.1f}% "
+            f"| {w['surrogate_reduction_pct']:.1f}% | "
+            f"{w['surrogate_reduction_pct'] - w['cfd_reduction_pct']:+.1f} pts | "
+            f"{100 * w['cd_err']:.2f}% | {100 * w['cl_err']:.1f}% | {w['u_abs']:.2f} | "
+            f"{w['cfd_wall_s']:.0f} |")
+    atomic_write_text(out / "refine.md", "\n".join(lines) + "\n")
+    _figure(rows, out / "refine.png")
+    return report
+
+
+def _figure(rows: list[dict], path) -> None:
+    """CFD (solid) and surrogate-predicted (dashed) drag reduction, and the FML C_D error,
+    per round and controller (mean over the evaluation Re)."""
+    from jaxfml.plotting import plt, save
+
+    fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(9.5, 3.4))
+    for name in dict.fromkeys(w["controller"] for w in rows):
+        rs = sorted({w["round"] for w in rows if w["controller"] == name})
+        mean = lambda k: [np.mean([w[k] for w in rows if w["controller"] == name
+                                   and w["round"] == r]) for r in rs]
+        line, = ax0.plot(rs, mean("cfd_reduction_pct"), "o-", label=f"{name} (CFD)")
+        ax0.plot(rs, mean("surrogate_reduction_pct"), "s--", color=line.get_color(),
+                 label=f"{name} (surrogate)")
+        ax1.plot(rs, 100 * np.asarray(mean("cd_err")), "o-", color=line.get_color(),
+                 label=name)
+    ax0.set_xlabel("round")
+    ax0.set_ylabel("drag reduction (%)")
+    ax0.legend(fontsize=7)
+    ax1.set_xlabel("round")
+    ax1.set_ylabel(f"FML C_D error along the run, T = {HORIZON:g} (%)")
+    ax1.legend(fontsize=7)
+    save(fig, path)
