@@ -401,12 +401,15 @@ def make_step(cfg: CylinderConfig, diagnostics: bool = True) -> Callable:
     return step
 
 
-def make_advance(cfg: CylinderConfig) -> Callable:
+def make_advance(cfg: CylinderConfig, remat_steps: bool = False) -> Callable:
     """Returns ``advance(state, control, re, n) -> (state, StepInfo)``: ``n`` solver steps
     (static) with the control held, the info of the last step; jit with
-    ``static_argnums=3``."""
+    ``static_argnums=3``. ``remat_steps`` makes each step a ``jax.checkpoint`` region, so
+    reverse-mode AD keeps only the state between steps and recomputes the rest."""
     light = make_step(cfg, diagnostics=False)
     full = make_step(cfg)
+    if remat_steps:
+        light, full = jax.checkpoint(light), jax.checkpoint(full)
 
     def advance(state, control, re, n: int):
         if n < 1:
@@ -419,15 +422,16 @@ def make_advance(cfg: CylinderConfig) -> Callable:
     return advance
 
 
-def make_interval(cfg: CylinderConfig) -> Callable:
+def make_interval(cfg: CylinderConfig, remat_steps: bool = False) -> Callable:
     """Returns ``interval(state, control, re) -> (state, Sample)`` advancing Delta t = 0.1
     (``cfg.substeps`` solver steps, a ``lax.scan``) with the control held constant.
 
     Forces, divergence, Courant number and finiteness are evaluated on the interval's last
     step, where the QoIs are sampled; a run that breaks inside an interval shows there as
-    NaN or a CFL breach, so it is caught in the interval it starts.
+    NaN or a CFL breach, so it is caught in the interval it starts. ``remat_steps``: see
+    :func:`make_advance` (for gradients, :mod:`jaxfml.cfd.adjoint`).
     """
-    advance = make_advance(cfg)
+    advance = make_advance(cfg, remat_steps)
 
     def interval(state, control, re):
         check_inputs(cfg, control, re)
