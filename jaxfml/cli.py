@@ -482,6 +482,30 @@ def _refine(args) -> None:
     print(f"refined model and policy: {json.loads((out / 'final.json').read_text())}")
 
 
+def _optimal(args) -> None:
+    import jax
+
+    from jaxfml import presets
+    from jaxfml.cfd.developed import developed_states
+    from jaxfml.control.optimal import OptimalConfig, compare_table, optimise
+
+    cfg = OptimalConfig(horizon=args.horizon, iters=args.iters, lr=args.lr)
+    reynolds = args.re or (presets.type1_reynolds(args.preset),)
+    out = Path(args.out or f"runs/optimal/{args.preset}")
+    spin = presets.spin_up_kwargs(args.preset)
+    recs = []
+    for re in reynolds:
+        cfd = presets.closed_loop_cfd(args.preset, re, args.q_max, args.cells_per_d)
+        flow, _, _ = developed_states(cfd, [re], cache_dir=args.cache, **spin)
+        state = jax.tree_util.tree_map(lambda x: x[0], flow)
+        recs.append(optimise(cfd, state, re, cfg, out / f"re{re:g}",
+                             setup={"preset": args.preset, "spin_up": spin}))
+        print(f"Re {re:g}: open-loop optimum over T = {cfg.horizon:g}: "
+              f"{recs[-1]['drag_reduction_pct']:.1f}% ({recs[-1]['iters_done']} iterations, "
+              f"{recs[-1]['wall_s_per_iter']:.1f} s each)")
+    print(compare_table(recs, args.compare, out / "optimal.md"))
+
+
 def _mpc_study(args) -> None:
     from jaxfml import presets
     from jaxfml.fml.checkpoint import load_fml
@@ -711,6 +735,20 @@ def main(argv=None) -> None:
             p.add_argument("--no-residual", action="store_true",
                            help="predict V_{n+1} directly instead of the increment")
         p.set_defaults(func=func)
+    p = sub.add_parser("optimal", help="open-loop optimal forcing by gradients through the CFD")
+    p.add_argument("--preset", choices=("tiny", "quick", "paper"), default="quick")
+    p.add_argument("--re", type=_re_list, default=None, help="default: the Type-I Re")
+    p.add_argument("--horizon", type=_duration, default=20.0, help="time units optimised")
+    p.add_argument("--iters", type=_count, default=40, help="Adam iterations")
+    p.add_argument("--lr", type=_positive, default=0.1, help="Adam learning rate on z")
+    p.add_argument("--compare", default=None, metavar="DIR",
+                   help="a `jaxfml control` folder: its runs from the same developed state "
+                        "scored over the same horizon beside the optimum")
+    p.add_argument("--q-max", type=_positive, default=None)
+    p.add_argument("--cells-per-d", type=_count, default=None)
+    p.add_argument("--out", default=None, help="default: runs/optimal/<preset>")
+    p.add_argument("--cache", default="runs/cache")
+    p.set_defaults(func=_optimal)
     p = sub.add_parser("figures", help="tables and figures from closed-loop run folders")
     p.add_argument("runs", nargs="+", help="folders written by `jaxfml control`")
     p.set_defaults(func=_figures)
