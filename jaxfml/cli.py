@@ -482,6 +482,24 @@ def _refine(args) -> None:
     print(f"refined model and policy: {json.loads((out / 'final.json').read_text())}")
 
 
+def _train_ppo_cfd(args) -> None:
+    from jaxfml import presets
+    from jaxfml.control.cfd_ppo import train_ppo_cfd
+    from jaxfml.control.ppo import PPOConfig
+
+    reynolds = args.re or (presets.type1_reynolds(args.preset),)
+    cfd = presets.closed_loop_cfd(args.preset, max(reynolds), cells_per_d=args.cells_per_d)
+    cfg = _override(PPOConfig(n_envs=args.n_envs, episodes=args.episodes,
+                              minibatches=args.n_envs), args.ppo)
+    out = Path(args.out or f"runs/ppo_cfd/{args.preset}")
+    summary = train_ppo_cfd(cfd, reynolds, cfg, out, n_m=presets.fml_config(args.preset,
+                                                                            "fml1").n_m,
+                            phases=args.phases, chunk=args.chunk, seed=args.seed,
+                            cache_dir=args.cache, spin_up=presets.spin_up_kwargs(args.preset))
+    print(json.dumps({k: summary[k] for k in ("updates", "cfd_steps", "cfd_wall_s",
+                                              "final_mean_return")}, indent=1))
+
+
 def _optimal(args) -> None:
     import jax
 
@@ -735,6 +753,22 @@ def main(argv=None) -> None:
             p.add_argument("--no-residual", action="store_true",
                            help="predict V_{n+1} directly instead of the increment")
         p.set_defaults(func=func)
+    p = sub.add_parser("train-ppo-cfd", help="model-free PPO on the CFD itself (resumable)")
+    p.add_argument("--preset", choices=("tiny", "quick", "paper"), default="quick")
+    p.add_argument("--re", type=_re_list, default=None, help="default: the Type-I Re")
+    p.add_argument("--episodes", type=_count, default=504,
+                   help="episodes of 200 steps (504: about 10^5 actions)")
+    p.add_argument("--n-envs", type=_count, default=8, help="CFD envs stepped together")
+    p.add_argument("--chunk", type=_count, default=1, help="updates between checkpoints")
+    p.add_argument("--phases", type=_phase_list, default=(0.0, 1.2, 2.4, 3.6),
+                   help="start phases of the episodes")
+    p.add_argument("--ppo", action="append", metavar="KEY=VALUE",
+                   help="override a PPOConfig field (repeatable)")
+    p.add_argument("--cells-per-d", type=_count, default=None)
+    p.add_argument("--seed", type=_seed, default=0)
+    p.add_argument("--out", default=None, help="default: runs/ppo_cfd/<preset>")
+    p.add_argument("--cache", default="runs/cache")
+    p.set_defaults(func=_train_ppo_cfd)
     p = sub.add_parser("optimal", help="open-loop optimal forcing by gradients through the CFD")
     p.add_argument("--preset", choices=("tiny", "quick", "paper"), default="quick")
     p.add_argument("--re", type=_re_list, default=None, help="default: the Type-I Re")

@@ -176,10 +176,19 @@ def _obs_normaliser(shift, scale):
     return norm
 
 
-def make_train(env: Env, cfg: PPOConfig, obs_shift, obs_scale):
-    """Returns ``train(key, env_params, params0=None) -> TrainOut``, one jittable function;
-    ``params0`` (the parameters of an earlier policy of the same networks) warm-starts it,
-    otherwise the networks are initialised from ``key``.
+class Carry(NamedTuple):
+    """What PPO carries from one update to the next (save it to resume a run)."""
+
+    params: dict
+    opt_state: tuple
+    key: jnp.ndarray
+
+
+def make_updates(env: Env, cfg: PPOConfig, obs_shift, obs_scale):
+    """Returns ``(init(key, params0=None) -> Carry, updates(carry, env_params, n) ->
+    (carry, returns [n], metrics), net)``: PPO split into a start and ``n`` updates (``n``
+    static), so a long run can be done in chunks with its carry saved between them; the
+    chunks compose to exactly the one-call :func:`make_train`.
 
     ``obs_shift``, ``obs_scale`` [n_obs] normalise observations inside the networks (they
     are stored with the policy for deployment).
@@ -191,57 +200,72 @@ def make_train(env: Env, cfg: PPOConfig, obs_shift, obs_scale):
     batch = cfg.n_envs * EPISODE
     mb = batch // cfg.minibatches
 
-    def train(key, env_params, params0=None):
+    def init(key, params0=None) -> Carry:
         init_key, key = jax.random.split(key)
         params = (net.init(init_key, jnp.zeros((env.obs_size,))) if params0 is None
                   else params0)
-        opt_state = opt.init(params)
+        return Carry(params, opt.init(params), key)
 
-        def update(carry, _):
-            params, opt_state, key = carry
-            key, reset_key, act_key, perm_key = jax.random.split(key, 4)
-            states = jax.vmap(env.reset, in_axes=(None, 0))(
-                env_params, jax.random.split(reset_key, cfg.n_envs))
+    def update(carry: Carry, env_params):
+        params, opt_state, key = carry
+        key, reset_key, act_key, perm_key = jax.random.split(key, 4)
+        states = jax.vmap(env.reset, in_axes=(None, 0))(
+            env_params, jax.random.split(reset_key, cfg.n_envs))
 
-            def act(c, k):
-                st = c
-                obs = norm_obs(jax.vmap(env.observe)(st))
-                mean, log_std, value = net.apply(params, obs)
-                a = mean + jnp.exp(log_std) * jax.random.normal(k, mean.shape)
-                st, r, d = jax.vmap(env.step, in_axes=(None, 0, 0))(env_params, st, a)
-                tr = Transition(obs, a, gaussian_log_prob(a, mean, log_std), value,
-                                (r + cfg.j_ref) / cfg.j_scale, d.astype(jnp.float32))
-                return st, (tr, r)
+        def act(c, k):
+            st = c
+            obs = norm_obs(jax.vmap(env.observe)(st))
+            mean, log_std, value = net.apply(params, obs)
+            a = mean + jnp.exp(log_std) * jax.random.normal(k, mean.shape)
+            st, r, d = jax.vmap(env.step, in_axes=(None, 0, 0))(env_params, st, a)
+            tr = Transition(obs, a, gaussian_log_prob(a, mean, log_std), value,
+                            (r + cfg.j_ref) / cfg.j_scale, d.astype(jnp.float32))
+            return st, (tr, r)
 
-            states, (traj, raw) = jax.lax.scan(act, states, jax.random.split(act_key, EPISODE))
-            adv, ret = compute_gae(traj.reward, traj.value, traj.done,
-                                   jnp.zeros(cfg.n_envs), cfg.gamma, cfg.gae_lambda)
-            flat = jax.tree_util.tree_map(lambda x: x.reshape((batch,) + x.shape[2:]),
-                                          (traj, adv, ret))
+        states, (traj, raw) = jax.lax.scan(act, states, jax.random.split(act_key, EPISODE))
+        adv, ret = compute_gae(traj.reward, traj.value, traj.done,
+                               jnp.zeros(cfg.n_envs), cfg.gamma, cfg.gae_lambda)
+        flat = jax.tree_util.tree_map(lambda x: x.reshape((batch,) + x.shape[2:]),
+                                      (traj, adv, ret))
 
-            def epoch(c, k):
-                p, s = c
-                perm = jax.random.permutation(k, batch)
-                shuf = jax.tree_util.tree_map(lambda x: x[perm].reshape(
-                    (cfg.minibatches, mb) + x.shape[1:]), flat)
+        def epoch(c, k):
+            p, s = c
+            perm = jax.random.permutation(k, batch)
+            shuf = jax.tree_util.tree_map(lambda x: x[perm].reshape(
+                (cfg.minibatches, mb) + x.shape[1:]), flat)
 
-                def minibatch(c2, b):
-                    p2, s2 = c2
-                    (_, m), g = jax.value_and_grad(loss_fn, has_aux=True)(p2, *b)
-                    up, s2 = opt.update(g, s2, p2)
-                    return (optax.apply_updates(p2, up), s2), m
+            def minibatch(c2, b):
+                p2, s2 = c2
+                (_, m), g = jax.value_and_grad(loss_fn, has_aux=True)(p2, *b)
+                up, s2 = opt.update(g, s2, p2)
+                return (optax.apply_updates(p2, up), s2), m
 
-                (p, s), m = jax.lax.scan(minibatch, (p, s), shuf)
-                return (p, s), m
+            (p, s), m = jax.lax.scan(minibatch, (p, s), shuf)
+            return (p, s), m
 
-            (params, opt_state), m = jax.lax.scan(epoch, (params, opt_state),
-                                                  jax.random.split(perm_key, cfg.epochs))
-            m = jax.tree_util.tree_map(jnp.mean, m)
-            return (params, opt_state, key), (raw.sum(0).mean(), m)
+        (params, opt_state), m = jax.lax.scan(epoch, (params, opt_state),
+                                              jax.random.split(perm_key, cfg.epochs))
+        m = jax.tree_util.tree_map(jnp.mean, m)
+        return Carry(params, opt_state, key), (raw.sum(0).mean(), m)
 
-        (params, _, _), (returns, metrics) = jax.lax.scan(
-            update, (params, opt_state, key), None, length=cfg.updates)
-        return TrainOut(params, returns, metrics)
+    def updates(carry: Carry, env_params, n: int):
+        carry, (returns, metrics) = jax.lax.scan(lambda c, _: update(c, env_params), carry,
+                                                 None, length=n)
+        return carry, returns, metrics
+
+    return init, updates, net
+
+
+def make_train(env: Env, cfg: PPOConfig, obs_shift, obs_scale):
+    """Returns ``train(key, env_params, params0=None) -> TrainOut``, one jittable function
+    (all ``cfg.updates`` updates of :func:`make_updates`); ``params0`` (the parameters of
+    an earlier policy of the same networks) warm-starts it, otherwise the networks are
+    initialised from ``key``."""
+    init, updates, net = make_updates(env, cfg, obs_shift, obs_scale)
+
+    def train(key, env_params, params0=None):
+        carry, returns, metrics = updates(init(key, params0), env_params, cfg.updates)
+        return TrainOut(carry.params, returns, metrics)
 
     return train, net
 
