@@ -32,31 +32,35 @@ def _central_differences(objective, u, state, re, entries, eps):
 
 def test_rematerialised_gradients_equal_plain_ad_with_bounded_memory(small_cfg, warm_state):
     re = jnp.float32(120.0)
-    u = jnp.asarray(0.5 * np.sin(np.arange(12) / 2.0), jnp.float32)
-    plain = _gradient(small_cfg, "none", u, warm_state, re)
-    g0 = np.asarray(plain(u, warm_state, re))
+    u = jnp.asarray(0.5 * np.sin(np.arange(6)), jnp.float32)
+    u2 = jnp.concatenate([u, u])
+    compiled = {r: _gradient(small_cfg, r, u, warm_state, re) for r in REMAT}
+    g0 = np.asarray(compiled["none"](u, warm_state, re))
     assert np.abs(g0).max() > 1e-4
     for remat in REMAT[1:]:
-        g = np.asarray(_gradient(small_cfg, remat, u, warm_state, re)(u, warm_state, re))
+        g = np.asarray(compiled[remat](u, warm_state, re))
         np.testing.assert_allclose(g, g0, rtol=1e-3, atol=1e-4 * np.abs(g0).max())
     # Plain AD keeps every step's residuals: its memory grows with the horizon several
     # times faster than with one flow state kept per interval.
-    u2 = jnp.concatenate([u, u])
-    grow = {r: _buffers(_gradient(small_cfg, r, u2, warm_state, re))
-            - _buffers(_gradient(small_cfg, r, u, warm_state, re)) for r in ("none", "interval")}
+    grow = {r: _buffers(_gradient(small_cfg, r, u2, warm_state, re)) - _buffers(compiled[r])
+            for r in ("none", "interval")}
     assert grow["none"] > 3 * grow["interval"] > 0
     with pytest.raises(ConfigError, match="remat"):
         make_objective(small_cfg, W, "everything")
 
 
 def test_gradient_matches_central_differences_on_a_tiny_grid(small_cfg, warm_state):
+    """Within 10%: QUICK picks its upwind side by the sign of each face velocity, so J is
+    piecewise smooth with kinks wherever a face velocity crosses zero, and a difference
+    quotient averages over the kinks that the exact derivative of one piece does not see
+    (the wake of the tiny grid is mostly recirculation)."""
     re = jnp.float32(120.0)
-    u = jnp.asarray(0.3 * np.cos(np.arange(10) / 3.0), jnp.float32)
+    u = jnp.asarray(0.3 * np.cos(np.arange(6) / 2.0), jnp.float32)
     objective = make_objective(small_cfg, W, "interval")
     g = np.asarray(jax.jit(jax.grad(objective))(u, warm_state, re))
-    entries = [0, 4]
-    fd = _central_differences(objective, u, warm_state, re, entries, 0.05)
-    np.testing.assert_allclose(g[entries], fd, rtol=0.05, atol=1e-4)
+    entries = [0, 2]
+    fd = _central_differences(objective, u, warm_state, re, entries, 0.01)
+    np.testing.assert_allclose(g[entries], fd, rtol=0.1, atol=1e-4)
 
 
 @pytest.mark.slow

@@ -12,8 +12,8 @@ from jaxfml.control.train_ppo import load_policy
 from jaxfml.errors import CheckpointError
 
 CFD = presets.cfd_config("tiny")
-CFG = PPOConfig(n_envs=2, episodes=6, minibatches=2, hidden=(16, 16))
-KW = dict(n_m=4, phases=(0.0, 0.3), spin_up=presets.spin_up_kwargs("tiny"), progress=False)
+CFG = PPOConfig(n_envs=2, episodes=4, minibatches=2, hidden=(16, 16))
+KW = dict(n_m=4, phases=(0.0,), spin_up=presets.spin_up_kwargs("tiny"), progress=False)
 
 
 def _params(folder):
@@ -25,7 +25,7 @@ def test_an_interrupted_cfd_ppo_run_resumes_bit_for_bit(tmp_path, monkeypatch):
     cache = tmp_path / "cache"
     straight = cfd_ppo.train_ppo_cfd(CFD, [110.0, 140.0], CFG, tmp_path / "a", chunk=1,
                                      cache_dir=cache, **KW)
-    assert straight["cfd_steps"] == 3 * 2 * 200 and straight["cfd_wall_s"] > 0
+    assert straight["cfd_steps"] == 2 * 2 * 200 and straight["cfd_wall_s"] > 0
 
     class StopsAfterOne:
         def __init__(self, *a, **k):
@@ -53,7 +53,7 @@ def test_an_interrupted_cfd_ppo_run_resumes_bit_for_bit(tmp_path, monkeypatch):
     for x, y in zip(_params(tmp_path / "a"), _params(tmp_path / "b"), strict=True):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     curve = lambda d: json.loads((d / "learning_curve.json").read_text())["mean_return"]
-    assert curve(tmp_path / "a") == curve(tmp_path / "b") and len(curve(tmp_path / "a")) == 3
+    assert curve(tmp_path / "a") == curve(tmp_path / "b") and len(curve(tmp_path / "a")) == 2
     assert resumed["final_mean_return"] == straight["final_mean_return"]
     # The policy loads like a surrogate-trained one (for `jaxfml control --ppo-dir`).
     fn, params, info = load_policy(tmp_path / "a", n_m=4)

@@ -20,6 +20,7 @@ history are written atomically.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import time
 from pathlib import Path
@@ -86,9 +87,15 @@ def smoothed(z: jnp.ndarray) -> jnp.ndarray:
 
 def make_problem(cfd: CylinderConfig, cfg: OptimalConfig):
     """Returns ``(step(z, opt_state, state, re) -> (z, opt_state, J, |grad|), init(z))``,
-    one jitted Adam iteration on J(smoothed(z))."""
-    objective = adjoint.make_objective(cfd, cfg.w_lift, cfg.remat)
-    opt = optax.adam(cfg.lr)
+    one jitted Adam iteration on J(smoothed(z)) (compiled once per grid and setting:
+    ``iters`` does not enter it)."""
+    return _problem(cfd, cfg.lr, cfg.w_lift, cfg.remat)
+
+
+@functools.lru_cache(maxsize=None)
+def _problem(cfd: CylinderConfig, lr: float, w_lift: float, remat: str):
+    objective = adjoint.make_objective(cfd, w_lift, remat)
+    opt = optax.adam(lr)
 
     def loss(z, state, re):
         return objective(smoothed(z), state, re)
