@@ -475,7 +475,7 @@ def _refine(args) -> None:
     setup = Setup(train=presets.train_config(args.preset, args.model),
                   ppo=presets.ppo_config(args.preset), mpc=presets.mpc_config(args.preset),
                   eval_re=eval_re, histories=_control_histories(args),
-                  spin_up=presets.spin_up_kwargs(args.preset))
+                  spin_up=presets.spin_up_kwargs(args.preset), explore_re=args.explore_re)
     out = Path(args.out or _dir("refine", args))
     refine(base, fml_dir, ppo_dir, cfg, setup, out, cache_dir=args.cache)
     print((out / "refine.md").read_text())
@@ -737,6 +737,9 @@ def main(argv=None) -> None:
                                 "finished refinement")
             p.add_argument("--controllers", default=None, metavar="NAME,NAME,...",
                            help="run on the CFD each round (default: lift_p,ppo,mpc)")
+            p.add_argument("--explore-re", type=_re_list, default=None, metavar="RE,RE,...",
+                           help="Re of the exploration runs (default: the data set's own, "
+                                "whose developed states generate cached)")
         if name == "train-ppo":
             p.add_argument("--fml-dir", default=None)
             p.add_argument("--episodes", type=_count, default=None, help="override the preset")

@@ -6,8 +6,9 @@ controllers go (README, "Against the classical baselines"). Each round of
 
 1. runs every controller of the round on the CFD (:func:`jaxfml.closed_loop.controlled_runs`):
    one noise-free run per evaluation Re from the developed state (the round's measurement)
-   and ``n_explore`` runs at Re drawn from the data set's range, each from a random start
-   phase with Gaussian exploration noise of standard deviation ``noise`` on every 0.1;
+   and ``n_explore`` runs at Re drawn from the data set's own trajectories, each from a
+   random start phase with Gaussian exploration noise of standard deviation ``noise`` on
+   every 0.1;
 2. measures, before anything is trained on them, the round's G along each noise-free run
    (C_D relative L2 and C_L rms / amplitude over windows of T = 2) and the drag reduction
    the surrogate predicts for it from the same start against the one the CFD gave;
@@ -63,7 +64,7 @@ class RefineConfig:
         last refined ones).
       controllers: controllers run on the CFD each round (``NAMES`` of
         :mod:`jaxfml.control.controllers`; baselines take the round's sweep settings).
-      n_explore: noisy runs per controller and round, at Re drawn from the data range.
+      n_explore: noisy runs per controller and round, at Re drawn from the data set's.
       noise: standard deviation of the Gaussian exploration noise added to u every 0.1.
       fml_steps, fml_lr: optimizer steps and initial learning rate of each continuation
         of G (the preset's batch, decay and loss otherwise).
@@ -114,6 +115,8 @@ class Setup:
       eval_re: Re of the noise-free measurement runs.
       histories: [H, L, 2] developed histories PPO trains from (the control Re).
       spin_up: spin-up keyword arguments of the developed states.
+      explore_re: Re the exploration runs draw from; None: the data set's own (their
+        developed states were cached when the data were made).
     """
 
     train: TrainConfig
@@ -122,19 +125,19 @@ class Setup:
     eval_re: tuple[float, ...]
     histories: np.ndarray
     spin_up: dict = dataclasses.field(default_factory=dict)
+    explore_re: tuple[float, ...] | None = None
 
 
-def _members(cfg: RefineConfig, data_cfg, setup: Setup, r: int, c: int):
+def _members(cfg: RefineConfig, data_cfg, setup: Setup, r: int, c: int, re_pool):
     """(re [B], k_phase [B], noise [B, N]) of controller ``c`` in round ``r``: first one
-    noise-free run from the developed state per evaluation Re, then the exploration runs."""
+    noise-free run from the developed state per evaluation Re, then the exploration runs
+    at Re drawn from ``re_pool`` (the data set's own Re, whose developed states are
+    cached: a fresh Re would need a spin-up from a sudden start)."""
     key = jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(cfg.seed), r), c)
     re_key, phase_key, noise_key = jax.random.split(key, 3)
-    lo, hi = data_cfg.re_range
+    pool = np.unique(np.asarray(re_pool, np.float64))
     n, m = data_cfg.n_step, cfg.n_explore
-    re_x = np.asarray(jax.random.uniform(re_key, (m,), minval=lo, maxval=hi), np.float64)
-    if hi > lo and data_cfg.re_quantum > 0:
-        re_x = np.clip(np.round(re_x / data_cfg.re_quantum) * data_cfg.re_quantum, lo, hi)
-    re_x = re_x if hi > lo else np.full(m, lo)
+    re_x = pool[np.asarray(jax.random.randint(re_key, (m,), 0, len(pool)))]
     k_x = np.asarray(jax.random.randint(phase_key, (m,), 0, data_cfg.n_phase + 1))
     eps = cfg.noise * np.asarray(jax.random.normal(noise_key, (m, n)), np.float32)
     e = len(setup.eval_re)
@@ -165,7 +168,7 @@ def _source(cfg: RefineConfig, r: int, name: str, fml_digest: str) -> str:
 
 
 def collect(cfg: RefineConfig, data_cfg, setup: Setup, r: int, model, fml_digest: str,
-            ctrls: dict, out, cache_dir="runs/cache", progress: bool = True) -> dict:
+            ctrls: dict, out, re_pool, cache_dir="runs/cache", progress: bool = True) -> dict:
     """Round ``r``'s CFD runs of every controller in ``ctrls`` (:func:`make_set`), written
     to ``out/runs_<name>.npz`` in the data chunk format (plus ``eval``, ``noise``,
     ``wall_s`` and ``source``), or read back.
@@ -191,7 +194,7 @@ def collect(cfg: RefineConfig, data_cfg, setup: Setup, r: int, model, fml_digest
                                    "delete the round's folder to rerun it")
             recs[name] = rec
             continue
-        res, k_phase, noise = _members(cfg, data_cfg, setup, r, c)
+        res, k_phase, noise = _members(cfg, data_cfg, setup, r, c, re_pool)
         log.info("round %d: %s on the CFD, %d runs", r, name, len(res))
         got = controlled_runs(data_cfg.cfd, ctrl, plan0, cp, model.config.n_m, res, k_phase,
                               noise, cache_dir=cache_dir, spin_up=setup.spin_up,
@@ -278,7 +281,8 @@ def refine(base: Dataset, fml_dir, ppo_dir, cfg: RefineConfig, setup: Setup, out
         f_dir, p_dir = dirs[r]
         model, params, norm, ctrls = _controllers(cfg, f_dir, p_dir, setup.mpc)
         recs = collect(cfg, data_cfg, setup, r, model,
-                       digest(params, norm, model.config.to_dict()), ctrls, rdir, cache_dir,
+                       digest(params, norm, model.config.to_dict()), ctrls, rdir,
+                       base.re if setup.explore_re is None else setup.explore_re, cache_dir,
                        progress)
         for name, rec in recs.items():
             rows += [{"round": r, **row} for row in measure(rec, name, model, params, norm,

@@ -22,18 +22,19 @@ def test_rounds_stay_out_of_the_key_so_a_refinement_can_be_extended():
     assert dataclasses.replace(cfg, noise=0.1).key() != cfg.key()
 
 
-def test_members_are_reproducible_noise_free_first_and_inside_the_data_range():
+def test_members_are_reproducible_noise_free_first_and_at_the_data_sets_re():
     data = presets.data_config("quick", "fml2")
     setup = Setup(train=None, ppo=None, mpc=None, eval_re=(100.0, 300.0, 500.0),
                   histories=np.zeros((1, 60, 2)))
     cfg = RefineConfig(n_explore=5, noise=0.3)
-    re, k, eps = _members(cfg, data, setup, 1, 2)
-    re2, k2, eps2 = _members(cfg, data, setup, 1, 2)
+    pool = [123.45, 250.0, 250.0, 480.1]
+    re, k, eps = _members(cfg, data, setup, 1, 2, pool)
+    re2, k2, eps2 = _members(cfg, data, setup, 1, 2, pool)
     assert np.array_equal(re, re2) and np.array_equal(k, k2) and np.array_equal(eps, eps2)
     assert re[:3].tolist() == [100.0, 300.0, 500.0] and k[:3].tolist() == [0, 0, 0]
     assert not eps[:3].any() and eps.shape == (8, data.n_step)
-    assert np.all((re[3:] >= 100) & (re[3:] <= 500)) and np.all((k >= 0) & (k <= data.n_phase))
+    assert set(re[3:]) <= set(pool) and np.all((k >= 0) & (k <= data.n_phase))
     assert abs(eps[3:].std() - 0.3) < 0.02
-    other_round = _members(cfg, data, setup, 2, 2)[2]
-    other_ctrl = _members(cfg, data, setup, 1, 0)[2]
+    other_round = _members(cfg, data, setup, 2, 2, pool)[2]
+    other_ctrl = _members(cfg, data, setup, 1, 0, pool)[2]
     assert not np.array_equal(eps, other_round) and not np.array_equal(eps, other_ctrl)
