@@ -162,8 +162,12 @@ def _controllers(cfg: RefineConfig, fml_dir, ppo_dir, mpc_cfg):
                                          baseline_settings=settings)
 
 
-def _source(cfg: RefineConfig, r: int, name: str, fml_digest: str) -> str:
-    blob = json.dumps([FORMAT, cfg.key(), r, name, fml_digest]).encode()
+def _source(cfg: RefineConfig, r: int, name: str, fml_digest: str, eval_re, re_pool) -> str:
+    """Content key of one controller's runs in round ``r``: the settings, the model and
+    the Re they were drawn at."""
+    pool = np.unique(np.asarray(re_pool, np.float64)).tolist()
+    blob = json.dumps([FORMAT, cfg.key(), r, name, fml_digest, [float(x) for x in eval_re],
+                       pool]).encode()
     return hashlib.sha256(blob).hexdigest()[:12]
 
 
@@ -184,7 +188,7 @@ def collect(cfg: RefineConfig, data_cfg, setup: Setup, r: int, model, fml_digest
     recs = {}
     for c, (name, (ctrl, plan0, cp)) in enumerate(ctrls.items()):
         path = out / f"runs_{name}.npz"
-        source = _source(cfg, r, name, fml_digest)
+        source = _source(cfg, r, name, fml_digest, setup.eval_re, re_pool)
         if path.exists():
             rec = read_chunk(path, data_cfg)
             with np.load(path) as f:
