@@ -337,13 +337,15 @@ def _figure(rows: list[dict], path) -> None:
 
     fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(9.5, 3.4))
     for name in dict.fromkeys(w["controller"] for w in rows):
-        rs = sorted({w["round"] for w in rows if w["controller"] == name})
-        mean = lambda k: [np.mean([w[k] for w in rows if w["controller"] == name
-                                   and w["round"] == r]) for r in rs]
-        line, = ax0.plot(rs, mean("cfd_reduction_pct"), "o-", label=f"{name} (CFD)")
-        ax0.plot(rs, mean("surrogate_reduction_pct"), "s--", color=line.get_color(),
+        mine = [w for w in rows if w["controller"] == name]
+        rs = sorted({w["round"] for w in mine})
+        by_round = [[w for w in mine if w["round"] == r] for r in rs]
+        mean = {k: [np.mean([w[k] for w in ws]) for ws in by_round]
+                for k in ("cfd_reduction_pct", "surrogate_reduction_pct", "cd_err")}
+        line, = ax0.plot(rs, mean["cfd_reduction_pct"], "o-", label=f"{name} (CFD)")
+        ax0.plot(rs, mean["surrogate_reduction_pct"], "s--", color=line.get_color(),
                  label=f"{name} (surrogate)")
-        ax1.plot(rs, 100 * np.asarray(mean("cd_err")), "o-", color=line.get_color(),
+        ax1.plot(rs, 100 * np.asarray(mean["cd_err"]), "o-", color=line.get_color(),
                  label=name)
     ax0.set_xlabel("round")
     ax0.set_ylabel("drag reduction (%)")

@@ -45,8 +45,10 @@ def test_a_step_is_one_solver_interval_with_the_controllers_reward(params):
     i = int(np.nonzero(np.asarray(p.re) == float(s.re))[0][0])
     assert float(s.qoi.v_window[-1, 0]) in np.asarray(p.histories[i:i + 2, -1, 0]).tolist()
     # A batch over Re steps every member as it would alone.
-    batch = jax.tree_util.tree_map(lambda *x: jnp.stack(x), s, env.reset(p, jax.random.PRNGKey(9)))
-    b1, rb, _ = jax.jit(jax.vmap(env.step, in_axes=(None, 0, 0)))(p, batch, jnp.asarray([0.6, -0.2]))
+    batch = jax.tree_util.tree_map(lambda *x: jnp.stack(x), s,
+                                   env.reset(p, jax.random.PRNGKey(9)))
+    step_batch = jax.jit(jax.vmap(env.step, in_axes=(None, 0, 0)))
+    b1, _, _ = step_batch(p, batch, jnp.asarray([0.6, -0.2]))
     np.testing.assert_allclose(b1.qoi.v_window[0, -1], s1.qoi.v_window[-1], rtol=1e-5)
 
 

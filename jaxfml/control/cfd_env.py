@@ -159,7 +159,7 @@ def cfd_env_params(cfd: CylinderConfig, reynolds, phases=(0.0,), cache_dir="runs
     traj = jitted_trajectory(cfd)
     out_f, out_h, out_re = [], [], []
     for b, re in enumerate(res):
-        flow = jax.tree_util.tree_map(lambda x: x[b], flows)
+        flow = jax.tree_util.tree_map(lambda x, b=b: x[b], flows)
         h = np.asarray(hist[b][-n_hist:], np.float32)
         for k in steps:
             f, hh = flow, h

@@ -218,6 +218,11 @@ def _figure(rec: dict, path) -> None:
     save(fig, path)
 
 
+def _j(run, n: int, w_lift: float) -> float:
+    """J = <C_D> + w_L |<C_L>| over the first ``n`` intervals of a closed-loop run."""
+    return float(run.cd[:n].mean()) + w_lift * abs(float(run.cl[:n].mean()))
+
+
 def compare_table(recs: list[dict], control_dir, path) -> str:
     """Markdown table of each optimum beside the runs of a ``jaxfml control`` folder from
     the same developed state (phase 0, same grid), scored the same way: mean C_D over the
@@ -244,11 +249,10 @@ def compare_table(recs: list[dict], control_dir, path) -> str:
         base = runs.pop("baseline")
         if len(base.cd) < n or setups["baseline"]["cfd"] != rec["cfd"]:
             continue
-        j_of = lambda r: float(r.cd[:n].mean()) + rec["w_lift"] * abs(float(r.cl[:n].mean()))
         for name, run in runs.items():
             if len(run.cd) < n or setups[name]["cfd"] != rec["cfd"]:
                 continue
-            red_j = 100 * (1 - j_of(run) / j_of(base))
+            red_j = 100 * (1 - _j(run, n, rec["w_lift"]) / _j(base, n, rec["w_lift"]))
             red = 100 * (1 - float(run.cd[:n].mean()) / float(base.cd[:n].mean()))
             lines.append(f"| {rec['re']:g} | {rec['horizon']:g} | {name} | {red_j:.1f}% | "
                          f"{red_j - opt:+.1f} pts | {red:.1f}% |")
