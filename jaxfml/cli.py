@@ -500,6 +500,35 @@ def _train_ppo_cfd(args) -> None:
                                               "final_mean_return")}, indent=1))
 
 
+def _cfd_mpc(args) -> None:
+    import jax
+    import numpy as np
+
+    from jaxfml import presets
+    from jaxfml.cfd.developed import developed_states
+    from jaxfml.control.cfd_mpc import CFDMPCConfig, add_to_comparison, run_cfd_mpc
+    from jaxfml.report import case_folder
+
+    cfg = CFDMPCConfig(horizon=args.horizon, replan=args.replan, iters=args.iters)
+    re = args.re or presets.type1_reynolds(args.preset)
+    cfd = presets.closed_loop_cfd(args.preset, re, cells_per_d=args.cells_per_d)
+    spin = presets.spin_up_kwargs(args.preset)
+    flow, _, _ = developed_states(cfd, [re], cache_dir=args.cache, **spin)
+    state = jax.tree_util.tree_map(lambda x: x[0], flow)
+    out = Path(args.out or f"runs/cfd_mpc/{args.preset}_re{re:g}")
+    setup = {"preset": args.preset, "spin_up": spin}
+    res = run_cfd_mpc(cfd, re, state, cfg, args.t_end, out, setup=setup)
+    decisions = res.controller_ms[res.controller_ms > 0]
+    print(f"CFD-MPC Re {re:g}: mean C_D {res.cd.mean():.4f} over T = {args.t_end:g}; "
+          f"{len(decisions)} decisions, {np.median(decisions) / 1e3:.1f} s each (offline)")
+    if args.compare:
+        folder = case_folder(args.compare, re)
+        row = add_to_comparison(folder, res, {**setup, "re": float(re), "cfd": cfd.key(),
+                                              "t_end": float(args.t_end), **cfg.to_dict()})
+        print(f"added to {folder}/results.json: drag reduction "
+              f"{row['drag_reduction_pct']:.1f}%; redraw with `jaxfml figures {args.compare}`")
+
+
 def _optimal(args) -> None:
     import jax
 
@@ -772,6 +801,20 @@ def main(argv=None) -> None:
     p.add_argument("--out", default=None, help="default: runs/ppo_cfd/<preset>")
     p.add_argument("--cache", default="runs/cache")
     p.set_defaults(func=_train_ppo_cfd)
+    p = sub.add_parser("cfd-mpc", help="receding-horizon MPC through the CFD (offline reference)")
+    p.add_argument("--preset", choices=("tiny", "quick", "paper"), default="quick")
+    p.add_argument("--re", type=_positive, default=None, help="default: the Type-I Re")
+    p.add_argument("--t-end", type=_closed_loop_time, default=20.0)
+    p.add_argument("--horizon", type=_count, default=47, help="intervals planned")
+    p.add_argument("--replan", type=_count, default=5, help="intervals between decisions")
+    p.add_argument("--iters", type=_count, default=10, help="Adam iterations per decision")
+    p.add_argument("--compare", default=None, metavar="DIR",
+                   help="a `jaxfml control` folder of the same --t-end: the run is added "
+                        "to its results as cfd_mpc")
+    p.add_argument("--cells-per-d", type=_count, default=None)
+    p.add_argument("--out", default=None, help="default: runs/cfd_mpc/<preset>_re<Re>")
+    p.add_argument("--cache", default="runs/cache")
+    p.set_defaults(func=_cfd_mpc)
     p = sub.add_parser("optimal", help="open-loop optimal forcing by gradients through the CFD")
     p.add_argument("--preset", choices=("tiny", "quick", "paper"), default="quick")
     p.add_argument("--re", type=_re_list, default=None, help="default: the Type-I Re")

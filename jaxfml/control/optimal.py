@@ -76,12 +76,12 @@ class OptimalConfig:
         return dataclasses.asdict(self)
 
 
-def smoothed(z: jnp.ndarray) -> jnp.ndarray:
+def smoothed(z: jnp.ndarray, u_prev=0.0) -> jnp.ndarray:
     """u [N] from the unconstrained z [N]: a = tanh(z), u_n = (1 - alpha) u_{n-1} +
-    alpha a_n with alpha = 0.5 and u_{-1} = 0 (always inside [-1, 1])."""
+    alpha a_n with alpha = 0.5 from u_{-1} = ``u_prev`` (inside [-1, 1] when it is)."""
     a = jnp.tanh(z)
     _, u = jax.lax.scan(lambda prev, an: ((1 - SMOOTHING) * prev + SMOOTHING * an,) * 2,
-                        jnp.zeros((), z.dtype), a)
+                        jnp.asarray(u_prev, z.dtype), a)
     return u
 
 
