@@ -5,7 +5,7 @@ import pytest
 
 from jaxfml import presets
 from jaxfml.cfd import initial_state
-from jaxfml.cfd.adjoint import REMAT, make_objective
+from jaxfml.cfd.adjoint import make_objective
 from jaxfml.cfd.solver import jitted_trajectory
 from jaxfml.errors import ConfigError
 
@@ -34,10 +34,12 @@ def test_rematerialised_gradients_equal_plain_ad_with_bounded_memory(small_cfg, 
     re = jnp.float32(120.0)
     u = jnp.asarray(0.5 * np.sin(np.arange(6)), jnp.float32)
     u2 = jnp.concatenate([u, u])
-    compiled = {r: _gradient(small_cfg, r, u, warm_state, re) for r in REMAT}
+    # "step" is also inside "interval+step".
+    compiled = {r: _gradient(small_cfg, r, u, warm_state, re)
+                for r in ("none", "interval", "interval+step")}
     g0 = np.asarray(compiled["none"](u, warm_state, re))
     assert np.abs(g0).max() > 1e-4
-    for remat in REMAT[1:]:
+    for remat in ("interval", "interval+step"):
         g = np.asarray(compiled[remat](u, warm_state, re))
         np.testing.assert_allclose(g, g0, rtol=1e-3, atol=1e-4 * np.abs(g0).max())
     # Plain AD keeps every step's residuals: its memory grows with the horizon several
