@@ -30,13 +30,11 @@ from jaxfml.cfd.diagnostics import vorticity_window
 from jaxfml.cfd.solver import make_interval
 from jaxfml.control.baselines import zero_controller
 from jaxfml.control.env import initial_state, push, window_length
+from jaxfml.data.generate import SEGMENT, from_start, healthy
 from jaxfml.errors import ConfigError, RunFileError
 from jaxfml.io import atomic_save_npz, atomic_write_json
 
 log = logging.getLogger(__name__)
-
-SEGMENT = 100
-"""Intervals per jitted call of :func:`controlled_runs` (health is checked between)."""
 
 
 class LoopResult(NamedTuple):
@@ -289,16 +287,13 @@ def controlled_runs(cfd: CylinderConfig, controller: Callable, plan0, ctrl_param
     for s0 in tqdm(range(0, total, SEGMENT), desc="controlled runs", disable=not progress):
         seg = (jnp.asarray(eps[:, s0:s0 + SEGMENT]), jnp.asarray(active[:, s0:s0 + SEGMENT]))
         flow, qoi, plan, samples, u = run(flow, qoi, plan, seg, ctrl_params, re_j)
-        cd, cl = np.asarray(samples.cd), np.asarray(samples.cl)
-        bad |= ~(np.all(np.asarray(samples.finite), axis=1) & np.all(np.isfinite(cd), axis=1)
-                 & np.all(np.asarray(samples.cfl) <= 1.0, axis=1))
-        rec.append(np.stack([cd, cl], axis=-1))
+        bad |= ~healthy(samples)
+        rec.append(np.stack([np.asarray(samples.cd), np.asarray(samples.cl)], axis=-1))
         applied.append(np.asarray(u))
-    rec, applied = np.concatenate(rec, axis=1), np.concatenate(applied, axis=1)
     for i in np.nonzero(bad)[0]:
         log.warning("controlled run %d (Re = %.2f) diverged; left out", i, res[i])
     keep = np.nonzero(~bad)[0]
-    V = np.stack([rec[i, k_phase[i]:k_phase[i] + n + 1] for i in keep]).reshape(-1, n + 1, 2)
-    u = np.stack([applied[i, k_phase[i]:k_phase[i] + n] for i in keep]).reshape(-1, n)
-    return {"V": V.astype(np.float32), "u": u.astype(np.float32), "keep": keep,
-            "failed": np.nonzero(bad)[0], "wall_s": time.perf_counter() - tic}
+    V, u = from_start(np.concatenate(rec, axis=1), np.concatenate(applied, axis=1), k_phase,
+                      n, keep)
+    return {"V": V, "u": u, "keep": keep, "failed": np.nonzero(bad)[0],
+            "wall_s": time.perf_counter() - tic}

@@ -105,6 +105,23 @@ def _shard(tree, batch: int):
     return jax.tree_util.tree_map(lambda x: jax.device_put(x, sharding), tree)
 
 
+def healthy(samples) -> np.ndarray:
+    """[B] whether every interval of each member in ``samples`` (Sample fields [B, S]) was
+    finite and inside the CFL bound."""
+    return (np.all(np.asarray(samples.finite), axis=1)
+            & np.all(np.isfinite(np.asarray(samples.cd)), axis=1)
+            & np.all(np.asarray(samples.cfl) <= 1.0, axis=1))
+
+
+def from_start(rec: np.ndarray, applied: np.ndarray, starts, n: int, keep):
+    """The kept members' records from their start of control: (V [B', n + 1, 2] float32
+    from ``rec`` [B, T + 1, 2], u [B', n] float32 from ``applied`` [B, T]), member i
+    starting at ``starts[i]``."""
+    V = np.stack([rec[i, starts[i]:starts[i] + n + 1] for i in keep]).reshape(-1, n + 1, 2)
+    u = np.stack([applied[i, starts[i]:starts[i] + n] for i in keep]).reshape(-1, n)
+    return V.astype(np.float32), u.astype(np.float32)
+
+
 def run_chunk(cfg: DataConfig, members: list[int], cache_dir, progress: bool = False) -> dict:
     """Simulates trajectories ``members`` together; returns the chunk's arrays."""
     plans = [plan(cfg, j) for j in members]
@@ -144,19 +161,15 @@ def run_chunk(cfg: DataConfig, members: list[int], cache_dir, progress: bool = F
             act = _shard(jnp.asarray(active[:, s0:s0 + SEGMENT]), b)
             state, carry, samples, u_seg = law_run(state, carry, (seg, act), law, re_j)
             applied.append(np.asarray(u_seg))
-        cd, cl = np.asarray(samples.cd), np.asarray(samples.cl)
-        bad |= ~(np.all(np.asarray(samples.finite), axis=1) & np.all(np.isfinite(cd), axis=1)
-                 & np.all(np.asarray(samples.cfl) <= 1.0, axis=1))
-        rec.append(np.stack([cd, cl], axis=-1))
+        bad |= ~healthy(samples)
+        rec.append(np.stack([np.asarray(samples.cd), np.asarray(samples.cl)], axis=-1))
     rec = np.concatenate(rec, axis=1)
     keep = np.nonzero(~bad)[0]
     for i in np.nonzero(bad)[0]:
         log.warning("trajectory %d (Re = %.2f) diverged; left out of the data set",
                     members[i], res[i])
-    applied = np.concatenate(applied, axis=1)
-    V = np.stack([rec[i, plans[i][1]:plans[i][1] + n + 1] for i in keep]).reshape(-1, n + 1, 2)
-    u = np.stack([applied[i, plans[i][1]:plans[i][1] + n] for i in keep]).reshape(-1, n)
-    return {"V": V.astype(np.float32), "u": u.astype(np.float32), "re": res[keep],
+    V, u = from_start(rec, np.concatenate(applied, axis=1), [p[1] for p in plans], n, keep)
+    return {"V": V, "u": u, "re": res[keep],
             "index": np.asarray(members, np.int64)[keep],
             "failed": np.asarray(members, np.int64)[bad]}
 
