@@ -25,8 +25,6 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
-import orbax.checkpoint as ocp
 from tqdm.auto import tqdm
 
 from jaxfml.cfd import adjoint
@@ -35,7 +33,7 @@ from jaxfml.cfd.diagnostics import vorticity_window
 from jaxfml.cfd.solver import jitted_trajectory
 from jaxfml.closed_loop import LoopResult, load_run, save_run, summarize
 from jaxfml.control.cost import W_LIFT
-from jaxfml.control.optimal import smoothed
+from jaxfml.control.optimal import adam_step, smoothed
 from jaxfml.errors import ConfigError, RunFileError
 from jaxfml.io import atomic_save_npz, atomic_write_json
 
@@ -69,25 +67,22 @@ class CFDMPCConfig:
 
 @functools.lru_cache(maxsize=None)
 def _planner(cfd: CylinderConfig, cfg: CFDMPCConfig):
-    """Jitted ``plan(z, flow, u_prev, re) -> (z_best, J_best)``: ``iters`` Adam steps."""
-    objective = adjoint.make_objective(cfd, cfg.w_lift, cfg.remat)
-    opt = optax.adam(cfg.lr)
-
-    def loss(z, flow, u_prev, re):
-        return objective(smoothed(z, u_prev), flow, re)
+    """Jitted ``plan(z, flow, u_prev, re) -> (z_best, J_best)``: ``iters`` iterations of
+    the open-loop optimum's Adam step (:func:`jaxfml.control.optimal.adam_step`) from a
+    fresh Adam state, keeping the best iterate."""
+    step, init = adam_step(cfd, cfg.lr, cfg.w_lift, cfg.remat)
 
     @jax.jit
     def plan(z, flow, u_prev, re):
         def body(c, _):
             z, s, best_z, best_j = c
-            j, g = jax.value_and_grad(loss)(z, flow, u_prev, re)
+            z_new, s, j, _ = step(z, s, flow, re, u_prev)
             better = j < best_j
             best_z, best_j = jnp.where(better, z, best_z), jnp.where(better, j, best_j)
-            up, s = opt.update(g, s, z)
-            return (optax.apply_updates(z, up), s, best_z, best_j), j
+            return (z_new, s, best_z, best_j), None
 
-        init = (z, opt.init(z), z, jnp.asarray(jnp.inf, z.dtype))
-        (_, _, best_z, best_j), _ = jax.lax.scan(body, init, None, length=cfg.iters)
+        start = (z, init(z), z, jnp.asarray(jnp.inf, z.dtype))
+        (_, _, best_z, best_j), _ = jax.lax.scan(body, start, None, length=cfg.iters)
         return best_z, best_j
 
     return plan
@@ -96,7 +91,7 @@ def _planner(cfd: CylinderConfig, cfg: CFDMPCConfig):
 def run_cfd_mpc(cfd: CylinderConfig, re: float, state, cfg: CFDMPCConfig, t_end: float,
                 out, setup: dict | None = None, progress: bool = True) -> LoopResult:
     """Runs (or resumes) the receding-horizon MPC for ``t_end`` from ``state``; the
-    checkpoint lives in ``out/cfd_mpc_ckpt``.
+    checkpoint (flow, plan and records of the last decision) is ``out/cfd_mpc_ckpt.npz``.
 
     Returns:
       the run as a LoopResult (controller_ms: each decision's time on its first interval).
@@ -110,17 +105,21 @@ def run_cfd_mpc(cfd: CylinderConfig, re: float, state, cfg: CFDMPCConfig, t_end:
     re_j = jnp.float32(re)
     rec = {k: [] for k in ("cd", "cl", "u", "controller_ms", "cfd_ms")}
     z, flow, half = jnp.zeros(cfg.horizon, jnp.float32), state, np.zeros(0, np.float32)
-    ckpt, meta = out / "cfd_mpc_ckpt", out / "cfd_mpc_ckpt.npz"
-    if meta.exists():
-        with np.load(meta) as f:
-            if json.loads(str(f["setup"])) != json.loads(json.dumps(setup, sort_keys=True)):
-                raise RunFileError(f"{meta} belongs to another CFD-MPC setup; delete it")
-            rec = {k: f[k].tolist() for k in rec}
-            z, half = jnp.asarray(f["z"]), f["half"]
-        flow = ocp.StandardCheckpointer().restore(
-            ckpt, jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, state))
-        flow = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(state),
-                                            jax.tree_util.tree_leaves(flow))
+    ckpt = out / "cfd_mpc_ckpt.npz"
+    treedef = jax.tree_util.tree_structure(state)
+    if ckpt.exists():
+        try:
+            with np.load(ckpt) as f:
+                stored = json.loads(str(f["setup"]))
+                rec = {k: f[k].tolist() for k in rec}
+                z, half = jnp.asarray(f["z"]), f["half"]
+                flow = jax.tree_util.tree_unflatten(
+                    treedef, [jnp.asarray(f[f"flow{i}"]) for i in range(treedef.num_leaves)])
+        except Exception as exc:
+            raise RunFileError(f"cannot read the CFD-MPC checkpoint {ckpt}: {exc}; delete "
+                               "it") from exc
+        if stored != json.loads(json.dumps(setup, sort_keys=True)):
+            raise RunFileError(f"{ckpt} belongs to another CFD-MPC setup; delete it")
     bar = tqdm(total=n_total, initial=len(rec["u"]), desc=f"CFD-MPC Re={re:g}", unit="dt",
                disable=not progress)
     n_half = n_total // 2
@@ -145,12 +144,13 @@ def run_cfd_mpc(cfd: CylinderConfig, re: float, state, cfg: CFDMPCConfig, t_end:
         z = jnp.concatenate([z[k:], jnp.repeat(z[-1:], k)])
         if len(rec["u"]) == n_half:
             half = np.asarray(vorticity_window(cfd, flow)[2], np.float32)
-        ck = ocp.StandardCheckpointer()
-        ck.save(ckpt, flow, force=True)
-        ck.wait_until_finished()
-        atomic_save_npz(meta, setup=np.asarray(json.dumps(setup, sort_keys=True)),
+        # One file for flow, plan and records, written atomically: a cut run never
+        # resumes a flow with records of another decision.
+        atomic_save_npz(ckpt, setup=np.asarray(json.dumps(setup, sort_keys=True)),
                         z=np.asarray(z), half=half,
-                        **{k: np.asarray(v) for k, v in rec.items()})
+                        **{k: np.asarray(v) for k, v in rec.items()},
+                        **{f"flow{i}": np.asarray(x)
+                           for i, x in enumerate(jax.tree_util.tree_leaves(flow))})
         bar.update(len(u))
     bar.close()
     x, y, w = vorticity_window(cfd, flow)

@@ -86,23 +86,25 @@ def smoothed(z: jnp.ndarray, u_prev=0.0) -> jnp.ndarray:
 
 
 def make_problem(cfd: CylinderConfig, cfg: OptimalConfig):
-    """Returns ``(step(z, opt_state, state, re) -> (z, opt_state, J, |grad|), init(z))``,
-    one jitted Adam iteration on J(smoothed(z)) (compiled once per grid and setting:
-    ``iters`` does not enter it)."""
-    return _problem(cfd, cfg.lr, cfg.w_lift, cfg.remat)
+    """Returns ``(step(z, opt_state, state, re, u_prev=0) -> (z, opt_state, J, |grad|),
+    init(z))``, one jitted Adam iteration on J(smoothed(z, u_prev)) from ``state``
+    (compiled once per grid and setting: ``iters`` does not enter it; the receding-horizon
+    MPC of :mod:`jaxfml.control.cfd_mpc` iterates the same step)."""
+    return adam_step(cfd, cfg.lr, cfg.w_lift, cfg.remat)
 
 
 @functools.lru_cache(maxsize=None)
-def _problem(cfd: CylinderConfig, lr: float, w_lift: float, remat: str):
+def adam_step(cfd: CylinderConfig, lr: float, w_lift: float, remat: str):
+    """``(step, init)`` of :func:`make_problem` for these settings (cached)."""
     objective = adjoint.make_objective(cfd, w_lift, remat)
     opt = optax.adam(lr)
 
-    def loss(z, state, re):
-        return objective(smoothed(z), state, re)
+    def loss(z, state, re, u_prev):
+        return objective(smoothed(z, u_prev), state, re)
 
     @jax.jit
-    def step(z, opt_state, state, re):
-        j, g = jax.value_and_grad(loss)(z, state, re)
+    def step(z, opt_state, state, re, u_prev=0.0):
+        j, g = jax.value_and_grad(loss)(z, state, re, u_prev)
         up, opt_state = opt.update(g, opt_state, z)
         return optax.apply_updates(z, up), opt_state, j, jnp.linalg.norm(g)
 
