@@ -35,8 +35,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxfml.cfd.config import QOI_DT
+from jaxfml.cfd.developed import developed_states
 from jaxfml.closed_loop import controlled_runs
 from jaxfml.control import baselines
+from jaxfml.control.baselines import zero_controller
 from jaxfml.control.controllers import NAMES, make_set
 from jaxfml.control.env import SurrogateParams, initial_state, make_surrogate_env, window_length
 from jaxfml.control.evaluate import make_episode
@@ -217,40 +219,52 @@ def collect(cfg: RefineConfig, data_cfg, setup: Setup, r: int, model, fml_digest
     return recs
 
 
-def measure(rec: dict, name: str, model, params, norm, ctrls: dict, setup: Setup, data_cfg,
-            cache_dir="runs/cache") -> list[dict]:
+def _references(eval_re, model, params, norm, setup: Setup, data_cfg, cache_dir) -> dict:
+    """Per evaluation Re, what every controller's row is measured against: the developed
+    history's start state, the uncontrolled CFD mean C_D and C_L amplitude, and the
+    surrogate's own zero-control mean over the same window."""
+    n_m, n = model.config.n_m, data_cfg.n_step
+    zero, zplan = zero_controller()
+    zero_ep = jax.jit(make_episode(make_surrogate_env(model), zero, length=n))
+    out = {}
+    for re in eval_re:
+        _, hist, _ = developed_states(data_cfg.cfd, [float(re)], cache_dir=cache_dir,
+                                      progress=False, **setup.spin_up)
+        hist = np.asarray(hist[0], np.float32)
+        start = initial_state(jnp.asarray(hist[-window_length(n_m):]), n_m)
+        sp = SurrogateParams(params, norm, jnp.asarray(hist[None]))
+        out[float(re)] = {
+            "start": start, "params": sp,
+            "cd_cfd": float(hist[-min(len(hist), n):, 0].mean()),
+            "amp": max(0.5 * float(np.ptp(hist[-min(len(hist), 200):, 1])), 1e-6),
+            "cd_surrogate": float(np.asarray(zero_ep(sp, start, None, zplan)[0])
+                                  [n // 2:].mean())}
+    return out
+
+
+def measure(rec: dict, name: str, model, params, norm, ctrls: dict, refs: dict,
+            data_cfg) -> list[dict]:
     """Rows of one controller's noise-free runs in ``rec``: the CFD's drag reduction over
     the second half of the run against the developed uncontrolled mean at that Re, the one
     the round's surrogate predicts from the same start over the same window (against its
-    own zero control), and the surrogate's error along the CFD run."""
-    from jaxfml.cfd.developed import developed_states
-    from jaxfml.control.baselines import zero_controller
-
+    own zero control), and the surrogate's error along the CFD run; ``refs`` from
+    :func:`_references`."""
     n_m, n = model.config.n_m, data_cfg.n_step
-    env = make_surrogate_env(model)
     ctrl, plan0, cp = ctrls[name]
-    zero, zplan = zero_controller()
-    episode = jax.jit(make_episode(env, ctrl, length=n))
-    zero_ep = jax.jit(make_episode(env, zero, length=n))
+    episode = jax.jit(make_episode(make_surrogate_env(model), ctrl, length=n))
     h, half = int(round(HORIZON / QOI_DT)), n // 2
     rows = []
     for i in np.nonzero(rec["eval"])[0]:
         re = float(rec["re"][i])
-        _, hist, _ = developed_states(data_cfg.cfd, [re], cache_dir=cache_dir, progress=False,
-                                      **setup.spin_up)
-        hist = np.asarray(hist[0], np.float32)
-        start = initial_state(jnp.asarray(hist[-window_length(n_m):]), n_m)
-        sp = SurrogateParams(params, norm, jnp.asarray(hist[None]))
-        cd_s = float(np.asarray(episode(sp, start, cp, plan0)[0])[half:].mean())
-        cd_0 = float(np.asarray(zero_ep(sp, start, None, zplan)[0])[half:].mean())
+        ref = refs[re]
+        cd_s = float(np.asarray(episode(ref["params"], ref["start"], cp, plan0)[0])[half:].mean())
         v, u = rec["V"][i], rec["u"][i]
-        base = float(hist[-min(len(hist), n):, 0].mean())
-        amp = max(0.5 * float(np.ptp(hist[-min(len(hist), 200):, 1])), 1e-6)
         starts = np.arange(max(n_m, n // 4), n - h - 1, int(round(1.0 / QOI_DT)))
-        err = windowed_errors(model, params, norm, v, u, h, starts, amp)
+        err = windowed_errors(model, params, norm, v, u, h, starts, ref["amp"])
         rows.append({"controller": name, "re": re,
-                     "cfd_reduction_pct": 100.0 * (1.0 - float(v[1 + half:, 0].mean()) / base),
-                     "surrogate_reduction_pct": 100.0 * (1.0 - cd_s / cd_0),
+                     "cfd_reduction_pct": 100.0 * (1.0 - float(v[1 + half:, 0].mean())
+                                                   / ref["cd_cfd"]),
+                     "surrogate_reduction_pct": 100.0 * (1.0 - cd_s / ref["cd_surrogate"]),
                      "cd_err": err["cd_rel_l2"], "cl_err": err["cl_rms_over_amp"],
                      "u_abs": float(np.abs(u[half:]).mean()),
                      "cfd_wall_s": float(rec["wall_s"])})
@@ -288,10 +302,10 @@ def refine(base: Dataset, fml_dir, ppo_dir, cfg: RefineConfig, setup: Setup, out
                        digest(params, norm, model.config.to_dict()), ctrls, rdir,
                        base.re if setup.explore_re is None else setup.explore_re, cache_dir,
                        progress)
+        refs = _references(setup.eval_re, model, params, norm, setup, data_cfg, cache_dir)
         for name, rec in recs.items():
             rows += [{"round": r, **row} for row in measure(rec, name, model, params, norm,
-                                                             ctrls, setup, data_cfg,
-                                                             cache_dir)]
+                                                             ctrls, refs, data_cfg)]
         collected.append(recs)
         report = _write_report(out, cfg, dirs, rows, base)
         if r == cfg.rounds:
