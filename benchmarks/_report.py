@@ -1,8 +1,22 @@
-"""Shared tail of the benchmark scripts: print the summary, write ``--json``."""
+"""Shared pieces of the benchmark scripts: the best-of-N timer, and the tail that prints
+the summary and writes ``--json``."""
 
 from __future__ import annotations
 
 import json
+import time
+
+import jax
+
+
+def best_time(fn, repeats: int) -> float:
+    """Shortest wall time in seconds of ``repeats`` calls of ``fn`` (each waited for)."""
+    best = float("inf")
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(fn())
+        best = min(best, time.perf_counter() - t)
+    return best
 
 
 def finish(rows: list, summary: dict, json_path: str | None, digits: int = 3) -> dict:

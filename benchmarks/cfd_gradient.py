@@ -18,7 +18,7 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
-from _report import finish
+from _report import best_time, finish
 
 from jaxfml import presets
 from jaxfml.cfd import initial_state
@@ -28,15 +28,6 @@ from jaxfml.control.cost import W_LIFT
 
 NONE_MAX = 50
 """Longest horizon plain AD ("none") is run at (its memory grows with N)."""
-
-
-def _best(fn, repeats: int) -> float:
-    best = np.inf
-    for _ in range(repeats):
-        t = time.perf_counter()
-        jax.block_until_ready(fn())
-        best = min(best, time.perf_counter() - t)
-    return best
 
 
 def _gb(compiled) -> float:
@@ -53,8 +44,8 @@ def measure(cfg, state, re, remat: str, n: int, repeats: int) -> dict:
     fwd = jax.jit(objective).lower(u, state, re).compile()
     grad = jax.jit(jax.grad(objective)).lower(u, state, re).compile()
     compile_s = time.perf_counter() - t
-    fwd_s = _best(lambda: fwd(u, state, re), repeats)
-    grad_s = _best(lambda: grad(u, state, re), repeats)
+    fwd_s = best_time(lambda: fwd(u, state, re), repeats)
+    grad_s = best_time(lambda: grad(u, state, re), repeats)
     return {"remat": remat, "intervals": n, "solver_steps": n * cfg.substeps,
             "forward_s": fwd_s, "gradient_s": grad_s, "grad_over_forward": grad_s / fwd_s,
             "gradient_gb": _gb(grad), "forward_gb": _gb(fwd), "compile_s": compile_s}

@@ -20,22 +20,13 @@ import jax
 import jax.numpy as jnp
 import jax_cfd.base as jcfd
 import numpy as np
-from _report import finish
+from _report import best_time, finish
 
 from jaxfml import presets
 from jaxfml.cfd import CylinderConfig, initial_state, make_trajectory
 from jaxfml.cfd.solver import jitted_trajectory
 
 BATCHES = (1, 4, 8)
-
-
-def _best(fn, repeats):
-    best = np.inf
-    for _ in range(repeats):
-        t = time.perf_counter()
-        jax.block_until_ready(fn())
-        best = min(best, time.perf_counter() - t)
-    return best
 
 
 def time_ours(cfg: CylinderConfig, batch: int, intervals: int, repeats: int) -> dict:
@@ -52,7 +43,7 @@ def time_ours(cfg: CylinderConfig, batch: int, intervals: int, repeats: int) -> 
     t = time.perf_counter()
     jax.block_until_ready(traj(state, controls, re))
     compile_s = time.perf_counter() - t
-    wall = _best(lambda: traj(state, controls, re), repeats)
+    wall = best_time(lambda: traj(state, controls, re), repeats)
     steps = intervals * cfg.substeps
     return _row(f"jaxfml IB, batch {batch}", cfg.shape, batch, steps, wall, compile_s,
                 steps * cfg.dt)
@@ -71,7 +62,7 @@ def time_stock(cfg: CylinderConfig, steps: int, repeats: int) -> dict:
     t = time.perf_counter()
     jax.block_until_ready(run((u0, v0)))
     compile_s = time.perf_counter() - t
-    wall = _best(lambda: run((u0, v0)), repeats)
+    wall = best_time(lambda: run((u0, v0)), repeats)
     return _row("jax-cfd stock periodic (van Leer, FFT)", cfg.shape, 1, steps, wall, compile_s,
                 steps * cfg.dt)
 

@@ -16,8 +16,7 @@ import time
 
 import jax
 import jax.numpy as jnp
-import numpy as np
-from _report import finish
+from _report import best_time, finish
 
 from jaxfml import presets
 from jaxfml.control.cfd_env import cfd_env_params, make_cfd_env
@@ -51,11 +50,7 @@ def measure(name: str, env, params, batch: int, n_steps: int, repeats: int) -> d
     t = time.perf_counter()
     jax.block_until_ready(run(params, keys))
     compile_s = time.perf_counter() - t
-    best = np.inf
-    for _ in range(repeats):
-        t = time.perf_counter()
-        jax.block_until_ready(run(params, keys))
-        best = min(best, time.perf_counter() - t)
+    best = best_time(lambda: run(params, keys), repeats)
     return {"env": name, "batch": batch, "steps": n_steps, "wall_s": best,
             "env_steps_per_s": batch * n_steps / best, "compile_s": compile_s}
 
