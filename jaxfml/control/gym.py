@@ -133,15 +133,20 @@ def _vorticity_rgb(cfd, flow) -> np.ndarray:
     return (255 * rgb).astype(np.uint8)
 
 
-def _cfd_setup(re, preset: str, n_m, phases, cache_dir, cells_per_d):
+def _cfd_setup(reynolds, preset: str, n_m, phases, cache_dir, cells_per_d):
+    """(grid, n_M, [CFDParams per Re]): the preset's closed-loop grid for the largest Re,
+    which must hold every one of them, and the start states at each Re."""
     from jaxfml import presets
+    from jaxfml.cfd.config import check_re
     from jaxfml.control.cfd_env import cfd_env_params
 
-    cfd = presets.closed_loop_cfd(preset, float(re), cells_per_d=cells_per_d)
+    cfd = presets.closed_loop_cfd(preset, max(reynolds), cells_per_d=cells_per_d)
+    for r in reynolds:
+        check_re(r, cfd)
     n_m = presets.fml_config(preset, "fml1").n_m if n_m is None else int(n_m)
-    params = cfd_env_params(cfd, [float(re)], phases, cache_dir=cache_dir,
-                            spin_up=presets.spin_up_kwargs(preset))
-    return cfd, n_m, params
+    spin = presets.spin_up_kwargs(preset)
+    return cfd, n_m, [cfd_env_params(cfd, [r], phases, cache_dir=cache_dir, spin_up=spin)
+                      for r in reynolds]
 
 
 class CylinderJetEnv(_Base):
@@ -162,7 +167,8 @@ class CylinderJetEnv(_Base):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.render_mode = render_mode
-        self.cfd, n_m, self._p = _cfd_setup(re, preset, n_m, phases, cache_dir, cells_per_d)
+        self.cfd, n_m, (self._p,) = _cfd_setup([float(re)], preset, n_m, phases, cache_dir,
+                                               cells_per_d)
         self._env = make_cfd_env(self.cfd, n_m, observation)
         self._reset = jax.jit(self._env.reset)
         self._step = jax.jit(self._env.step)
@@ -214,9 +220,7 @@ class CylinderJetVectorEnv(gymnasium.vector.VectorEnv if gymnasium is not None e
     def __init__(self, reynolds=(100.0, 200.0, 300.0, 400.0), preset: str = "quick",
                  observation: str = "qoi", n_m: int | None = None, phases=DEFAULT_PHASES,
                  cache_dir="runs/cache", cells_per_d: int | None = None, num_envs=None):
-        from jaxfml import presets
-        from jaxfml.cfd.config import check_re
-        from jaxfml.control.cfd_env import cfd_env_params, make_cfd_env
+        from jaxfml.control.cfd_env import make_cfd_env
 
         if gymnasium is None:
             raise ImportError("CylinderJetVectorEnv needs gymnasium: pip install jaxfml[gym]")
@@ -224,11 +228,7 @@ class CylinderJetVectorEnv(gymnasium.vector.VectorEnv if gymnasium is not None e
         if num_envs is not None and num_envs != len(res):
             res = [res[i % len(res)] for i in range(int(num_envs))]
         self.metadata = {"autoreset_mode": gymnasium.vector.AutoresetMode.NEXT_STEP}
-        self.cfd, n_m, _ = _cfd_setup(max(res), preset, n_m, (0.0,), cache_dir, cells_per_d)
-        for r in res:
-            check_re(r, self.cfd)
-        per = [cfd_env_params(self.cfd, [r], phases, cache_dir=cache_dir,
-                              spin_up=presets.spin_up_kwargs(preset)) for r in res]
+        self.cfd, n_m, per = _cfd_setup(res, preset, n_m, phases, cache_dir, cells_per_d)
         self._p = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *per)
         env = make_cfd_env(self.cfd, n_m, observation)
         self._reset = jax.jit(jax.vmap(env.reset))
