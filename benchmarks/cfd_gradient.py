@@ -23,7 +23,7 @@ from _report import best_time, finish
 from jaxfml import presets
 from jaxfml.cfd import initial_state
 from jaxfml.cfd.adjoint import DEFAULT, REMAT, make_objective
-from jaxfml.cfd.developed import developed_states
+from jaxfml.cfd.developed import developed_state
 from jaxfml.control.cost import W_LIFT
 
 NONE_MAX = 50
@@ -64,8 +64,7 @@ def main(argv=None) -> dict:
         short, long_ = (5, 10), (20, 40)
     else:
         cfg, re = presets.cfd_config("quick"), 300.0
-        flow, _, _ = developed_states(cfg, [re], cache_dir=args.cache)
-        state = jax.tree_util.tree_map(lambda x: x[0], flow)
+        state, _ = developed_state(cfg, re, cache_dir=args.cache)
         short, long_ = (20, 50), (100, 200)
     rows = [measure(cfg, state, re, r, n, args.repeats) for r in REMAT for n in short
             if r != "none" or n <= NONE_MAX]

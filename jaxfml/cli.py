@@ -501,11 +501,10 @@ def _train_ppo_cfd(args) -> None:
 
 
 def _cfd_mpc(args) -> None:
-    import jax
     import numpy as np
 
     from jaxfml import presets
-    from jaxfml.cfd.developed import developed_states
+    from jaxfml.cfd.developed import developed_state
     from jaxfml.control.cfd_mpc import CFDMPCConfig, add_to_comparison, run_cfd_mpc
     from jaxfml.report import case_folder
 
@@ -513,8 +512,7 @@ def _cfd_mpc(args) -> None:
     re = args.re or presets.type1_reynolds(args.preset)
     cfd = presets.closed_loop_cfd(args.preset, re, cells_per_d=args.cells_per_d)
     spin = presets.spin_up_kwargs(args.preset)
-    flow, _, _ = developed_states(cfd, [re], cache_dir=args.cache, **spin)
-    state = jax.tree_util.tree_map(lambda x: x[0], flow)
+    state, _ = developed_state(cfd, re, cache_dir=args.cache, **spin)
     out = Path(args.out or f"runs/cfd_mpc/{args.preset}_re{re:g}")
     setup = {"preset": args.preset, "spin_up": spin}
     res = run_cfd_mpc(cfd, re, state, cfg, args.t_end, out, setup=setup)
@@ -530,10 +528,8 @@ def _cfd_mpc(args) -> None:
 
 
 def _optimal(args) -> None:
-    import jax
-
     from jaxfml import presets
-    from jaxfml.cfd.developed import developed_states
+    from jaxfml.cfd.developed import developed_state
     from jaxfml.control.optimal import OptimalConfig, compare_table, optimise
 
     cfg = OptimalConfig(horizon=args.horizon, iters=args.iters, lr=args.lr)
@@ -543,8 +539,7 @@ def _optimal(args) -> None:
     recs = []
     for re in reynolds:
         cfd = presets.closed_loop_cfd(args.preset, re, args.q_max, args.cells_per_d)
-        flow, _, _ = developed_states(cfd, [re], cache_dir=args.cache, **spin)
-        state = jax.tree_util.tree_map(lambda x: x[0], flow)
+        state, _ = developed_state(cfd, re, cache_dir=args.cache, **spin)
         recs.append(optimise(cfd, state, re, cfg, out / f"re{re:g}",
                              setup={"preset": args.preset, "spin_up": spin}))
         print(f"Re {re:g}: open-loop optimum over T = {cfg.horizon:g}: "

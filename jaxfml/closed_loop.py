@@ -25,7 +25,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from jaxfml.cfd.config import QOI_DT, CylinderConfig, check_re
-from jaxfml.cfd.developed import check_health, developed_states
+from jaxfml.cfd.developed import check_health, developed_state, developed_states
 from jaxfml.cfd.diagnostics import vorticity_window
 from jaxfml.cfd.solver import make_interval
 from jaxfml.control.baselines import zero_controller
@@ -84,10 +84,9 @@ def run_closed_loop(cfd: CylinderConfig, re: float, controller: Callable, ctrl_p
     check_re(re, cfd)
     if not (np.isfinite(phase) and phase >= 0):
         raise ConfigError(f"phase must be finite and >= 0, got {phase}")
-    flow, hist, _ = developed_states(cfd, [re], cache_dir=cache_dir, progress=progress,
-                                     **(spin_up or {}))
-    flow = jax.tree_util.tree_map(lambda x: x[0], flow)
-    qoi = initial_state(jnp.asarray(hist[0]), n_m)
+    flow, hist = developed_state(cfd, re, cache_dir=cache_dir, progress=progress,
+                                 **(spin_up or {}))
+    qoi = initial_state(jnp.asarray(hist), n_m)
     re_j = jnp.float32(re)
     plan = jnp.zeros(1) if plan0 is None else jnp.asarray(plan0)
     # Compiled ahead of the timed loop; a compiled executable refuses (rather than silently

@@ -35,7 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxfml.cfd.config import QOI_DT
-from jaxfml.cfd.developed import developed_states
+from jaxfml.cfd.developed import developed_state
 from jaxfml.closed_loop import controlled_runs
 from jaxfml.control import baselines
 from jaxfml.control.baselines import zero_controller
@@ -228,9 +228,9 @@ def _references(eval_re, model, params, norm, setup: Setup, data_cfg, cache_dir)
     zero_ep = jax.jit(make_episode(make_surrogate_env(model), zero, length=n))
     out = {}
     for re in eval_re:
-        _, hist, _ = developed_states(data_cfg.cfd, [float(re)], cache_dir=cache_dir,
-                                      progress=False, **setup.spin_up)
-        hist = np.asarray(hist[0], np.float32)
+        _, hist = developed_state(data_cfg.cfd, float(re), cache_dir=cache_dir,
+                                  progress=False, **setup.spin_up)
+        hist = np.asarray(hist, np.float32)
         start = initial_state(jnp.asarray(hist[-window_length(n_m):]), n_m)
         sp = SurrogateParams(params, norm, jnp.asarray(hist[None]))
         out[float(re)] = {

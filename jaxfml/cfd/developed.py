@@ -247,3 +247,14 @@ def developed_states(cfg: CylinderConfig, re, cache_dir="runs/cache", progress=T
     loaded = [load_state(p, cfg, r) for p, r in zip(paths, re, strict=True)]
     state = jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs), *[x[0] for x in loaded])
     return state, [x[2][0] for x in loaded], np.concatenate([x[3] for x in loaded])
+
+
+def developed_state(cfg: CylinderConfig, re: float, cache_dir="runs/cache", progress=True,
+                    **kw):
+    """The developed state at one ``re`` (:func:`developed_states` without the batch axis).
+
+    Returns:
+      (state, history [T, 2] of the spin-up).
+    """
+    state, hist, _ = developed_states(cfg, [re], cache_dir=cache_dir, progress=progress, **kw)
+    return jax.tree_util.tree_map(lambda x: x[0], state), hist[0]
