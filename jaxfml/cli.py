@@ -349,18 +349,14 @@ def _sweep_baselines(args, env, fml, n_m: int, fml_dir, path: Path) -> dict:
 
 
 def _read_baseline_settings(path) -> dict:
-    """Baseline settings picked by another sweep: a ``baselines.json`` of ``jaxfml
-    control`` or a ``surrogate_eval.json`` of ``jaxfml train-ppo``."""
+    """:func:`jaxfml.control.baselines.read_settings`, its error naming the option."""
+    from jaxfml.control.baselines import read_settings
     from jaxfml.errors import ConfigError
 
     try:
-        rec = json.loads(Path(path).read_text())
-        if "sweep" in rec:
-            return {f: v["best"] for f, v in rec["sweep"].items()}
-        return dict(rec["summary"]["baseline_settings"])
-    except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise ConfigError(f"--baseline-from {path}: not a baselines.json or "
-                          f"surrogate_eval.json ({exc})") from exc
+        return read_settings(path)
+    except ConfigError as exc:
+        raise ConfigError(f"--baseline-from {exc}") from exc
 
 
 def _print_comparison(where: str, table: dict) -> None:

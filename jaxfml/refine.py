@@ -157,8 +157,7 @@ def _controllers(cfg: RefineConfig, fml_dir, ppo_dir, mpc_cfg):
         fn, pparams, _ = load_policy(ppo_dir, n_m=model.config.n_m)
         policy = (fn, pparams, model.config.n_m)
     if any(n in baselines.FAMILIES for n in names):
-        rec = json.loads((Path(ppo_dir) / "surrogate_eval.json").read_text())
-        settings = rec["summary"]["baseline_settings"]
+        settings = baselines.read_settings(Path(ppo_dir) / "surrogate_eval.json")
     return model, params, norm, make_set(names, model=model, fml=(params, norm),
                                          mpc_cfg=mpc_cfg, policy=policy,
                                          baseline_settings=settings)

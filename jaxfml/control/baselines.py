@@ -18,6 +18,8 @@ runs the picked ones (never tuned on the CFD).
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
 from typing import Callable
 
 import jax
@@ -26,6 +28,7 @@ import numpy as np
 
 from jaxfml.cfd.config import QOI_DT
 from jaxfml.control.env import EnvState, smooth
+from jaxfml.errors import ConfigError
 
 FAMILIES = ("constant", "lift_p", "lift_pd")
 """The classical families a learned controller must beat (zero control is the reference)."""
@@ -107,3 +110,20 @@ def sweep(episode_for: Callable, env_params, states, zero_cd: float) -> dict:
         out[name] = {"settings": settings.tolist(), "reduction_pct": red.tolist(),
                      "best": settings[i].tolist(), "best_pct": float(red[i])}
     return out
+
+
+def read_settings(path) -> dict:
+    """The settings a sweep picked ({family: c or [k_p, k_d]}), from a ``baselines.json``
+    of ``jaxfml control`` or a ``surrogate_eval.json`` of ``jaxfml train-ppo``.
+
+    Raises:
+      ConfigError: the file is neither.
+    """
+    try:
+        rec = json.loads(Path(path).read_text())
+        if "sweep" in rec:
+            return {f: v["best"] for f, v in rec["sweep"].items()}
+        return dict(rec["summary"]["baseline_settings"])
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise ConfigError(f"{path}: not a baselines.json or surrogate_eval.json ({exc})") \
+            from exc
