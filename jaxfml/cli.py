@@ -30,14 +30,30 @@ def _positive(text: str) -> float:
     return x
 
 
-def _mixture(text: str):
+def _mixture(text: str) -> str:
+    """Checks the syntax of an excitation mixture (its forcings are read later)."""
     from jaxfml.data.excitation import parse_mixture
     from jaxfml.errors import ConfigError
 
     try:
-        return parse_mixture(text)
+        parse_mixture(text, forcings=[(0.0,)])
     except ConfigError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from exc
+    return text
+
+
+def _excitation(args):
+    """The mixture of ``--excitation`` with the forcings of ``--optimal-from``, or None."""
+    from jaxfml.control.optimal import read_forcing
+    from jaxfml.data.excitation import parse_mixture
+    from jaxfml.errors import ConfigError
+
+    if not getattr(args, "excitation", None):
+        if getattr(args, "optimal_from", None):
+            raise ConfigError("--optimal-from needs an 'optimal' item in --excitation")
+        return None
+    return parse_mixture(args.excitation,
+                         forcings=[read_forcing(p) for p in args.optimal_from or ()])
 
 
 def _count(text: str) -> int:
@@ -192,9 +208,9 @@ def _dir(kind: str, args) -> str:
     from jaxfml.presets import run_name
 
     name = run_name(args.preset, args.model, args.q_max, args.cells_per_d)
-    mixture = getattr(args, "excitation", None)
+    mixture = _excitation(args)
     if mixture:
-        name += "_x" + "-".join(f"{e.kind}{e.weight:g}" for e in mixture)
+        name += "_x" + "-".join(e.label for e in mixture)
     return f"runs/{kind}/{name}"
 
 
@@ -203,7 +219,7 @@ def _generate(args) -> None:
     from jaxfml.data import generate, load_dataset
 
     cfg = presets.data_config(args.preset, args.model, seed=args.seed, q_max=args.q_max,
-                              cells_per_d=args.cells_per_d, excitation=args.excitation)
+                              cells_per_d=args.cells_per_d, excitation=_excitation(args))
     out = Path(args.out or _dir("data", args))
     generate(cfg, out, cache_dir=args.cache)
     ds = load_dataset(out)
@@ -220,7 +236,7 @@ def _train_fml(args) -> None:
                         expect=presets.data_config(args.preset, args.model, seed=args.seed,
                                                    q_max=args.q_max,
                                                    cells_per_d=args.cells_per_d,
-                                                   excitation=args.excitation))
+                                                   excitation=_excitation(args)))
     import dataclasses
 
     train = presets.train_config(args.preset, args.model)
@@ -768,8 +784,11 @@ def main(argv=None) -> None:
         if name in ("generate", "train-fml"):
             p.add_argument("--excitation", type=_mixture, default=None,
                            metavar="KIND:WEIGHT,...",
-                           help="excitation mixture of iid, hold, band, feedback (default: the "
-                                "paper's iid); changes folder names")
+                           help="excitation mixture of iid, hold, band, feedback, optimal "
+                                "(default: the paper's iid); changes folder names")
+            p.add_argument("--optimal-from", action="append", metavar="PATH",
+                           help="an optimal.json (or its folder) from `jaxfml optimal` whose "
+                                "forcing the 'optimal' item replays (repeatable)")
         if name == "train-fml":
             p.add_argument("--data", default=None, help="data set folder")
             p.add_argument("--steps", type=_count, default=None, help="override the preset")

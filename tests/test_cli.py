@@ -99,6 +99,12 @@ def test_ppo_overrides_are_typed_and_checked():
 BAD_ARGUMENTS = [
     (["generate", "--excitation", "iid:0.5,chirp"], "argument --excitation: excitation kind"),
     (["train-fml", "--excitation", "hold:-1"], "argument --excitation: excitation 'hold': weight"),
+    (["generate", "--preset", "tiny", "--excitation", "iid,optimal"],
+     "excitation 'optimal' needs a recorded forcing"),
+    (["generate", "--preset", "tiny", "--optimal-from", "x.json"],
+     "--optimal-from needs an 'optimal' item"),
+    (["generate", "--preset", "tiny", "--excitation", "optimal", "--optimal-from", "nofile"],
+     "cannot read an optimal forcing from nofile"),
     (["control", "--re", "0"], "argument --re: must be > 0"),
     (["control", "--re", "-5"], "argument --re: must be > 0"),
     (["control", "--re", "nan"], "argument --re: must be finite"),

@@ -1,4 +1,5 @@
 import dataclasses
+import json
 
 import jax
 import numpy as np
@@ -70,6 +71,49 @@ def test_bad_excitations_are_refused():
         DataConfig(cfd=presets.cfd_config("tiny"), re_range=(120.0, 120.0), excitation=())
     assert parse_mixture("iid:0.5, feedback") == (Excitation("iid", 0.5),
                                                    Excitation("feedback", 1.0))
+
+
+def test_optimal_replays_its_forcing(tmp_path):
+    """The ``optimal`` family replays u* cyclically, scaled and with noise, clipped; the
+    forcing is in the config's key, and other families' keys do not change."""
+    u_star = np.linspace(-1.0, 1.0, 7).astype(np.float32)
+    exact = Excitation("optimal", signal=tuple(float(v) for v in u_star), amplitude=(1.0, 1.0),
+                       noise=0.0)
+    kind, sig = draw((exact,), jax.random.PRNGKey(0), 17)
+    assert kind == "optimal" and sig.open_loop
+    np.testing.assert_array_equal(sig.offset, np.concatenate([u_star, u_star, u_star[:3]]))
+    noisy = dataclasses.replace(exact, amplitude=(0.5, 0.5), noise=0.3)
+    _, sig = draw((noisy,), jax.random.PRNGKey(1), 700)
+    resid = sig.offset - 0.5 * np.resize(u_star, 700)
+    assert np.abs(sig.offset).max() <= 1.0
+    np.testing.assert_allclose(resid.std(), 0.3, rtol=0.1)
+    assert abs(resid.mean()) < 0.05
+    cfg = DataConfig(cfd=presets.cfd_config("tiny"), re_range=(120.0, 120.0),
+                     excitation=(Excitation("iid"), exact))
+    assert DataConfig.from_dict(cfg.to_dict()) == cfg
+    other = dataclasses.replace(cfg, excitation=(Excitation("iid"), dataclasses.replace(
+        exact, signal=exact.signal[::-1])))
+    assert other.key() != cfg.key() and exact.label != other.excitation[1].label
+    assert all("signal" not in e.to_dict() for e in MIXTURE)
+    mixed = parse_mixture("iid:0.5,optimal:0.5", forcings=[u_star, -u_star])
+    assert [(e.kind, e.weight) for e in mixed] == [("iid", 0.5), ("optimal", 0.25),
+                                                    ("optimal", 0.25)]
+    for bad in (dict(kind="optimal"), dict(kind="iid", signal=(0.5,)),
+                dict(kind="optimal", signal=(1.5,)), dict(kind="optimal", signal=(float("nan"),))):
+        with pytest.raises(ConfigError):
+            Excitation(**bad)
+
+
+def test_read_forcing_checks_its_file(tmp_path):
+    from jaxfml.control.optimal import read_forcing
+    from jaxfml.errors import RunFileError
+
+    (tmp_path / "optimal.json").write_text(json.dumps({"u": [0.1, -0.2, 0.3]}))
+    np.testing.assert_allclose(read_forcing(tmp_path), [0.1, -0.2, 0.3], rtol=1e-6)
+    for text in ("{", json.dumps({"cd": [1.0]}), json.dumps({"u": [2.0]}), json.dumps({"u": []})):
+        (tmp_path / "bad.json").write_text(text)
+        with pytest.raises(RunFileError):
+            read_forcing(tmp_path / "bad.json")
 
 
 def test_feedback_data_follow_their_law_and_resume(tmp_path):

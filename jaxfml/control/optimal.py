@@ -197,6 +197,25 @@ def optimise(cfd: CylinderConfig, state, re: float, cfg: OptimalConfig, out,
     return rec
 
 
+def read_forcing(path) -> np.ndarray:
+    """The optimal forcing u* [N] float32 of an ``optimal.json`` written by :func:`optimise`
+    (or of the folder holding it), for the data stage's ``optimal`` excitation.
+
+    Raises:
+      RunFileError: the file is missing, unreadable or holds no finite forcing in [-1, 1].
+    """
+    path = Path(path)
+    path = path / "optimal.json" if path.is_dir() else path
+    try:
+        u = np.asarray(json.loads(path.read_text())["u"], np.float32)
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise RunFileError(f"cannot read an optimal forcing from {path}: {exc}") from exc
+    if u.ndim != 1 or not len(u) or not np.all(np.isfinite(u)) or np.abs(u).max() > 1.0:
+        raise RunFileError(f"{path}: the forcing u must be a non-empty list of finite "
+                           "values in [-1, 1]")
+    return u
+
+
 def _figure(rec: dict, path) -> None:
     """J against iteration; the optimal u(t), C_D(t) and C_L(t) beside the uncontrolled."""
     from jaxfml.plotting import plt, save

@@ -15,6 +15,11 @@ goes. A :class:`DataConfig` may instead draw each trajectory's family from a mix
   u_n = 0.5 u_{n-1} + 0.5 clip(-g C_L(t_{n-d}) + sigma xi_n, -1, 1), gain g ~ U(``gain``),
   delay d ~ U{0 .. delay_max / 0.1} intervals (a phase lag of up to one period when
   delay_max is a shedding period), xi_n ~ N(0, 1) i.i.d., sigma = ``noise``.
+* ``optimal``: the replay of a recorded forcing u* (``signal``, e.g. the open-loop optimum
+  of :mod:`jaxfml.control.optimal` through the CFD), u_n = clip(a u*_{n mod L} +
+  sigma xi_n, -1, 1) with a ~ U(``amplitude``) and sigma = ``noise``, so the data see the
+  flow where the best forcing takes it. The forcing is part of the config (and its key),
+  never a path to a file that could change.
 
 Every family is one instance of the closed-loop law of :class:`Signal`,
 u_n = s u_{n-1} + (1 - s) clip(o_n - g C_L(t_{n-d}), -1, 1); open-loop families have
@@ -25,6 +30,7 @@ so trajectory j is the same whatever the chunking.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import math
 from typing import NamedTuple
 
@@ -34,7 +40,7 @@ import numpy as np
 from jaxfml.cfd.config import QOI_DT
 from jaxfml.errors import ConfigError
 
-KINDS = ("iid", "hold", "band", "feedback")
+KINDS = ("iid", "hold", "band", "feedback", "optimal")
 FEEDBACK_SMOOTHING = 0.5
 """s of the feedback family: the PPO action smoothing u_n = 0.5 u_{n-1} + 0.5 a_n."""
 
@@ -48,10 +54,13 @@ class Excitation:
       weight: relative frequency of the family in the mixture (> 0).
       hold_max: longest hold of ``hold``, time units (a multiple of 0.1, >= 0.1).
       band: (f_lo, f_hi) of ``band``, per time unit, 0 <= f_lo < f_hi <= 5 (Nyquist).
-      amplitude: (lo, hi) range of the RMS of ``band`` before clipping.
+      amplitude: (lo, hi) range of the RMS of ``band`` before clipping, and of the scale
+        a of ``optimal``.
       gain: (lo, hi) range of the feedback gain g on -C_L.
       delay_max: longest feedback delay, time units (a multiple of 0.1).
-      noise: sigma of the feedback's exploration noise.
+      noise: sigma of the exploration noise of ``feedback`` and ``optimal``.
+      signal: the recorded forcing u* [L] of ``optimal`` (values in [-1, 1]); empty for
+        every other kind.
     """
 
     kind: str = "iid"
@@ -62,6 +71,7 @@ class Excitation:
     gain: tuple[float, float] = (0.0, 2.0)
     delay_max: float = 6.0
     noise: float = 0.2
+    signal: tuple[float, ...] = ()
 
     def __post_init__(self):
         if self.kind not in KINDS:
@@ -91,13 +101,31 @@ class Excitation:
                                   + f", got {(lo, hi)}")
         if self.noise < 0:
             raise ConfigError("excitation noise must be >= 0")
+        if (self.kind == "optimal") != bool(self.signal):
+            raise ConfigError("excitation signal is required by kind 'optimal' and only by it")
+        if not all(isinstance(v, float) and math.isfinite(v) and abs(v) <= 1.0
+                   for v in self.signal):
+            raise ConfigError("excitation signal must be a tuple of finite floats in [-1, 1]")
+
+    @property
+    def label(self) -> str:
+        """``<kind><weight>``, with the forcing's digest for ``optimal`` (folder names)."""
+        tag = f"{self.kind}{self.weight:g}"
+        if self.signal:
+            tag += "h" + hashlib.sha256(np.asarray(self.signal, np.float64).tobytes()).hexdigest()[:6]
+        return tag
 
     @property
     def n_delay(self) -> int:
         return int(round(self.delay_max / QOI_DT))
 
     def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
+        """Every field; ``signal`` only for ``optimal``, so that the keys of data sets made
+        before it existed stay the same."""
+        d = dataclasses.asdict(self)
+        if not self.signal:
+            del d["signal"]
+        return d
 
     @classmethod
     def from_dict(cls, d: dict) -> "Excitation":
@@ -108,9 +136,14 @@ PAPER = (Excitation("iid"),)
 """The paper's excitation: i.i.d. U[-1, 1] alone."""
 
 
-def parse_mixture(text: str) -> tuple[Excitation, ...]:
+def parse_mixture(text: str, forcings=()) -> tuple[Excitation, ...]:
     """``"iid:0.4,hold:0.2,band:0.2,feedback:0.2"`` -> a mixture with default parameters
-    (a bare kind has weight 1)."""
+    (a bare kind has weight 1).
+
+    Args:
+      forcings: the recorded forcings [L_i] an ``optimal`` item replays; the item's weight
+        is shared equally among them (one family per forcing).
+    """
     out = []
     for item in filter(None, (s.strip() for s in text.split(","))):
         kind, _, weight = item.partition(":")
@@ -118,7 +151,14 @@ def parse_mixture(text: str) -> tuple[Excitation, ...]:
             w = float(weight) if weight else 1.0
         except ValueError as exc:
             raise ConfigError(f"bad excitation weight in {item!r}") from exc
-        out.append(Excitation(kind.strip(), w))
+        if kind.strip() != "optimal":
+            out.append(Excitation(kind.strip(), w))
+            continue
+        if not len(forcings):
+            raise ConfigError("excitation 'optimal' needs a recorded forcing to replay "
+                              "(--optimal-from)")
+        out += [Excitation("optimal", w / len(forcings), signal=tuple(
+            float(v) for v in np.asarray(f, np.float32))) for f in forcings]
     if not out:
         raise ConfigError(f"empty excitation mixture {text!r}")
     return tuple(out)
@@ -184,6 +224,13 @@ def draw(mixture: tuple[Excitation, ...], key, n: int) -> tuple[str, Signal]:
         return exc.kind, Signal(_hold_signal(key, n, exc.hold_max).astype(np.float32),
                                 0.0, 0, 0.0)
     noise_key, amp_key, gain_key, delay_key = jax.random.split(key, 4)
+    if exc.kind == "optimal":
+        scale = float(jax.random.uniform(amp_key, (), minval=exc.amplitude[0],
+                                         maxval=exc.amplitude[1]))
+        replay = np.resize(np.asarray(exc.signal, np.float64), n)
+        off = np.clip(scale * replay + exc.noise * np.asarray(jax.random.normal(noise_key, (n,))),
+                      -1.0, 1.0)
+        return exc.kind, Signal(off.astype(np.float32), 0.0, 0, 0.0)
     if exc.kind == "band":
         rms = float(jax.random.uniform(amp_key, (), minval=exc.amplitude[0],
                                        maxval=exc.amplitude[1]))
