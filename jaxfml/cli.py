@@ -635,24 +635,60 @@ def _reproduce(args) -> None:
         "type1_re": presets.type1_reynolds(args.preset),
         "type2_re": list(presets.type2_reynolds(args.preset)),
         "t_end": presets.closed_loop_t_end(args.preset)})
+    timing = _StageTimer(root / "timing.json")
     for m in presets.MODELS:
         data, fml = root / "data" / m, root / "fml" / m
-        main(["generate", *common, "--model", m, "--out", str(data)])
-        main(["train-fml", *common, "--model", m, "--data", str(data), "--out", str(fml)])
+        timing.run(f"generate {m}", ["generate", *common, "--model", m, "--out", str(data)])
+        timing.run(f"train-fml {m}", ["train-fml", *common, "--model", m, "--data", str(data),
+                                      "--out", str(fml)])
         if not (root / "validate_fml" / f"open_loop_{m}.json").exists():
-            main(["validate-fml", *common, "--model", m, "--model-dir", str(fml), "--out",
-                  str(root / "validate_fml")])
+            timing.run(f"validate-fml {m}", ["validate-fml", *common, "--model", m,
+                                             "--model-dir", str(fml), "--out",
+                                             str(root / "validate_fml")])
     for m, kind in (("fml1", "type1"), ("fml2", "type2")):
         fml, ppo = str(root / "fml" / m), root / "ppo" / m
         if not policy_matches(ppo, fml):
-            main(["train-ppo", *common, "--model", m, "--fml-dir", fml, "--out", str(ppo)])
+            timing.run(f"train-ppo {m}", ["train-ppo", *common, "--model", m, "--fml-dir", fml,
+                                          "--out", str(ppo)])
         refined = root / "refine" / m
-        main(["refine", *common, "--model", m, "--data", str(root / "data" / m), "--fml-dir",
-              fml, "--ppo-dir", str(ppo), "--out", str(refined)])
+        timing.run(f"refine {m}", ["refine", *common, "--model", m, "--data",
+                                   str(root / "data" / m), "--fml-dir", fml, "--ppo-dir",
+                                   str(ppo), "--out", str(refined)])
         final = json.loads((refined / "final.json").read_text())
-        main(["control", *common, "--model", m, "--fml-dir", final["fml_dir"], "--ppo-dir",
-              final["ppo_dir"], "--out", str(root / "control" / kind)])
-    print(f"reproduced preset {args.preset!r} in {root}")
+        timing.run(f"control {kind}", ["control", *common, "--model", m, "--fml-dir",
+                                       final["fml_dir"], "--ppo-dir", final["ppo_dir"],
+                                       "--out", str(root / "control" / kind)])
+    print(f"reproduced preset {args.preset!r} in {root} ({timing.total_s / 60:.1f} minutes "
+          f"in this call; per stage in {timing.path})")
+
+
+class _StageTimer:
+    """Runs reproduce's stages and appends each one's wall time to ``path`` (JSON, written
+    atomically after every stage): one record per call of reproduce, so an interrupted and
+    resumed reproduce shows the time each call spent on each stage."""
+
+    def __init__(self, path: Path):
+        import time
+
+        self.path, self.total_s, self._clock = path, 0.0, time.perf_counter
+        try:
+            self.calls = list(json.loads(path.read_text())["calls"]) if path.exists() else []
+        except (ValueError, KeyError, TypeError):
+            print(f"jaxfml: warning: {path} is unreadable; its stage times start again",
+                  file=sys.stderr)
+            self.calls = []
+        self.calls.append({"started": time.strftime("%Y-%m-%dT%H:%M:%S"), "stages": {}})
+
+    def run(self, name: str, argv: list[str]) -> None:
+        from jaxfml.io import atomic_write_json
+
+        t0 = self._clock()
+        main(argv)
+        wall = self._clock() - t0
+        self.total_s += wall
+        self.calls[-1]["stages"][name] = round(wall, 1)
+        self.calls[-1]["total_s"] = round(self.total_s, 1)
+        atomic_write_json(self.path, {"calls": self.calls})
 
 
 def main(argv=None) -> None:

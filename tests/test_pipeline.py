@@ -149,6 +149,14 @@ def test_reproduce_runs_type1_and_type2_and_resumes(tiny_run, capsys):
           str(tiny_run / "cache")])
     assert [p.stat().st_mtime_ns for p in runs] == stamps  # nothing recomputed
     assert "reproduced preset 'tiny'" in capsys.readouterr().out
+    # One record of stage times per call; the second call found every stage done.
+    calls = json.loads((tiny_run / "timing.json").read_text())["calls"]
+    assert len(calls) == 2 and set(calls[0]["stages"]) >= set(calls[1]["stages"]) >= {
+        "generate fml1", "train-fml fml2", "refine fml2", "control type2"}
+    assert {"train-ppo fml1", "validate-fml fml2"} <= set(calls[0]["stages"])
+    first, second = (c["total_s"] for c in calls)
+    assert first == pytest.approx(sum(calls[0]["stages"].values()), abs=0.5)
+    assert second < 0.5 * first
 
 
 def test_report_scores_each_run_with_its_own_surrogate(tiny_run):

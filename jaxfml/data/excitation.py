@@ -112,7 +112,8 @@ class Excitation:
         """``<kind><weight>``, with the forcing's digest for ``optimal`` (folder names)."""
         tag = f"{self.kind}{self.weight:g}"
         if self.signal:
-            tag += "h" + hashlib.sha256(np.asarray(self.signal, np.float64).tobytes()).hexdigest()[:6]
+            raw = np.asarray(self.signal, np.float64).tobytes()
+            tag += "h" + hashlib.sha256(raw).hexdigest()[:6]
         return tag
 
     @property
