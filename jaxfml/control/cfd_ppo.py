@@ -26,7 +26,7 @@ from jaxfml.cfd.config import CylinderConfig
 from jaxfml.control.cfd_env import cfd_env_params, make_cfd_env, qoi_scaling
 from jaxfml.control.env import EPISODE
 from jaxfml.control.ppo import PPOConfig, make_updates
-from jaxfml.control.train_ppo import FORMAT, _plot_curve, reward_map
+from jaxfml.control.train_ppo import FORMAT, plot_curve, reward_map
 from jaxfml.errors import CheckpointError
 from jaxfml.io import atomic_write_json
 
@@ -117,7 +117,7 @@ def train_ppo_cfd(cfd: CylinderConfig, reynolds, cfg: PPOConfig, out, *, n_m: in
         "episodes_per_update": cfg.n_envs, "mean_return": history["mean_return"],
         "wall_s": history["wall_s"], "metrics_per_seed": {
             k: [v] for k, v in history["metrics"].items()}})
-    _plot_curve(np.asarray([history["mean_return"]]),
+    plot_curve(np.asarray([history["mean_return"]]),
                 {k: np.asarray([v]) for k, v in history["metrics"].items()}, 0, cfg.n_envs,
                 out / "learning_curve.png")
     return summary

@@ -107,7 +107,7 @@ def train_ppo(fml_dir, histories: np.ndarray, cfg: PPOConfig, out_dir, seed: int
         "episodes_per_update": cfg.n_envs, "kept_seed": best,
         "mean_return": curves[best].tolist(), "mean_return_per_seed": curves.tolist(),
         "metrics_per_seed": metrics})
-    _plot_curve(curves, {k: np.asarray(v) for k, v in result.metrics.items()}, best,
+    plot_curve(curves, {k: np.asarray(v) for k, v in result.metrics.items()}, best,
                 cfg.n_envs, out / "learning_curve.png")
     sweep = pick_baselines(env, env_params, states)
     settings = {f: sweep[f]["best"] for f in baselines.FAMILIES}
@@ -173,7 +173,7 @@ def load_policy(policy_dir, n_m: int | None = None):
     return make_policy(net, shift.astype(np.float32), scale.astype(np.float32)), params, info
 
 
-def _plot_curve(curves: np.ndarray, metrics: dict, kept: int, per_update: int,
+def plot_curve(curves: np.ndarray, metrics: dict, kept: int, per_update: int,
                 path) -> None:
     """Mean reward per step of every seed (the kept one bold) and the PPO losses."""
     from jaxfml.plotting import plt, save
