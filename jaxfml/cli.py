@@ -510,6 +510,12 @@ def _train_ppo_cfd(args) -> None:
                             cache_dir=args.cache, spin_up=presets.spin_up_kwargs(args.preset))
     print(json.dumps({k: summary[k] for k in ("updates", "cfd_steps", "cfd_wall_s",
                                               "final_mean_return")}, indent=1))
+    if args.compare:
+        from jaxfml.control.cfd_ppo import compare_curves
+
+        fig = compare_curves({"PPO on the CFD": out, "PPO on the surrogate": args.compare},
+                             out / "learning_curves.png")
+        print(f"learning curves beside {args.compare}: {fig}")
 
 
 def _cfd_mpc(args) -> None:
@@ -846,6 +852,9 @@ def main(argv=None) -> None:
     p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--out", default=None, help="default: runs/ppo_cfd/<preset>")
     p.add_argument("--cache", default="runs/cache")
+    p.add_argument("--compare", default=None, metavar="PPO_DIR",
+                   help="a surrogate PPO folder (`jaxfml train-ppo`): both learning curves "
+                        "in <out>/learning_curves.png")
     p.set_defaults(func=_train_ppo_cfd)
     p = sub.add_parser("cfd-mpc", help="receding-horizon MPC through the CFD (offline reference)")
     p.add_argument("--preset", choices=("tiny", "quick", "paper"), default="quick")

@@ -60,3 +60,9 @@ def test_an_interrupted_cfd_ppo_run_resumes_bit_for_bit(tmp_path, monkeypatch):
     assert info["trained_on"] == "cfd" and abs(float(fn(params, np.zeros(14, np.float32)))) <= 1
     with pytest.raises(CheckpointError, match="other settings"):
         cfd_ppo.train_ppo_cfd(CFD, [110.0], CFG, tmp_path / "b", chunk=1, cache_dir=cache, **KW)
+    # Both learning curves in one figure; a folder of an unfinished run is refused.
+    fig = cfd_ppo.compare_curves({"cfd": tmp_path / "a", "again": tmp_path / "b"},
+                                 tmp_path / "curves.png")
+    assert fig.stat().st_size > 5_000
+    with pytest.raises(CheckpointError, match="not a finished PPO run"):
+        cfd_ppo.compare_curves({"none": tmp_path / "missing"}, tmp_path / "x.png")

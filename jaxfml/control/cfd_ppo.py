@@ -121,3 +121,33 @@ def train_ppo_cfd(cfd: CylinderConfig, reynolds, cfg: PPOConfig, out, *, n_m: in
                 {k: np.asarray([v]) for k, v in history["metrics"].items()}, 0, cfg.n_envs,
                 out / "learning_curve.png")
     return summary
+
+
+def compare_curves(runs: dict, path) -> Path:
+    """One figure of PPO learning curves from ``runs`` (label -> a policy folder of
+    :func:`train_ppo_cfd` or :func:`jaxfml.control.train_ppo.train_ppo`): the mean cost J
+    per step of the training episodes (the environments' reward is -J) against the
+    episodes trained, with each run's wall time in its label.
+
+    Raises:
+      CheckpointError: a folder without its ``learning_curve.json`` / ``policy.json``.
+    """
+    from jaxfml.plotting import plt, save
+
+    fig, ax = plt.subplots(figsize=(7, 3.6))
+    for label, folder in runs.items():
+        folder = Path(folder)
+        try:
+            curve = json.loads((folder / "learning_curve.json").read_text())
+            policy = json.loads((folder / "policy.json").read_text())
+        except (OSError, ValueError) as exc:
+            raise CheckpointError(f"{folder} is not a finished PPO run: {exc}") from exc
+        ret = np.asarray(curve["mean_return"], np.float64)
+        episodes = curve["episodes_per_update"] * (1 + np.arange(len(ret)))
+        wall = policy.get("cfd_wall_s", policy.get("wall_s_including_compile", np.nan))
+        ax.plot(episodes, -ret / EPISODE, lw=1.2, label=f"{label} ({wall / 60:.0f} min)")
+    ax.set_xscale("log")
+    ax.set_xlabel("training episodes (200 steps of 0.1)")
+    ax.set_ylabel("mean J per step")
+    ax.legend(fontsize=8)
+    return save(fig, path)
