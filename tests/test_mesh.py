@@ -161,7 +161,7 @@ def _rhs_error(cells: int, nu: float = 0.01) -> float:
     field, over the faces with |x|, |y| <= 2 (away from the boundary ghosts), on a mesh
     stretched around a fine box, the growth refined with the cell (1.1^(8/n))."""
     from jaxfml.cfd.body import face_coordinates
-    from jaxfml.cfd.solver import _make_ops
+    from jaxfml.cfd.solver import make_ops
 
     cfg = CylinderConfig(cells_per_d=cells, x_range=(-4.0, 6.0), y_range=(-4.0, 4.0),
                          stretch=1.1 ** (8 / cells), fine_x=(-1.0, 1.0), fine_y=(-1.0, 1.0),
@@ -170,7 +170,7 @@ def _rhs_error(cells: int, nu: float = 0.01) -> float:
     a = 0.3
     u = 1.0 + a * np.sin(xu) * np.cos(yu)
     v = -a * np.cos(xv) * np.sin(yv)
-    ru, _ = _make_ops(cfg).rhs(jnp.asarray(u, jnp.float32), jnp.asarray(v, jnp.float32), nu)
+    ru, _ = make_ops(cfg).rhs(jnp.asarray(u, jnp.float32), jnp.asarray(v, jnp.float32), nu)
     sx, cx, sy, cy = np.sin(xu), np.cos(xu), np.sin(yu), np.cos(yu)
     uu, vv = 1.0 + a * sx * cy, -a * cx * sy
     exact = -(uu * a * cx * cy + vv * (-a * sx * sy)) - 2 * nu * a * sx * cy

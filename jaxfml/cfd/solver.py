@@ -171,13 +171,13 @@ def _linear_weight(left: np.ndarray, right: np.ndarray, at: np.ndarray) -> np.nd
     return (at - left) / (right - left)
 
 
-class _Ops(NamedTuple):
+class Ops(NamedTuple):
     rhs: Callable
     divergence: Callable
     grad: Callable
 
 
-def _make_ops(cfg: CylinderConfig) -> _Ops:
+def make_ops(cfg: CylinderConfig) -> Ops:
     """Builds the spatial operators for ``cfg``'s mesh and boundaries (pure functions of
     arrays). Finite volumes on the staggered mesh: a u-face's volume spans the two cell
     centres beside it (``dxu``) by its cell's height, a v-face's its cell's width by
@@ -290,7 +290,7 @@ def _make_ops(cfg: CylinderConfig) -> _Ops:
         gy = jnp.pad(jnp.diff(p, axis=1) / dyv[None, :-1], ((0, 0), (0, 1)))
         return gx, gy
 
-    return _Ops(rhs, divergence, grad)
+    return Ops(rhs, divergence, grad)
 
 
 def make_pressure_solver(cfg: CylinderConfig) -> Callable:
@@ -342,7 +342,7 @@ def make_step(cfg: CylinderConfig, diagnostics: bool = True) -> Callable:
     nx, ny = cfg.shape
     dt = cfg.dt
     m = cfg.mesh()
-    ops = _make_ops(cfg)
+    ops = make_ops(cfg)
     body = body_lib.make_body(cfg)
     chi_u, chi_v = jnp.asarray(body.mask_u), jnp.asarray(body.mask_v)
     jet_u, jet_v = jnp.asarray(body.jet_u), jnp.asarray(body.jet_v)
