@@ -604,10 +604,14 @@ def _demo(args) -> None:
     from jaxfml.io import read_tagged_json
 
     assets = Path(args.assets) if args.assets else presets.assets("quick")
-    _, (fml_dir, ppo_dir) = read_tagged_json(
-        assets / "manifest.json", "jaxfml.assets.v1",
-        lambda m: (assets / m["models"]["fml1"]["fml_dir"],
-                   assets / m["policies"]["ppo_fml1"]["policy_dir"]), SystemExit)
+    if args.models == "refined":
+        pick = lambda m: (assets / m["refined"]["fml1"]["fml_dir"],
+                          assets / m["refined"]["fml1"]["ppo_dir"])
+    else:
+        pick = lambda m: (assets / m["models"]["fml1"]["fml_dir"],
+                          assets / m["policies"]["ppo_fml1"]["policy_dir"])
+    _, (fml_dir, ppo_dir) = read_tagged_json(assets / "manifest.json", "jaxfml.assets.v1",
+                                             pick, SystemExit)
     argv = ["control", "--preset", args.preset, "--model", "fml1", "--controllers",
             args.controllers,
             "--fml-dir", str(fml_dir), "--ppo-dir", str(ppo_dir), "--out", args.out,
@@ -893,6 +897,9 @@ def main(argv=None) -> None:
     p.add_argument("--re", type=_positive, default=None)
     p.add_argument("--t-end", type=_closed_loop_time, default=None)
     p.add_argument("--assets", default=None, help="folder with manifest.json (default: shipped)")
+    p.add_argument("--models", choices=("refined", "base"), default="refined",
+                   help="the FML-1 model and PPO policy after closed-loop refinement "
+                        "(default), or the ones trained on the random-control data alone")
     p.add_argument("--controllers", default=DEFAULT_CONTROLLERS["fml1"],
                    metavar="NAME,NAME,...", help="closed-loop runs beside the baseline")
     p.add_argument("--phases", type=_phase_list, default=(0.0,), metavar="T,T,...",

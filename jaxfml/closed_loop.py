@@ -152,11 +152,23 @@ def save_run(path, res: LoopResult, setup: dict) -> Path:
                            **res._asdict())
 
 
+_LOCATION_OF = {"fml_dir": "fml_digest", "ppo_dir": "ppo_digest"}
+"""Setup entries that say where a model lived, and the entry that says what it was."""
+
+
+def _moved(key: str, stored: dict, want: dict) -> bool:
+    """Whether ``key`` differs only because the same model (same content digest) was read
+    from another folder: a run is keyed by what its models are, not where they live."""
+    what = _LOCATION_OF.get(key)
+    return what is not None and what in want and stored.get(what) == want[what]
+
+
 def load_run(path, setup: dict | None = None) -> LoopResult:
     """Reads a run written by :func:`save_run`.
 
     Raises:
-      RunFileError: unreadable file, or ``setup`` given and different from the stored one.
+      RunFileError: unreadable file, or ``setup`` given and different from the stored one
+        (a model or policy of the same content read from another folder is the same).
     """
     try:
         with np.load(path) as z:
@@ -164,9 +176,12 @@ def load_run(path, setup: dict | None = None) -> LoopResult:
             res = LoopResult(*(np.asarray(z[f]) for f in LoopResult._fields))
     except Exception as exc:
         raise RunFileError(f"cannot read closed-loop run {path}: {exc}") from exc
-    want = None if setup is None else json.loads(json.dumps(setup, sort_keys=True))
-    if want is not None and stored != want:
-        diff = sorted(k for k in set(stored) | set(want) if stored.get(k) != want.get(k))
+    if setup is None:
+        return res
+    want = json.loads(json.dumps(setup, sort_keys=True))
+    diff = sorted(k for k in set(stored) | set(want)
+                  if stored.get(k) != want.get(k) and not _moved(k, stored, want))
+    if diff:
         raise RunFileError(f"{path} was made with another setup (differs in {', '.join(diff)}): "
                           "delete it to rerun, or write to another --out folder")
     return res

@@ -73,3 +73,35 @@ def test_manifest_names_the_configs_that_made_the_models():
         assert load_dataset(ASSETS / entry["data_dir"], expect=cfg).config == cfg
         assert entry["data_config"] == json.loads(json.dumps(cfg.to_dict()))
     assert any("train-ppo" in c for c in manifest["commands"])
+
+
+@pytest.mark.parametrize("name", ["fml1", "fml2"])
+def test_refined_models_give_the_errors_their_report_records(name):
+    """The shipped refined models, run again along the final round's recorded CFD runs of
+    each controller (runs they were not trained on), give the C_D error their refinement
+    report records; the policy is the one trained on that model."""
+    from jaxfml.fml.validate import windowed_errors
+    from jaxfml.io import digest
+    from jaxfml.refine import HORIZON
+
+    manifest = json.loads((ASSETS / "manifest.json").read_text())
+    entry = manifest["refined"][name]
+    model, params, norm, info = load_fml(ASSETS / entry["fml_dir"],
+                                         expect=presets.fml_config("quick", name))
+    # Trained on the base data set plus the refinement's runs.
+    assert entry["base_data_key"] == presets.data_config("quick", name).key()
+    assert info["summary"]["data_key"] != entry["base_data_key"]
+    _, _, pinfo = load_policy(ASSETS / entry["ppo_dir"], n_m=model.config.n_m)
+    assert pinfo["fml_digest"] == digest(params, norm, model.config.to_dict())
+    rows = {(r["controller"], r["re"]): r for r in entry["final_round"]}
+    n_m, h = model.config.n_m, int(round(HORIZON / 0.1))
+    for ctrl in ("lift_p", "ppo", "mpc"):
+        with np.load(ASSETS / entry["measured"] / f"runs_{ctrl}.npz") as f:
+            V, u, re, is_eval = f["V"], f["u"], f["re"], f["eval"]
+        for i in np.nonzero(is_eval)[0]:
+            n = u.shape[1]
+            starts = np.arange(max(n_m, n // 4), n - h - 1, 10)
+            err = windowed_errors(model, params, norm, V[i], u[i], h, starts, 1.0)
+            want = rows[(ctrl, float(re[i]))]["cd_err"]
+            assert err["cd_rel_l2"] == pytest.approx(want, rel=1e-3), (ctrl, re[i])
+            assert err["cd_rel_l2"] < 0.02

@@ -41,7 +41,7 @@ def test_demo_runs_end_to_end_with_the_shipped_models(tmp_path, capsys):
     assert res["baseline_settings"] == {f: sweep[f]["best"] for f in sweep}
     assert set(res["surrogate_reduction_pct"]) == {"zero", "constant", "lift_p", "lift_pd",
                                                    "ppo", "mpc"}
-    assert res["fml_dir"].endswith("fml1_quick") and res["cfd"]["cells_per_d"] == 8
+    assert res["fml_dir"].endswith("refined/fml1/fml") and res["cfd"]["cells_per_d"] == 8
     for name, row in res["runs"].items():
         assert 1.0 < row["cd_mean"] < 2.0 and row["u_abs"] <= 1.0, name
     assert res["runs"]["baseline"]["u_abs"] == 0.0

@@ -161,3 +161,19 @@ def test_controlled_runs_record_the_applied_law_noise_and_phase(tmp_path):
     zero = run_closed_loop(CFD, 120.0, zero_controller()[0], None, 3,
                            **dict(KW, t_end=0.2, cache_dir=tmp_path))
     np.testing.assert_allclose(V[1, 0], [zero.cd[1], zero.cl[1]], rtol=1e-5)
+
+
+def test_a_stored_run_follows_its_models_by_content_not_folder(tmp_path):
+    from jaxfml.closed_loop import LoopResult, save_run
+
+    res = LoopResult(*(np.zeros(3, np.float32) for _ in LoopResult._fields))
+    setup = {"fml_dir": "runs/a", "fml_digest": "d1", "ppo_dir": "runs/p", "ppo_digest": "p1",
+             "t_end": 20.0}
+    save_run(tmp_path / "run.npz", res, setup)
+    moved = {**setup, "fml_dir": "assets/a", "ppo_dir": "assets/p"}
+    np.testing.assert_array_equal(load_run(tmp_path / "run.npz", moved).cd, res.cd)
+    for other, named in (({**moved, "fml_digest": "d2"}, "fml_digest, fml_dir"),
+                         ({**setup, "ppo_digest": "p2"}, "ppo_digest"),
+                         ({**setup, "t_end": 40.0}, "t_end")):
+        with pytest.raises(RunFileError, match=f"differs in {named}\\)"):
+            load_run(tmp_path / "run.npz", other)
