@@ -87,6 +87,10 @@ def _row(res: dict, name: str, row: dict, err: dict | None, marg: dict) -> str:
     lat = "-" if name == "baseline" else (f"{row['controller_p50_ms']:.2f} / "
                                           f"{row['controller_p99_ms']:.2f} ms")
     ratio = "-" if name == "baseline" else f"{100 * row['latency_ratio']:.1f}%"
+    if row.get("offline"):  # a reference that runs the CFD inside each decision
+        lat = f"offline: {row['decision_s']:.1f} s a decision" if "decision_s" in row \
+            else "offline"
+        ratio = "-"
     cells = [f"{res['re']:g}", str(res["cfd"]["cells_per_d"]), f"+{res.get('phase', 0.0):g}",
              name, f"{row['cd_mean']:.3f}",
              red, vs, pred, f"{row['cl_rms']:.3f}", f"{row['u_abs']:.3f}",

@@ -44,3 +44,28 @@ def test_receding_horizon_mpc_on_the_cfd_runs_and_resumes_exactly(small_cfg, war
 def test_cfd_mpc_config_refuses_unusable_values(kw):
     with pytest.raises(ConfigError):
         CFDMPCConfig(**kw)
+
+
+def test_a_cfd_mpc_run_joins_a_comparison_marked_offline(small_cfg, warm_state, tmp_path):
+    import json
+
+    from jaxfml.closed_loop import save_run
+    from jaxfml.errors import RunFileError
+    from jaxfml.report import _row
+
+    res = run_cfd_mpc(small_cfg, 120.0, warm_state, CFG, 0.8, tmp_path / "mpc", progress=False)
+    folder = tmp_path / "control" / "re120"
+    save_run(folder / "baseline.npz", res, {})
+    (folder / "results.json").write_text(json.dumps({
+        "re": 120.0, "t_end": 0.8, "cfd": small_cfg.to_dict(),
+        "runs": {"baseline": {"last": 0.4}}}))
+    setup = {"cfd": small_cfg.key(), "re": 120.0, "t_end": 0.8}
+    row = cfd_mpc.add_to_comparison(folder, res, setup)
+    stored = json.loads((folder / "results.json").read_text())["runs"]["cfd_mpc"]
+    assert stored["offline"] and row["drag_reduction_pct"] == pytest.approx(0.0)
+    decisions = res.controller_ms[res.controller_ms > 0]
+    assert stored["decision_s"] == pytest.approx(np.median(decisions) / 1e3)
+    line = _row({"re": 120.0, "cfd": {"cells_per_d": 8}}, "cfd_mpc", stored, None, {})
+    assert "offline: " in line and "s a decision" in line and line.endswith("| - |")
+    with pytest.raises(RunFileError, match="another grid, Re or length"):
+        cfd_mpc.add_to_comparison(folder, res, {**setup, "t_end": 1.6})

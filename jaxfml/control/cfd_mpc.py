@@ -178,6 +178,8 @@ def add_to_comparison(folder, res: LoopResult, setup: dict) -> dict:
                            "CFD-MPC run; run `jaxfml control` with the same --t-end first")
     save_run(folder / "cfd_mpc.npz", res, setup)
     row = summarize(res, base, last=results["runs"]["baseline"]["last"])
-    results["runs"]["cfd_mpc"] = {**row, "offline": True}
+    decisions = res.controller_ms[res.controller_ms > 0]
+    row = {**row, "offline": True, "decision_s": float(np.median(decisions)) / 1e3}
+    results["runs"]["cfd_mpc"] = row
     atomic_write_json(folder / "results.json", results)
     return row
