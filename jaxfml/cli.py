@@ -208,7 +208,7 @@ def _dir(kind: str, args) -> str:
     from jaxfml.presets import run_name
 
     name = run_name(args.preset, args.model, args.q_max, args.cells_per_d)
-    mixture = _excitation(args)
+    mixture = getattr(args, "excitation", None)
     if mixture:
         name += "_x" + "-".join(e.label for e in mixture)
     return f"runs/{kind}/{name}"
@@ -219,7 +219,7 @@ def _generate(args) -> None:
     from jaxfml.data import generate, load_dataset
 
     cfg = presets.data_config(args.preset, args.model, seed=args.seed, q_max=args.q_max,
-                              cells_per_d=args.cells_per_d, excitation=_excitation(args))
+                              cells_per_d=args.cells_per_d, excitation=args.excitation)
     out = Path(args.out or _dir("data", args))
     generate(cfg, out, cache_dir=args.cache)
     ds = load_dataset(out)
@@ -236,7 +236,7 @@ def _train_fml(args) -> None:
                         expect=presets.data_config(args.preset, args.model, seed=args.seed,
                                                    q_max=args.q_max,
                                                    cells_per_d=args.cells_per_d,
-                                                   excitation=_excitation(args)))
+                                                   excitation=args.excitation))
     import dataclasses
 
     train = presets.train_config(args.preset, args.model)
@@ -523,7 +523,12 @@ def _cfd_mpc(args) -> None:
 
     from jaxfml import presets
     from jaxfml.cfd.developed import developed_state
-    from jaxfml.control.cfd_mpc import CFDMPCConfig, add_to_comparison, run_cfd_mpc
+    from jaxfml.control.cfd_mpc import (
+        CFDMPCConfig,
+        add_to_comparison,
+        decision_seconds,
+        run_cfd_mpc,
+    )
     from jaxfml.report import case_folder
 
     cfg = CFDMPCConfig(horizon=args.horizon, replan=args.replan, iters=args.iters)
@@ -534,9 +539,9 @@ def _cfd_mpc(args) -> None:
     out = Path(args.out or f"runs/cfd_mpc/{args.preset}_re{re:g}")
     setup = {"preset": args.preset, "spin_up": spin}
     res = run_cfd_mpc(cfd, re, state, cfg, args.t_end, out, setup=setup)
-    decisions = res.controller_ms[res.controller_ms > 0]
+    n_decisions = int(np.count_nonzero(res.controller_ms))
     print(f"CFD-MPC Re {re:g}: mean C_D {res.cd.mean():.4f} over T = {args.t_end:g}; "
-          f"{len(decisions)} decisions, {np.median(decisions) / 1e3:.1f} s each (offline)")
+          f"{n_decisions} decisions, {decision_seconds(res):.1f} s each (offline)")
     if args.compare:
         folder = case_folder(args.compare, re)
         row = add_to_comparison(folder, res, {**setup, "re": float(re), "cfd": cfd.key(),
@@ -914,6 +919,8 @@ def main(argv=None) -> None:
     p.add_argument("--cache", default="runs/cache")
     p.set_defaults(func=_reproduce)
     args = parser.parse_args(argv)
+    if hasattr(args, "optimal_from"):  # the mixture's forcings, read once for the stage
+        args.excitation = _excitation(args)
     if getattr(args, "out", None):
         Path(args.out).mkdir(parents=True, exist_ok=True)
     args.func(args)

@@ -161,6 +161,12 @@ def run_cfd_mpc(cfd: CylinderConfig, re: float, state, cfg: CFDMPCConfig, t_end:
                       np.stack([half, np.asarray(w, np.float32)]))
 
 
+def decision_seconds(res: LoopResult) -> float:
+    """Median wall time of one decision, seconds (the intervals between decisions record
+    no controller time)."""
+    return float(np.median(res.controller_ms[res.controller_ms > 0])) / 1e3
+
+
 def add_to_comparison(folder, res: LoopResult, setup: dict) -> dict:
     """Stores ``res`` as ``folder/cfd_mpc.npz`` beside a ``jaxfml control`` case folder's
     runs and adds its row (marked offline) to ``folder/results.json``.
@@ -178,8 +184,7 @@ def add_to_comparison(folder, res: LoopResult, setup: dict) -> dict:
                            "CFD-MPC run; run `jaxfml control` with the same --t-end first")
     save_run(folder / "cfd_mpc.npz", res, setup)
     row = summarize(res, base, last=results["runs"]["baseline"]["last"])
-    decisions = res.controller_ms[res.controller_ms > 0]
-    row = {**row, "offline": True, "decision_s": float(np.median(decisions)) / 1e3}
+    row = {**row, "offline": True, "decision_s": decision_seconds(res)}
     results["runs"]["cfd_mpc"] = row
     atomic_write_json(folder / "results.json", results)
     return row
