@@ -672,7 +672,9 @@ def _reproduce(args) -> None:
         final = json.loads((refined / "final.json").read_text())
         timing.run(f"control {kind}", ["control", *common, "--model", m, "--fml-dir",
                                        final["fml_dir"], "--ppo-dir", final["ppo_dir"],
-                                       "--out", str(root / "control" / kind)])
+                                       "--out", str(root / "control" / kind), "--phases",
+                                       ",".join(f"{t:g}" for t in
+                                                presets.closed_loop_phases(args.preset, m))])
     print(f"reproduced preset {args.preset!r} in {root} ({timing.total_s / 60:.1f} minutes "
           f"in this call; per stage in {timing.path})")
 

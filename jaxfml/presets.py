@@ -24,22 +24,33 @@ jet) in the box [-1, 3] x [-1, 1] around the cylinder and near wake, growing 4% 
 to at most 0.25 D."""
 
 
-def stretched_cfd(cells_per_d: int, re_min: float = 100.0, re_max: float = 1000.0,
-                  **kw) -> CylinderConfig:
-    """A member of the :data:`STRETCHED` family at ``cells_per_d`` fine cells per D: the
+def _family(cells_per_d: int) -> dict:
+    """Mesh fields of the :data:`STRETCHED` family at ``cells_per_d`` fine cells per D: the
     growth ratio and the largest cell are scaled with the fine cell (ratio^(52/n),
     h_max 52/n), so that the family refines the whole mesh, not only the fine box."""
     f = STRETCHED["cells_per_d"] / cells_per_d
-    base = dict(STRETCHED, cells_per_d=int(cells_per_d), stretch=STRETCHED["stretch"] ** f,
+    return dict(STRETCHED, cells_per_d=int(cells_per_d), stretch=STRETCHED["stretch"] ** f,
                 h_max=STRETCHED["h_max"] * f)
-    return CylinderConfig(**{**base, "re_min": re_min, "re_max": re_max, **kw})
 
 
-# tiny and quick keep the staircase boundary the shipped quick assets were made with.
+def stretched_cfd(cells_per_d: int, re_min: float = 100.0, re_max: float = 1000.0,
+                  **kw) -> CylinderConfig:
+    """The member of the :data:`STRETCHED` family at ``cells_per_d`` fine cells per D."""
+    return CylinderConfig(**{**_family(cells_per_d), "re_min": re_min, "re_max": re_max,
+                             **kw})
+
+
+QUICK_CELLS_PER_D = 26
+"""Fine cells per D of the ``quick`` mesh: the coarsest member of the grid study's stretched
+family (4.1 cells across each jet, 25,088 cells), cheaper per time unit than the uniform
+14 cells/D staircase it replaced and a third of its controlled-flow grid error (README,
+"Meshes and the controlled-flow grid study")."""
+
+# tiny keeps the uniform staircase mesh: the test suite runs it in seconds.
 _CFD = {
     "tiny": dict(cells_per_d=8, x_range=(-3.0, 6.0), y_range=(-3.0, 3.0), re_min=100.0,
                  re_max=150.0, ib="mask"),
-    "quick": dict(cells_per_d=14, re_min=100.0, re_max=500.0, ib="mask"),
+    "quick": dict(_family(QUICK_CELLS_PER_D), re_min=100.0, re_max=500.0),
     "paper": dict(STRETCHED, re_min=100.0, re_max=1000.0),
 }
 _RE = {"fml1": {"tiny": (120.0, 120.0), "quick": (300.0, 300.0), "paper": (300.0, 300.0)},
@@ -68,9 +79,10 @@ _TYPE1_RE = {"tiny": 120.0, "quick": 300.0, "paper": 300.0}
 _TYPE2_RE = {"tiny": (110.0, 140.0), "quick": (100.0, 200.0, 300.0, 400.0, 500.0, 1000.0),
              "paper": (100.0, 200.0, 300.0, 400.0, 500.0, 1000.0)}
 _T_END = {"tiny": 0.5, "quick": 200.0, "paper": 200.0}
-_FINER_GRIDS = (20, 30)
-"""Grids of the grid study a closed-loop run moves to when the preset's grid does not
-resolve its Re (the 20 cells/D default, then 30)."""
+_FINER_GRIDS = {True: (20, 30), False: (36, 52)}
+"""Grids of the grid studies a closed-loop run moves to when the preset's grid does not
+resolve its Re, by whether the preset's mesh is uniform (20 then 30 cells/D) or stretched
+(the family at 36 then 52 fine cells/D)."""
 
 
 def study_cfd(cells_per_d: int, re: float, **kw) -> CylinderConfig:
@@ -146,14 +158,14 @@ def data_config(preset: str, model: str, seed: int = 0, q_max: float | None = No
 def closed_loop_cfd(preset: str, re: float, q_max: float | None = None,
                     cells_per_d: int | None = None) -> CylinderConfig:
     """The CFD grid of a closed-loop run at ``re``: the preset's grid when it puts 0.6 cells
-    across D/sqrt(Re) (the config's resolution guard), otherwise the first of the grid
-    study's 20 and 30 cells/D grids that does; the Re range is widened to include ``re``.
-    ``quick`` (14 cells/D, resolved up to Re = 544) therefore runs Re = 1000 at 20 cells/D.
-    The controller only sees (C_D, C_L, u), so it runs unchanged on any grid. A given
+    across D/sqrt(Re) (the config's resolution guard), otherwise the first finer grid of
+    :data:`_FINER_GRIDS` that does; the Re range is widened to include ``re``. ``quick``
+    (26 fine cells/D, resolved up to Re = 1877) runs every Type-II Re on its own mesh. The
+    controller only sees (C_D, C_L, u), so it runs unchanged on any grid. A given
     ``cells_per_d`` is used at every Re (and refused where it does not resolve Re)."""
     base = cfd_config(preset, q_max, cells_per_d)
     need = min_cells_per_d(re, base.min_cells_per_bl)
-    finer = () if cells_per_d is not None else _FINER_GRIDS
+    finer = () if cells_per_d is not None else _FINER_GRIDS[base.uniform]
     cells = next((c for c in (base.cells_per_d, *finer) if c >= need), None)
     if cells is None and cells_per_d is not None:
         raise ConfigError(f"{cells_per_d} cells/D does not resolve Re = {re:g} (needs "
@@ -164,7 +176,8 @@ def closed_loop_cfd(preset: str, re: float, q_max: float | None = None,
         return base
     if preset == "tiny":
         raise ConfigError(f"Re = {re:g} is beyond the tiny preset's grid")
-    return dataclasses.replace(base, cells_per_d=cells, re_max=max(base.re_max, float(re)))
+    return dataclasses.replace(cfd_config(preset, q_max, cells),
+                               re_max=max(base.re_max, float(re)))
 
 
 def spin_up_kwargs(preset: str) -> dict:
@@ -186,6 +199,19 @@ def type2_reynolds(preset: str) -> tuple[float, ...]:
     """The paper's Type-II test cases (inside the tiny preset's range for ``tiny``)."""
     _check(preset, "fml2")
     return _TYPE2_RE[preset]
+
+
+_PHASES = {"tiny": {"fml1": (0.0,), "fml2": (0.0,)},
+           "quick": {"fml1": (0.0, 1.2, 2.4, 3.6), "fml2": (0.0,)},
+           "paper": {"fml1": (0.0, 1.2, 2.4, 3.6), "fml2": (0.0, 2.4)}}
+
+
+def closed_loop_phases(preset: str, model: str) -> tuple[float, ...]:
+    """Start phases (time after the developed state) of the closed-loop runs ``reproduce``
+    makes: four across a shedding period (about 4.7 at Re 300) for Type-I, whose headline
+    is their mean; one for the six Type-II Re of ``quick``, which its two hours allow."""
+    _check(preset, model)
+    return _PHASES[preset][model]
 
 
 def closed_loop_t_end(preset: str) -> float:

@@ -1,23 +1,29 @@
+import dataclasses
+
 import pytest
 
 from jaxfml import presets
 from jaxfml.cfd import ConfigError
-from jaxfml.cfd.config import CylinderConfig, min_cells_per_d
+from jaxfml.cfd.config import min_cells_per_d
 
 
 @pytest.mark.parametrize("re", presets.type2_reynolds("quick"))
 def test_closed_loop_grid_resolves_each_type2_re(re):
     cfg = presets.closed_loop_cfd("quick", re)
     assert cfg.cells_per_d >= min_cells_per_d(re) and cfg.re_min <= re <= cfg.re_max
-    # The preset's own grid (14 cells/D, resolved to Re = 544) wherever it suffices.
-    assert cfg.cells_per_d == (14 if re <= 500 else 20)
+    # The preset's own mesh (26 fine cells/D, resolved to Re = 1877) at every Type-II Re.
+    assert dataclasses.replace(cfg, re_max=500.0) == presets.cfd_config("quick")
 
 
 def test_closed_loop_grid_of_re_1000():
-    """quick (14 cells/D uniform) moves Re = 1000 to the uniform 20 cells/D mesh; paper
-    runs every Re on the default stretched mesh."""
-    assert presets.closed_loop_cfd("quick", 1000.0) == CylinderConfig(
-        cells_per_d=20, re_max=1000.0, ib="mask")
+    """quick runs Re = 1000 on its own stretched mesh with the Re range widened, a uniform
+    mesh that does not resolve Re moves to the next uniform grid, and paper runs every Re
+    on the default stretched mesh."""
+    assert presets.closed_loop_cfd("quick", 1000.0) == dataclasses.replace(
+        presets.cfd_config("quick"), re_max=1000.0)
+    assert presets.closed_loop_cfd("quick", 1000.0).stretch > 1.0
+    assert presets.closed_loop_cfd("quick", 1000.0, cells_per_d=36) == presets.stretched_cfd(
+        36, re_max=1000.0)
     assert presets.closed_loop_cfd("paper", 300.0) == presets.cfd_config("paper")
     assert presets.closed_loop_cfd("paper", 1000.0) == presets.DEFAULT_GRID
     with pytest.raises(ConfigError, match="tiny"):
@@ -41,10 +47,10 @@ def test_shipped_assets_are_found():
 
 
 def test_resolution_override_is_used_at_every_re_or_refused():
-    assert presets.closed_loop_cfd("quick", 300.0, cells_per_d=20).cells_per_d == 20
-    assert presets.run_name("quick", "fml1", 0.12, 20) == "fml1_quick_c20_q0.12"
+    assert presets.closed_loop_cfd("quick", 300.0, cells_per_d=36).cells_per_d == 36
+    assert presets.run_name("quick", "fml1", 0.12, 36) == "fml1_quick_c36_q0.12"
     with pytest.raises(ConfigError, match="does not resolve"):
-        presets.closed_loop_cfd("quick", 1000.0, cells_per_d=14)
+        presets.closed_loop_cfd("tiny", 1000.0, cells_per_d=10)
 
 
 def test_simulate_reads_the_pipeline_presets_and_named_cases():
