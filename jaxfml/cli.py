@@ -679,6 +679,14 @@ def _reproduce(args) -> None:
           f"in this call; per stage in {timing.path})")
 
 
+def _ship(args) -> None:
+    from jaxfml import presets
+    from jaxfml.ship import ship
+
+    dest = Path(args.to) if args.to else Path(presets.__file__).parent / "assets" / args.preset
+    print(f"wrote {ship(args.root, dest, args.preset)}")
+
+
 class _StageTimer:
     """Runs reproduce's stages and appends each one's wall time to ``path`` (JSON, written
     atomically after every stage): one record per call of reproduce, so an interrupted and
@@ -920,6 +928,11 @@ def main(argv=None) -> None:
     p.add_argument("--out", default=None, help="default: runs/reproduce_<preset>")
     p.add_argument("--cache", default="runs/cache")
     p.set_defaults(func=_reproduce)
+    p = sub.add_parser("ship", help="the package's shipped models, from a reproduce folder")
+    p.add_argument("root", help="a finished `jaxfml reproduce` folder")
+    p.add_argument("--preset", choices=("tiny", "quick", "paper"), default="quick")
+    p.add_argument("--to", default=None, help="default: the package's assets/<preset>")
+    p.set_defaults(func=_ship)
     args = parser.parse_args(argv)
     if hasattr(args, "optimal_from"):  # the mixture's forcings, read once for the stage
         args.excitation = _excitation(args)

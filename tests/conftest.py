@@ -38,3 +38,14 @@ def surrogate():
     hist = np.stack([1.4 + 0.03 * np.sin(2 * np.pi * 0.42 * t), 0.7 * np.sin(2 * np.pi * 0.21 * t)],
                     -1)[None].astype(np.float32)
     return model, SurrogateParams(params, norm, jnp.asarray(hist))
+
+
+@pytest.fixture(scope="session")
+def tiny_run(tmp_path_factory):
+    """A finished ``jaxfml reproduce --preset tiny`` folder (tests/test_pipeline.py,
+    tests/test_ship.py)."""
+    from jaxfml.cli import main
+
+    root = tmp_path_factory.mktemp("pipe")
+    main(["reproduce", "--preset", "tiny", "--out", str(root), "--cache", str(root / "cache")])
+    return root

@@ -18,13 +18,6 @@ from jaxfml.fml.rollout import make_rollout
 from jaxfml.fml.train import TrainConfig
 
 
-@pytest.fixture(scope="module")
-def tiny_run(tmp_path_factory):
-    root = tmp_path_factory.mktemp("pipe")
-    main(["reproduce", "--preset", "tiny", "--out", str(root), "--cache", str(root / "cache")])
-    return root
-
-
 def test_cli_pipeline_produces_a_usable_model(tiny_run):
     model, params, norm, info = load_fml(tiny_run / "fml" / "fml1",
                                          expect=presets.fml_config("tiny", "fml1"))

@@ -1,0 +1,131 @@
+"""The models shipped with the package, assembled from one ``jaxfml reproduce`` folder.
+
+``ship(root, dest, preset)`` copies what the demo, the tests and the README read from a
+finished reproduce run into ``jaxfml/assets/<preset>`` and writes its ``manifest.json``:
+
+* ``data/<model>_<preset>``: the base data set of each model (FML-1, FML-2);
+* ``fml/<model>_<preset>``, ``ppo/<model>_<preset>``: the flow maps trained on them and the
+  PPO policies trained on those;
+* ``refined/<model>/{fml,ppo,measured,refine.json,refine.md}``: the last round of the
+  closed-loop refinement and the CFD runs it was measured on (the final round's noise-free
+  runs from the developed state, which that model was not trained on).
+
+The manifest records the configs, the PPO policy's surrogate score beside the best
+classical baseline, and the final round's per-controller errors, so that ``tests/
+test_artifacts.py`` can recompute each from the shipped files. The destination is written
+beside itself and swapped in at the end, so an interrupted ship leaves the old assets.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+from jaxfml.errors import ConfigError
+from jaxfml.io import atomic_write_json
+
+FORMAT = "jaxfml.assets.v1"
+_FINAL_KEYS = ("controller", "re", "cfd_reduction_pct", "surrogate_reduction_pct", "cd_err",
+               "cl_err")
+
+
+def _read(path: Path) -> dict:
+    if not path.exists():
+        raise ConfigError(f"{path} is missing: run `jaxfml reproduce` to the end first")
+    return json.loads(path.read_text())
+
+
+def _models(root: Path, preset: str, tmp: Path) -> dict:
+    from jaxfml import presets
+
+    out = {}
+    for m in presets.MODELS:
+        name = presets.run_name(preset, m)
+        data, fml = root / "data" / m, root / "fml" / m
+        cfg = _read(data / "config.json")
+        shutil.copytree(data, tmp / "data" / name)
+        shutil.copytree(fml, tmp / "fml" / name)
+        out[m] = {"data_config": cfg["config"], "data_dir": f"data/{name}",
+                  "fml_dir": f"fml/{name}"}
+    return out
+
+
+def _policies(root: Path, preset: str, tmp: Path) -> dict:
+    from jaxfml import presets
+
+    out = {}
+    for m in presets.MODELS:
+        name = presets.run_name(preset, m)
+        src = root / "ppo" / m
+        summary = _read(src / "surrogate_eval.json")["summary"]
+        shutil.copytree(src, tmp / "ppo" / name)
+        out[f"ppo_{m}"] = {"fml": m, "policy_dir": f"ppo/{name}",
+                           "surrogate_reduction_pct": summary["ppo_pct"],
+                           "baseline_best": summary["baseline_best"],
+                           "baseline_best_pct": summary["baseline_best_pct"]}
+    return out
+
+
+def _refined(root: Path, preset: str, tmp: Path) -> dict:
+    from jaxfml import presets
+
+    out = {}
+    for m in presets.MODELS:
+        src, dst = root / "refine" / m, tmp / "refined" / m
+        final, report = _read(src / "final.json"), _read(src / "refine.json")
+        rounds = int(final["rounds"])
+        # The last round's folder inside ``src`` (final.json's paths are relative to where
+        # refine ran); with no rounds the refinement measured the base models alone.
+        last = src / f"round_{rounds:02d}"
+        pair = ((last / "fml", last / "ppo") if rounds else
+                (root / "fml" / m, root / "ppo" / m))
+        shutil.copytree(pair[0], dst / "fml")
+        shutil.copytree(pair[1], dst / "ppo")
+        (dst / "measured").mkdir(parents=True)
+        for runs in sorted(last.glob("runs_*.npz")):
+            shutil.copy2(runs, dst / "measured" / runs.name)
+        for name in ("refine.json", "refine.md"):
+            shutil.copy2(src / name, dst / name)
+        name = presets.run_name(preset, m)
+        out[m] = {"fml_dir": f"refined/{m}/fml", "ppo_dir": f"refined/{m}/ppo",
+                  "report": f"refined/{m}/refine.json", "measured": f"refined/{m}/measured",
+                  "from": {"fml_dir": f"fml/{name}", "ppo_dir": f"ppo/{name}"},
+                  "rounds": rounds, "base_data_key": report["data_key"],
+                  "final_round": [{k: r[k] for k in _FINAL_KEYS} for r in report["rows"]
+                                  if r["round"] == rounds]}
+    return out
+
+
+def ship(root, dest, preset: str = "quick") -> Path:
+    """Assembles ``dest`` (the package's assets of ``preset``) from the reproduce folder
+    ``root``; returns the manifest's path.
+
+    Raises:
+      ConfigError: ``root`` is not a finished reproduce of ``preset``.
+    """
+    root, dest = Path(root), Path(dest)
+    made = _read(root / "config.json").get("preset")
+    if made != preset:
+        raise ConfigError(f"{root} is a reproduce of preset {made!r}, not {preset!r}")
+    tmp, old = dest.with_name(dest.name + ".tmp"), dest.with_name(dest.name + ".old")
+    for stale in (tmp, old):
+        shutil.rmtree(stale, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    try:
+        manifest = {"format": FORMAT, "preset": preset,
+                    "made_with": "this package's own pipeline (float32, 2-core CPU)",
+                    "commands": [f"jaxfml reproduce --preset {preset} --out {root}",
+                                 f"jaxfml ship {root} --preset {preset}"],
+                    "models": _models(root, preset, tmp),
+                    "policies": _policies(root, preset, tmp),
+                    "refined": _refined(root, preset, tmp)}
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    atomic_write_json(tmp / "manifest.json", manifest)
+    if dest.exists():
+        dest.rename(old)
+    tmp.rename(dest)
+    shutil.rmtree(old, ignore_errors=True)
+    return dest / "manifest.json"

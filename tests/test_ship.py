@@ -1,0 +1,64 @@
+"""Shipped assets assembled from a reproduce folder: every file the manifest names loads
+with the preset's configs, and a bad source leaves the old assets in place."""
+
+import json
+
+import numpy as np
+import pytest
+
+from jaxfml import presets
+from jaxfml.cli import main
+from jaxfml.control.train_ppo import load_policy
+from jaxfml.data import load_dataset
+from jaxfml.errors import ConfigError
+from jaxfml.fml.checkpoint import load_fml
+from jaxfml.io import digest
+from jaxfml.ship import ship
+
+
+def test_ship_assembles_what_the_manifest_names(tiny_run, tmp_path):
+    dest = tmp_path / "assets" / "tiny"
+    main(["ship", str(tiny_run), "--preset", "tiny", "--to", str(dest)])
+    manifest = json.loads((dest / "manifest.json").read_text())
+    assert manifest["preset"] == "tiny" and manifest["format"] == "jaxfml.assets.v1"
+    for m, entry in manifest["models"].items():
+        cfg = presets.data_config("tiny", m)
+        assert entry["data_config"] == json.loads(json.dumps(cfg.to_dict()))
+        assert load_dataset(dest / entry["data_dir"], expect=cfg).config == cfg
+        _, _, _, info = load_fml(dest / entry["fml_dir"], expect=presets.fml_config("tiny", m))
+        assert info["summary"]["data_key"] == cfg.key()
+    for m in presets.MODELS:
+        pol = manifest["policies"][f"ppo_{m}"]
+        model, params, norm, _ = load_fml(dest / manifest["models"][m]["fml_dir"])
+        _, _, pinfo = load_policy(dest / pol["policy_dir"], n_m=model.config.n_m)
+        assert pinfo["fml_digest"] == digest(params, norm, model.config.to_dict())
+        summary = json.loads((tiny_run / "ppo" / m / "surrogate_eval.json").read_text())
+        assert pol["surrogate_reduction_pct"] == summary["summary"]["ppo_pct"]
+        ref = manifest["refined"][m]
+        report = json.loads((dest / ref["report"]).read_text())
+        last = [r for r in report["rows"] if r["round"] == ref["rounds"]]
+        assert [r["cd_err"] for r in ref["final_round"]] == [r["cd_err"] for r in last]
+        assert ref["base_data_key"] == presets.data_config("tiny", m).key()
+        model, params, norm, _ = load_fml(dest / ref["fml_dir"])
+        _, _, pinfo = load_policy(dest / ref["ppo_dir"], n_m=model.config.n_m)
+        assert pinfo["fml_digest"] == digest(params, norm, model.config.to_dict())
+        runs = sorted(p.name for p in (dest / ref["measured"]).glob("runs_*.npz"))
+        assert runs == sorted(f"runs_{c}.npz" for c in {r["controller"] for r in last})
+        with np.load(dest / ref["measured"] / runs[0]) as f:
+            assert f["eval"].any()
+
+
+def test_ship_refuses_other_presets_and_unfinished_runs_and_keeps_the_old(tiny_run,
+                                                                          tmp_path):
+    dest = tmp_path / "assets" / "tiny"
+    ship(tiny_run, dest, "tiny")
+    before = (dest / "manifest.json").read_text()
+    with pytest.raises(ConfigError, match="not 'quick'"):
+        ship(tiny_run, tmp_path / "other", "quick")
+    partial = tmp_path / "partial"
+    partial.mkdir()
+    (partial / "config.json").write_text(json.dumps({"preset": "tiny"}))
+    with pytest.raises(ConfigError, match="missing"):
+        ship(partial, dest, "tiny")
+    assert (dest / "manifest.json").read_text() == before
+    assert not (tmp_path / "assets" / "tiny.tmp").exists()
