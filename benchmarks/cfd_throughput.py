@@ -4,7 +4,8 @@ Prints ms per solver step, Mcell-steps/s and simulated time units per wall secon
 batch sizes 1, 4, 8 over Re on the uniform 20 cells/D mesh (``--quick``: 10 cells/D), and
 the stock ``semi_implicit_navier_stokes`` (van Leer convection, FFT pressure, periodic) on
 the same grid; then the default stretched mesh (:data:`jaxfml.presets.DEFAULT_GRID`) at
-batch 1 and a measured T = 200 run at Re = 300 on it (``--quick``: T = 2). Compile time
+batch 1 and a measured T = 200 run at Re = 300 on it (``--quick``: T = 2), and the
+``quick`` preset's mesh (the family at 26 fine cells/D) at batch 1. Compile time
 is reported apart; timings are the best of ``--repeats`` runs.
 
     python benchmarks/cfd_throughput.py [--quick] [--json PATH]
@@ -103,6 +104,9 @@ def main(argv=None) -> dict:
     default = presets.DEFAULT_GRID
     rows.append(time_ours(default, 1, intervals, args.repeats))
     rows[-1]["name"] = f"jaxfml IB, stretched {default.cells_per_d} cells/D"
+    quick = presets.cfd_config("quick")
+    rows.append(time_ours(quick, 1, intervals, args.repeats))
+    rows[-1]["name"] = f"jaxfml IB, quick preset ({quick.cells_per_d} cells/D)"
     t_end = 2.0 if args.quick else 200.0
     measured = time_t200(default, t_end)
     summary = {
@@ -114,6 +118,7 @@ def main(argv=None) -> dict:
         "default_grid": f"{default.shape[0]}x{default.shape[1]}, {default.cells_per_d} cells/D "
                         f"fine, stretch {default.stretch}, dt {default.dt:.4g}",
         "batch8_over_batch1": ours[8]["ms_per_step"] / ours[1]["ms_per_step"],
+        "quick_sim_time_per_wall_s": rows[-1]["sim_time_per_wall_s"],
         "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         "device": jax.devices()[0].device_kind, "uniform_cells_per_d": cfg.cells_per_d,
     }
