@@ -3,8 +3,8 @@
 The shipped FML-1 model and PPO policy drive the CFD at Re = 300 (``run_closed_loop``):
 each controller call and each 0.1 CFD interval is timed where it happens in the loop,
 after both are compiled, from the cached developed state (spun up first if missing).
-Full: the 14 cells/D ``quick`` grid and the 20 cells/D default grid; ``--quick``: the tiny
-test grid at Re = 120.
+Full: the ``quick`` preset's mesh (26 fine cells/D) and the default mesh (52 fine cells/D,
+the ``paper`` preset's); ``--quick``: the tiny test grid at Re = 120.
 
     python benchmarks/closed_loop_latency.py [--quick] [--json PATH] [--intervals N]
 """
@@ -41,7 +41,7 @@ def main(argv=None) -> dict:
         cases = [("tiny", presets.type1_reynolds("tiny"), presets.cfd_config("tiny"))]
     else:
         cases = [("quick", 300.0, presets.cfd_config("quick")),
-                 ("quick", 300.0, presets.cfd_config("quick", cells_per_d=20))]
+                 ("quick", 300.0, presets.DEFAULT_GRID)]
     rows = []
     for preset, re, cfd in cases:
         ctrls = make_set(("ppo", "mpc"), model=model, fml=(params, norm),
