@@ -689,8 +689,9 @@ def _ship(args) -> None:
 
 class _StageTimer:
     """Runs reproduce's stages and appends each one's wall time to ``path`` (JSON, written
-    atomically after every stage): one record per call of reproduce, so an interrupted and
-    resumed reproduce shows the time each call spent on each stage."""
+    atomically after every stage, with a markdown table of minutes beside it): one record
+    per call of reproduce, so an interrupted and resumed reproduce shows the time each call
+    spent on each stage."""
 
     def __init__(self, path: Path):
         import time
@@ -705,7 +706,7 @@ class _StageTimer:
         self.calls.append({"started": time.strftime("%Y-%m-%dT%H:%M:%S"), "stages": {}})
 
     def run(self, name: str, argv: list[str]) -> None:
-        from jaxfml.io import atomic_write_json
+        from jaxfml.io import atomic_write_json, atomic_write_text
 
         t0 = self._clock()
         main(argv)
@@ -714,6 +715,19 @@ class _StageTimer:
         self.calls[-1]["stages"][name] = round(wall, 1)
         self.calls[-1]["total_s"] = round(self.total_s, 1)
         atomic_write_json(self.path, {"calls": self.calls})
+        atomic_write_text(self.path.with_suffix(".md"), self.table())
+
+    def table(self) -> str:
+        """Markdown table of the stages' wall times in minutes, one column per call."""
+        names = list(dict.fromkeys(n for c in self.calls for n in c["stages"]))
+        head = ["stage", *(f"call {i + 1} ({c['started']})" for i, c in enumerate(self.calls))]
+        cell = lambda c, n: f"{c['stages'][n] / 60:.1f}" if n in c["stages"] else "-"
+        lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        lines += [f"| {n} | " + " | ".join(cell(c, n) for c in self.calls) + " |"
+                  for n in names]
+        lines.append("| total | " + " | ".join(f"{c.get('total_s', 0.0) / 60:.1f}"
+                                                for c in self.calls) + " |")
+        return "\n".join(lines) + "\n"
 
 
 def main(argv=None) -> None:

@@ -150,6 +150,8 @@ def test_reproduce_runs_type1_and_type2_and_resumes(tiny_run, capsys):
     first, second = (c["total_s"] for c in calls)
     assert first == pytest.approx(sum(calls[0]["stages"].values()), abs=0.5)
     assert second < 0.5 * first
+    table = (tiny_run / "timing.md").read_text()
+    assert "| control type2 |" in table and table.count("call ") == 2
 
 
 def test_report_scores_each_run_with_its_own_surrogate(tiny_run):
