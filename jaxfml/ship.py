@@ -88,7 +88,11 @@ def _refined(root: Path, preset: str, tmp: Path) -> dict:
         for name in ("refine.json", "refine.md"):
             shutil.copy2(src / name, dst / name)
         name = presets.run_name(preset, m)
+        summary = _read(pair[1] / "surrogate_eval.json")["summary"]
         out[m] = {"fml_dir": f"refined/{m}/fml", "ppo_dir": f"refined/{m}/ppo",
+                  "ppo_surrogate_reduction_pct": summary["ppo_pct"],
+                  "baseline_best": summary["baseline_best"],
+                  "baseline_best_pct": summary["baseline_best_pct"],
                   "report": f"refined/{m}/refine.json", "measured": f"refined/{m}/measured",
                   "from": {"fml_dir": f"fml/{name}", "ppo_dir": f"ppo/{name}"},
                   "rounds": rounds, "base_data_key": report["data_key"],

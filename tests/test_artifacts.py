@@ -37,31 +37,42 @@ def test_committed_models_predict_their_data(name):
     assert max(errs) < 0.05  # 20 steps ahead, max C_D error under 5%
 
 
-def test_committed_policy_scores_what_its_manifest_records():
-    """The shipped policy, run again on its own surrogate from its stored start histories,
-    gives the reduction the manifest records, and beats the best classical baseline there
-    by at least 2 points."""
+def _surrogate_reduction(fml_dir, policy_dir) -> float:
+    """The policy in ``policy_dir`` run again on the model in ``fml_dir`` from its stored
+    start histories: the drag reduction of its 200-step episodes."""
     from jaxfml.control.controllers import ppo_controller
     from jaxfml.control.env import SurrogateParams, make_surrogate_env
     from jaxfml.control.evaluate import episode_starts, run_episodes, zero_cd
-
-    manifest = json.loads((ASSETS / "manifest.json").read_text())
-    entry = manifest["policies"]["ppo_fml1"]
-    model, fparams, norm, _ = load_fml(ASSETS / manifest["models"]["fml1"]["fml_dir"])
-    n_m = model.config.n_m
-    policy, params, info = load_policy(ASSETS / entry["policy_dir"], n_m=n_m)
-    assert info["samples"] == presets.ppo_config("quick").episodes * 200
     from jaxfml.io import digest
 
+    model, fparams, norm, _ = load_fml(fml_dir)
+    n_m = model.config.n_m
+    policy, params, info = load_policy(policy_dir, n_m=n_m)
     assert info["fml_digest"] == digest(fparams, norm, model.config.to_dict())  # its model
-    hist = np.load(ASSETS / entry["policy_dir"] / "histories.npz")["histories"]
+    hist = np.load(policy_dir / "histories.npz")["histories"]
     env = make_surrogate_env(model)
     p = SurrogateParams(fparams, norm, jnp.asarray(hist))
     states = episode_starts(hist, n_m)
     cd = run_episodes(env, p, states, *ppo_controller(policy, n_m), params)[0]
-    reduction = 100 * (1 - cd.mean() / zero_cd(env, p, states))
-    assert reduction == pytest.approx(entry["surrogate_reduction_pct"], abs=0.05)
-    assert reduction >= entry["baseline_best_pct"] + 2.0
+    return 100 * (1 - cd.mean() / zero_cd(env, p, states))
+
+
+def test_committed_policies_score_what_the_manifest_records():
+    """The shipped PPO policies, run again on their own surrogates, give the reductions the
+    manifest records; the refined FML-1 policy beats the best classical baseline there by
+    at least 2 points (the base one does not: README, "Results")."""
+    manifest = json.loads((ASSETS / "manifest.json").read_text())
+    entry = manifest["policies"]["ppo_fml1"]
+    _, _, info = load_policy(ASSETS / entry["policy_dir"], n_m=presets.fml_config(
+        "quick", "fml1").n_m)
+    assert info["samples"] == presets.ppo_config("quick").episodes * 200
+    base = _surrogate_reduction(ASSETS / manifest["models"]["fml1"]["fml_dir"],
+                                ASSETS / entry["policy_dir"])
+    assert base == pytest.approx(entry["surrogate_reduction_pct"], abs=0.05)
+    ref = manifest["refined"]["fml1"]
+    refined = _surrogate_reduction(ASSETS / ref["fml_dir"], ASSETS / ref["ppo_dir"])
+    assert refined == pytest.approx(ref["ppo_surrogate_reduction_pct"], abs=0.05)
+    assert refined >= ref["baseline_best_pct"] + 2.0
 
 
 def test_manifest_names_the_configs_that_made_the_models():

@@ -39,6 +39,8 @@ def test_ship_assembles_what_the_manifest_names(tiny_run, tmp_path):
         last = [r for r in report["rows"] if r["round"] == ref["rounds"]]
         assert [r["cd_err"] for r in ref["final_round"]] == [r["cd_err"] for r in last]
         assert ref["base_data_key"] == presets.data_config("tiny", m).key()
+        rsum = json.loads((dest / ref["ppo_dir"] / "surrogate_eval.json").read_text())
+        assert ref["ppo_surrogate_reduction_pct"] == rsum["summary"]["ppo_pct"]
         model, params, norm, _ = load_fml(dest / ref["fml_dir"])
         _, _, pinfo = load_policy(dest / ref["ppo_dir"], n_m=model.config.n_m)
         assert pinfo["fml_digest"] == digest(params, norm, model.config.to_dict())
