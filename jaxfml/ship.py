@@ -26,6 +26,9 @@ from jaxfml.errors import ConfigError
 from jaxfml.io import atomic_write_json
 
 FORMAT = "jaxfml.assets.v1"
+_SKIP = shutil.ignore_patterns("ckpt", "*.png")
+"""Left out of the copies: training checkpoints (the exported model beside them is what
+loads) and figures."""
 _FINAL_KEYS = ("controller", "re", "cfd_reduction_pct", "surrogate_reduction_pct", "cd_err",
                "cl_err")
 
@@ -45,7 +48,7 @@ def _models(root: Path, preset: str, tmp: Path) -> dict:
         data, fml = root / "data" / m, root / "fml" / m
         cfg = _read(data / "config.json")
         shutil.copytree(data, tmp / "data" / name)
-        shutil.copytree(fml, tmp / "fml" / name)
+        shutil.copytree(fml, tmp / "fml" / name, ignore=_SKIP)
         out[m] = {"data_config": cfg["config"], "data_dir": f"data/{name}",
                   "fml_dir": f"fml/{name}"}
     return out
@@ -59,7 +62,7 @@ def _policies(root: Path, preset: str, tmp: Path) -> dict:
         name = presets.run_name(preset, m)
         src = root / "ppo" / m
         summary = _read(src / "surrogate_eval.json")["summary"]
-        shutil.copytree(src, tmp / "ppo" / name)
+        shutil.copytree(src, tmp / "ppo" / name, ignore=_SKIP)
         out[f"ppo_{m}"] = {"fml": m, "policy_dir": f"ppo/{name}",
                            "surrogate_reduction_pct": summary["ppo_pct"],
                            "baseline_best": summary["baseline_best"],
@@ -80,8 +83,8 @@ def _refined(root: Path, preset: str, tmp: Path) -> dict:
         last = src / f"round_{rounds:02d}"
         pair = ((last / "fml", last / "ppo") if rounds else
                 (root / "fml" / m, root / "ppo" / m))
-        shutil.copytree(pair[0], dst / "fml")
-        shutil.copytree(pair[1], dst / "ppo")
+        shutil.copytree(pair[0], dst / "fml", ignore=_SKIP)
+        shutil.copytree(pair[1], dst / "ppo", ignore=_SKIP)
         (dst / "measured").mkdir(parents=True)
         for runs in sorted(last.glob("runs_*.npz")):
             shutil.copy2(runs, dst / "measured" / runs.name)
