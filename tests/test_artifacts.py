@@ -83,7 +83,8 @@ def test_manifest_names_the_configs_that_made_the_models():
         assert info["summary"]["data_key"] == cfg.key()
         assert load_dataset(ASSETS / entry["data_dir"], expect=cfg).config == cfg
         assert entry["data_config"] == json.loads(json.dumps(cfg.to_dict()))
-    assert any("train-ppo" in c for c in manifest["commands"])
+    assert manifest["commands"][0].startswith("jaxfml reproduce --preset quick")
+    assert manifest["commands"][1].startswith("jaxfml ship")
 
 
 @pytest.mark.parametrize("name", ["fml1", "fml2"])
