@@ -713,13 +713,14 @@ class _StageTimer:
         wall = self._clock() - t0
         self.total_s += wall
         self.calls[-1]["stages"][name] = round(wall, 1)
+        self.calls[-1].setdefault("order", []).append(name)  # the JSON sorts its keys
         self.calls[-1]["total_s"] = round(self.total_s, 1)
         atomic_write_json(self.path, {"calls": self.calls})
         atomic_write_text(self.path.with_suffix(".md"), self.table())
 
     def table(self) -> str:
         """Markdown table of the stages' wall times in minutes, one column per call."""
-        names = list(dict.fromkeys(n for c in self.calls for n in c["stages"]))
+        names = list(dict.fromkeys(n for c in self.calls for n in c.get("order", c["stages"])))
         head = ["stage", *(f"call {i + 1} ({c['started']})" for i, c in enumerate(self.calls))]
         cell = lambda c, n: f"{c['stages'][n] / 60:.1f}" if n in c["stages"] else "-"
         lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]

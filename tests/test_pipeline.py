@@ -152,6 +152,7 @@ def test_reproduce_runs_type1_and_type2_and_resumes(tiny_run, capsys):
     assert second < 0.5 * first
     table = (tiny_run / "timing.md").read_text()
     assert "| control type2 |" in table and table.count("call ") == 2
+    assert calls[0]["order"][:2] == ["generate fml1", "train-fml fml1"]  # as run
 
 
 def test_report_scores_each_run_with_its_own_surrogate(tiny_run):
