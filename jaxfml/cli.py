@@ -774,9 +774,9 @@ def main(argv=None) -> None:
     p.add_argument("--stretched", type=_count_list, default=(26, 36, 52, 72),
                    help="fine cells/D of the stretched meshes (jaxfml.presets.stretched_cfd)")
     p.add_argument("--uniform", type=_count_list, default=(14,),
-                   help="cells/D of uniform meshes to compare (default: the quick grid)")
+                   help="cells/D of uniform meshes (default: the first release's quick grid)")
     p.add_argument("--uniform-ib", choices=("mask", "markers"), default="mask",
-                   help="boundary of the uniform meshes (mask: the quick preset's)")
+                   help="boundary of the uniform meshes (mask: the first release's staircase)")
     p.add_argument("--reynolds", type=_re_list, default=(100.0, 300.0))
     p.add_argument("--t-end", type=_closed_loop_time, default=100.0)
     p.add_argument("--out", default="runs/grid_study")
