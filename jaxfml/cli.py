@@ -683,7 +683,7 @@ def _ship(args) -> None:
     from jaxfml import presets
     from jaxfml.ship import ship
 
-    dest = Path(args.to) if args.to else Path(presets.__file__).parent / "assets" / args.preset
+    dest = Path(args.to) if args.to else presets.assets_dir(args.preset)
     print(f"wrote {ship(args.root, dest, args.preset)}")
 
 

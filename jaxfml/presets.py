@@ -219,10 +219,16 @@ def closed_loop_t_end(preset: str) -> float:
     return _T_END[preset]
 
 
+def assets_dir(preset: str) -> Path:
+    """Where the package keeps the shipped models of ``preset`` (``jaxfml ship`` writes
+    there), whether or not any are shipped."""
+    return Path(str(resources.files("jaxfml"))) / "assets" / preset
+
+
 def assets(preset: str = "quick") -> Path:
     """Folder of the models and policy shipped with the package (``manifest.json`` says
     which commands made them)."""
-    path = Path(str(resources.files("jaxfml"))) / "assets" / preset
+    path = assets_dir(preset)
     if not (path / "manifest.json").exists():
         raise ConfigError(f"no shipped models for preset {preset!r} (looked in {path})")
     return path

@@ -39,6 +39,13 @@ def _read(path: Path) -> dict:
     return json.loads(path.read_text())
 
 
+def _score(ppo_dir: Path) -> tuple[float, str, float]:
+    """(PPO's surrogate reduction, the best baseline's name, its reduction) from the
+    comparison ``train-ppo`` wrote beside the policy."""
+    summary = _read(ppo_dir / "surrogate_eval.json")["summary"]
+    return summary["ppo_pct"], summary["baseline_best"], summary["baseline_best_pct"]
+
+
 def _models(root: Path, preset: str, tmp: Path) -> dict:
     from jaxfml import presets
 
@@ -61,12 +68,11 @@ def _policies(root: Path, preset: str, tmp: Path) -> dict:
     for m in presets.MODELS:
         name = presets.run_name(preset, m)
         src = root / "ppo" / m
-        summary = _read(src / "surrogate_eval.json")["summary"]
+        ppo_pct, best, best_pct = _score(src)
         shutil.copytree(src, tmp / "ppo" / name, ignore=_SKIP)
         out[f"ppo_{m}"] = {"fml": m, "policy_dir": f"ppo/{name}",
-                           "surrogate_reduction_pct": summary["ppo_pct"],
-                           "baseline_best": summary["baseline_best"],
-                           "baseline_best_pct": summary["baseline_best_pct"]}
+                           "surrogate_reduction_pct": ppo_pct, "baseline_best": best,
+                           "baseline_best_pct": best_pct}
     return out
 
 
@@ -88,14 +94,13 @@ def _refined(root: Path, preset: str, tmp: Path) -> dict:
         (dst / "measured").mkdir(parents=True)
         for runs in sorted(last.glob("runs_*.npz")):
             shutil.copy2(runs, dst / "measured" / runs.name)
-        for name in ("refine.json", "refine.md"):
-            shutil.copy2(src / name, dst / name)
+        for file in ("refine.json", "refine.md"):
+            shutil.copy2(src / file, dst / file)
         name = presets.run_name(preset, m)
-        summary = _read(pair[1] / "surrogate_eval.json")["summary"]
+        ppo_pct, best, best_pct = _score(pair[1])
         out[m] = {"fml_dir": f"refined/{m}/fml", "ppo_dir": f"refined/{m}/ppo",
-                  "ppo_surrogate_reduction_pct": summary["ppo_pct"],
-                  "baseline_best": summary["baseline_best"],
-                  "baseline_best_pct": summary["baseline_best_pct"],
+                  "ppo_surrogate_reduction_pct": ppo_pct, "baseline_best": best,
+                  "baseline_best_pct": best_pct,
                   "report": f"refined/{m}/refine.json", "measured": f"refined/{m}/measured",
                   "from": {"fml_dir": f"fml/{name}", "ppo_dir": f"ppo/{name}"},
                   "rounds": rounds, "base_data_key": report["data_key"],
