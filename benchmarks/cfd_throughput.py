@@ -5,7 +5,8 @@ batch sizes 1, 4, 8 over Re on the uniform 20 cells/D mesh (``--quick``: 10 cell
 the stock ``semi_implicit_navier_stokes`` (van Leer convection, FFT pressure, periodic) on
 the same grid; then the default stretched mesh (:data:`jaxfml.presets.DEFAULT_GRID`) at
 batch 1 and a measured T = 200 run at Re = 300 on it (``--quick``: T = 2), and the
-``quick`` preset's mesh (the family at 26 fine cells/D) at batch 1. Compile time
+``quick`` preset's mesh (the family at 26 fine cells/D) beside the first release's
+``quick`` mesh (uniform 14 cells/D, staircase) at batch 1. Compile time
 is reported apart; timings are the best of ``--repeats`` runs.
 
     python benchmarks/cfd_throughput.py [--quick] [--json PATH]
@@ -104,6 +105,10 @@ def main(argv=None) -> dict:
     default = presets.DEFAULT_GRID
     rows.append(time_ours(default, 1, intervals, args.repeats))
     rows[-1]["name"] = f"jaxfml IB, stretched {default.cells_per_d} cells/D"
+    first = CylinderConfig(cells_per_d=14, re_max=500.0, ib="mask")
+    rows.append(time_ours(first, 1, intervals, args.repeats))
+    rows[-1]["name"] = "jaxfml IB, first release's quick (14, mask)"
+    first_rate = rows[-1]["sim_time_per_wall_s"]
     quick = presets.cfd_config("quick")
     rows.append(time_ours(quick, 1, intervals, args.repeats))
     rows[-1]["name"] = f"jaxfml IB, quick preset ({quick.cells_per_d} cells/D)"
@@ -119,6 +124,7 @@ def main(argv=None) -> dict:
                         f"fine, stretch {default.stretch}, dt {default.dt:.4g}",
         "batch8_over_batch1": ours[8]["ms_per_step"] / ours[1]["ms_per_step"],
         "quick_sim_time_per_wall_s": rows[-1]["sim_time_per_wall_s"],
+        "quick_over_first_release_speed": rows[-1]["sim_time_per_wall_s"] / first_rate,
         "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         "device": jax.devices()[0].device_kind, "uniform_cells_per_d": cfg.cells_per_d,
     }
