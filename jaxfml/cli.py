@@ -397,8 +397,9 @@ def _control(args) -> None:
     import jax.numpy as jnp
 
     from jaxfml import presets
+    from jaxfml.cfd.config import QOI_DT
     from jaxfml.cfd.developed import developed_states
-    from jaxfml.closed_loop import run_comparison
+    from jaxfml.closed_loop import run_comparison, score_window
     from jaxfml.control import baselines
     from jaxfml.control.controllers import make_set
     from jaxfml.control.env import SurrogateParams, make_surrogate_env
@@ -449,7 +450,9 @@ def _control(args) -> None:
                 list(presets.type2_reynolds(args.preset)))
     t_end = presets.closed_loop_t_end(args.preset) if args.t_end is None else args.t_end
     spin_up = presets.spin_up_kwargs(args.preset)
-    compare = make_comparison(env, controllers)
+    # The surrogate predicts each CFD run like for like: as many steps, the same window.
+    compare = make_comparison(env, controllers, length=int(round(t_end / QOI_DT)),
+                              last=int(round(score_window(t_end) / QOI_DT)))
     for re in reynolds:
         cfd = presets.closed_loop_cfd(args.preset, re, args.q_max, args.cells_per_d)
         # What the surrogate itself predicts for each controller, from this Re's developed

@@ -187,6 +187,12 @@ def load_run(path, setup: dict | None = None) -> LoopResult:
     return res
 
 
+def score_window(t_end: float) -> float:
+    """Time units at the end of a closed-loop run that its scores average over: the last
+    100, or the second half of a shorter run (the first is the transient)."""
+    return min(100.0, t_end / 2)
+
+
 def run_comparison(cfd: CylinderConfig, re: float, controllers: dict, n_m: int, out,
                    t_end: float = 200.0, cache_dir="runs/cache", progress: bool = True,
                    spin_up: dict | None = None, info: dict | None = None,
@@ -205,13 +211,13 @@ def run_comparison(cfd: CylinderConfig, re: float, controllers: dict, n_m: int, 
         (:func:`run_closed_loop`); part of each run's setup when it is not 0.
 
     Returns:
-      {name: summary row} (see :func:`summarize`, over the last min(100, t_end / 2)).
+      {name: summary row} (see :func:`summarize`, over :func:`score_window`).
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     zero, zero_plan = zero_controller()
     runs = {"baseline": (zero, zero_plan, None), **controllers}
-    last = min(100.0, t_end / 2)
+    last = score_window(t_end)
     results, table = {}, {}
     for name, (ctrl, plan0, cp) in runs.items():
         setup = {"re": float(re), "t_end": float(t_end), "cfd": cfd.key(), "run": name,

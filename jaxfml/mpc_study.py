@@ -17,7 +17,8 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 
-from jaxfml.closed_loop import run_comparison
+from jaxfml.cfd.config import QOI_DT
+from jaxfml.closed_loop import run_comparison, score_window
 from jaxfml.control import baselines
 from jaxfml.control.controllers import make_set, mpc_controller
 from jaxfml.control.env import SurrogateParams, make_surrogate_env
@@ -86,7 +87,10 @@ def mpc_study(model, fml_params, norm, histories, cfd, re: float, out, variants=
     ctrls = make_set(baselines.FAMILIES, baseline_settings=settings)
     for name, kw in variants.items():
         ctrls[f"mpc_{name}"] = (*mpc_controller(model, variant(kw)), (fml_params, norm))
-    surr = surrogate_comparison(env, env_params, states, ctrls)
+    # Predicted like the CFD runs are scored: T = t_end, the same closing window.
+    surr = surrogate_comparison(env, env_params, states, ctrls,
+                                length=int(round(t_end / QOI_DT)),
+                                last=int(round(score_window(t_end) / QOI_DT)))
     cfd_rows = {}
     if cfd_runs:
         info = {"variants": variants, "baseline_settings": settings,
@@ -126,9 +130,10 @@ def _pct(x, fmt="{:.1f}%") -> str:
 
 def _table(rows: list[dict], re: float, cells: int, t_end: float) -> str:
     lines = [f"# MPC study: Re = {re:g}, {cells} cells/D, T = {t_end:g}", "",
-             "Surrogate: four 200-step episodes from developed histories; CFD: means over "
-             f"the last {min(100.0, t_end / 2):g} time units, the same developed start for "
-             "every run.", "", "| " + " | ".join(COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
+             f"Surrogate and CFD: runs of T = {t_end:g} scored by their means over the last "
+             f"{score_window(t_end):g} time units; the surrogate from four starts in the "
+             "developed history, the CFD from the developed state.", "",
+             "| " + " | ".join(COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
     for r in rows:
         lat = ("-" if r["controller_p50_ms"] is None else
                f"{r['controller_p50_ms']:.2f} / {r['controller_p99_ms']:.2f} ms")

@@ -17,6 +17,7 @@ import numpy as np
 from jaxfml.control import baselines
 from jaxfml.control.baselines import zero_controller
 from jaxfml.control.env import EPISODE, Env, EnvState, initial_state, window_length
+from jaxfml.errors import ConfigError
 
 STARTS = 4
 """Episode starts of a surrogate score (spread evenly over the developed histories)."""
@@ -76,26 +77,42 @@ def pick_baselines(env: Env, env_params, states: EnvState) -> dict:
                            zero_cd(env, env_params, states))
 
 
-def make_comparison(env: Env, controllers: dict) -> Callable:
+def make_comparison(env: Env, controllers: dict, length: int = EPISODE,
+                    last: int | None = None) -> Callable:
     """Returns ``compare(env_params, states) -> rows``, scoring zero control and each of
     ``controllers`` ({name: (controller, plan0, ctrl_params)}) from the same starts. Each
     controller's batched episode is jitted once, so calls with other starts of the same
     shape (another Re's histories) do not recompile.
 
-    A row has cd_mean, reduction_pct, cl_rms, u_abs, u_saturated (share of |u| > 0.95) and
-    the curves of the first start (cd, cl, u); the first row is ``"zero"``.
+    Args:
+      length: steps of each episode (default: the 200 of a PPO episode).
+      last: score the last ``last`` steps only (default: all). A prediction of a CFD run
+        takes the run's length and scoring window, so the two compare like for like.
+
+    A row has cd_mean, reduction_pct, cl_rms, u_abs, u_saturated (share of |u| > 0.95),
+    all over the scored steps, and the whole curves of the first start (cd, cl, u); the
+    first row is ``"zero"``.
+
+    Raises:
+      ConfigError: ``last`` outside 1..``length``.
     """
+    if last is not None and not 1 <= last <= length:
+        raise ConfigError(f"score window of {last} steps outside an episode of {length}")
     runs = {"zero": (*zero_controller(), None), **controllers}
-    eps = {name: batched_episode(env, c) for name, (c, _, _) in runs.items()}
+    eps = {name: jax.jit(jax.vmap(make_episode(env, c, length), in_axes=(None, 0, None, None)))
+           for name, (c, _, _) in runs.items()}
+    scored = slice(-(last or length), None)
 
     def compare(env_params, states: EnvState) -> dict:
         out = {}
         for name, (_, plan0, cp) in runs.items():
-            cd, cl, u = (np.asarray(x) for x in eps[name](env_params, states, cp, plan0))
+            curves = [np.asarray(x) for x in eps[name](env_params, states, cp, plan0)]
+            cd, cl, u = (x[:, scored] for x in curves)
             out[name] = {"cd_mean": float(cd.mean()), "cl_rms": float(np.sqrt((cl**2).mean())),
                          "u_abs": float(np.abs(u).mean()),
                          "u_saturated": float(np.mean(np.abs(u) > 0.95)),
-                         "cd": cd[0].tolist(), "cl": cl[0].tolist(), "u": u[0].tolist()}
+                         **{k: x[0].tolist() for k, x in zip(("cd", "cl", "u"), curves,
+                                                              strict=True)}}
         for row in out.values():
             row["reduction_pct"] = 100.0 * (1.0 - row["cd_mean"] / out["zero"]["cd_mean"])
         return out
@@ -103,10 +120,11 @@ def make_comparison(env: Env, controllers: dict) -> Callable:
     return compare
 
 
-def surrogate_comparison(env: Env, env_params, states: EnvState, controllers: dict) -> dict:
+def surrogate_comparison(env: Env, env_params, states: EnvState, controllers: dict,
+                         length: int = EPISODE, last: int | None = None) -> dict:
     """Zero control and each controller scored once from ``states``
-    (:func:`make_comparison`)."""
-    return make_comparison(env, controllers)(env_params, states)
+    (:func:`make_comparison`, episodes of ``length`` steps scored over the ``last``)."""
+    return make_comparison(env, controllers, length, last)(env_params, states)
 
 
 def margins(rows: dict, learned=("ppo", "mpc")) -> dict:
