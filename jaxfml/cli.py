@@ -306,7 +306,9 @@ def _override(cfg, pairs):
                              f"got {pair!r}")
         old = getattr(cfg, key)
         try:
-            changes[key] = (tuple(int(v) for v in value.split(",")) if isinstance(old, tuple)
+            changes[key] = (tuple(type(old[0])(v) for v in value.split(","))
+                            if isinstance(old, tuple) else
+                            tuple(float(v) for v in value.split(",")) if key == "base_gains"
                             else type(old)(value))
         except ValueError as exc:
             raise SystemExit(f"--ppo {pair}: {exc}") from exc

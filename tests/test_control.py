@@ -245,3 +245,40 @@ def test_episode_start_needs_a_full_cost_window():
     with pytest.raises(ConfigError, match=">= 50 samples"):
         initial_state(jnp.ones((40, 2)), n_m=3)
     assert initial_state(jnp.ones((60, 2)), n_m=3).v_window.shape == (50, 2)
+
+
+def test_pd_rollout_closes_the_lift_law_around_the_models_own_predictions(surrogate):
+    from jaxfml.control.baselines import lift_action
+    from jaxfml.control.mpc import make_pd_rollout
+
+    model, params, norm, v, u_past = _small_mpc_problem(surrogate)
+    gains, d = jnp.asarray([-0.8, -0.3]), jnp.asarray([0.0, 0.2, -0.4, 0.1, 0.0])
+    u, pred = make_pd_rollout(model)(params, norm, v[-4:], u_past, d, gains)
+    vh, uh = np.asarray(v[-4:]), np.asarray(u_past)
+    for k in range(5):  # step by step: the law reads the last two (predicted) samples
+        u_k = smooth(uh[-1], lift_action(gains, vh[-1, 1], vh[-2, 1]) + d[k])
+        v_next = model.apply(params, norm, jnp.asarray(vh), jnp.append(uh, u_k))
+        assert float(u[k]) == pytest.approx(float(u_k), abs=1e-6)
+        np.testing.assert_allclose(np.asarray(pred[k]), np.asarray(v_next), atol=1e-6)
+        vh, uh = np.vstack([vh[1:], np.asarray(v_next)[None]]), np.append(uh[1:], u_k)
+
+
+def test_residual_mpc_starts_from_the_pd_law_and_only_improves_on_it(surrogate):
+    from jaxfml.control.baselines import lift_action
+    from jaxfml.control.mpc import horizon_cost, make_pd_rollout
+
+    model, params, norm, v, u_past = _small_mpc_problem(surrogate)
+    cfg = MPCConfig(iters=30, lr=0.2, residual=0.3, rate=0.0)
+    gains = jnp.asarray([-0.5, -0.375])
+    u, _, info = jax.jit(make_mpc(model, cfg))(params, norm, v, u_past, jnp.zeros(20), gains)
+    _, pred = make_pd_rollout(model)(params, norm, v[-4:], u_past, jnp.zeros(20), gains)
+    # The zero plan is the PD law: its cost is where the search starts from.
+    assert float(info.cost_before) == pytest.approx(float(horizon_cost(v, pred, "terminal")),
+                                                    rel=1e-6)
+    assert float(info.cost_after) < float(info.cost_before)
+    pd_now = smooth(u_past[-1], lift_action(gains, v[-1, 1], v[-2, 1]))
+    assert abs(float(u) - float(pd_now)) <= 0.5 * 0.3 + 1e-6  # smoothing halves the bound
+    with pytest.raises(ConfigError, match="gains"):
+        make_mpc(model, cfg)(params, norm, v, u_past, jnp.zeros(20))
+    with pytest.raises(ConfigError, match="residual"):
+        MPCConfig(residual=3.0)

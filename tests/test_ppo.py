@@ -90,3 +90,52 @@ def test_ppo_config_validation():
         PPOConfig(n_envs=3, episodes=10)
     with pytest.raises(ConfigError):
         PPOConfig(n_envs=7, episodes=7, minibatches=3)
+    for bad in ({"residual": -0.1}, {"residual": 2.5}, {"residual": float("nan")},
+                {"base_gains": (1.0,)}, {"base_gains": (1.0, float("inf"))}):
+        with pytest.raises(ConfigError):
+            PPOConfig(**bad)
+    with pytest.raises(ConfigError, match="base_gains"):
+        make_train(_offset_env(0.0), PPOConfig(n_envs=1, episodes=1, minibatches=1, residual=0.5),
+                   np.zeros(4, np.float32), np.ones(4, np.float32))
+
+
+def _offset_env(offset: float) -> Env:
+    """s_n = (0, x, 0, 0) with x ~ U[-0.8, 0.8] per episode; reward -(a - x - offset)^2.
+    The PD law with k_p = 1, k_d = 0 answers x, so a residual policy must add ``offset``."""
+
+    def reset(_, key):
+        return _Toy(jax.random.uniform(key, (), minval=-0.8, maxval=0.8), jnp.int32(0))
+
+    def step(_, s, a):
+        s2 = _Toy(s.target, s.t + 1)
+        return s2, -(jnp.clip(a, -1, 1) - s.target - offset) ** 2, s2.t >= EPISODE
+
+    return Env(reset, step, lambda s: jnp.stack([0.0, s.target, 0.0, 0.0]), 1, 4)
+
+
+def test_residual_policy_is_the_pd_law_plus_a_bounded_correction():
+    from jaxfml.control.baselines import lift_action
+
+    cfg = PPOConfig(hidden=(8,), residual=0.4, base_gains=(-0.5, -0.25), log_std_init=0.0)
+    net = ActorCritic(cfg.hidden, 0.0)
+    params = net.init(jax.random.PRNGKey(1), jnp.zeros(11))
+    params["params"]["Dense_1"]["bias"] = jnp.asarray([3.0])  # the network's mean saturates
+    shift, scale = np.zeros(11, np.float32), np.ones(11, np.float32)
+    plain, residual = make_policy(net, shift, scale), make_policy(net, shift, scale, cfg)
+    obs = jnp.asarray(np.random.default_rng(0).normal(size=11), jnp.float32)
+    pd = lift_action(jnp.asarray(cfg.base_gains), obs[1], obs[3])
+    assert float(plain(params, obs)) == pytest.approx(1.0)  # clipped
+    assert float(residual(params, obs)) == pytest.approx(float(pd) + 0.4, rel=1e-6)
+
+
+@pytest.mark.parametrize("rho, reach", [(0.5, 0.3), (0.1, 0.1)])
+def test_residual_ppo_learns_the_correction_it_can_reach(rho, reach):
+    cfg = PPOConfig(n_envs=4, episodes=160, minibatches=4, epochs=4, lr=1e-3, hidden=(64, 64),
+                    gamma=0.9, residual=rho, base_gains=(1.0, 0.0))
+    shift, scale = np.zeros(4, np.float32), np.ones(4, np.float32)
+    train, net = make_train(_offset_env(0.3), cfg, shift, scale)
+    out = jax.jit(train)(jax.random.PRNGKey(0), None)
+    policy = make_policy(net, shift, scale, cfg)
+    for x in (-0.5, 0.0, 0.4):
+        a = float(policy(out.params, jnp.asarray([0.0, x, 0.0, 0.0])))
+        assert a == pytest.approx(x + reach, abs=0.08)

@@ -55,12 +55,17 @@ def constant_controller() -> tuple[Callable, jnp.ndarray]:
     return controller, jnp.zeros(1)
 
 
+def lift_action(gains, cl, cl_prev):
+    """The PD lift law before smoothing, a_n = k_p C_L(t_n) + k_d (C_L(t_n) - C_L(t_{n-1}))
+    / dt, for ``gains`` [k_p, k_d] (broadcast over the leading axes of ``cl``)."""
+    return gains[0] * cl + gains[1] * (cl - cl_prev) / QOI_DT
+
+
 def lift_feedback_controller() -> tuple[Callable, jnp.ndarray]:
     """PD lift feedback with action smoothing; ``ctrl_params`` is [k_p, k_d]."""
 
     def controller(gains, q: EnvState, plan):
-        cl, cl_prev = q.v_window[-1, 1], q.v_window[-2, 1]
-        a = gains[0] * cl + gains[1] * (cl - cl_prev) / QOI_DT
+        a = lift_action(gains, q.v_window[-1, 1], q.v_window[-2, 1])
         return smooth(q.u_window[-1], a), plan
 
     return controller, jnp.zeros(1)

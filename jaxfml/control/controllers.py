@@ -31,12 +31,13 @@ def ppo_controller(policy: Callable, n_m: int) -> tuple[Callable, jnp.ndarray]:
 
 
 def mpc_controller(model, cfg: MPCConfig) -> tuple[Callable, jnp.ndarray]:
-    """MPC through the FML rollout; ``ctrl_params`` = (fml_params, norm); the plan is the
-    warm start carried between decisions."""
+    """MPC through the FML rollout; ``ctrl_params`` = (fml_params, norm), and the PD gains
+    [k_p, k_d] third for a residual ``cfg``; the plan is the warm start carried between
+    decisions."""
     mpc = make_mpc(model, cfg)
 
     def controller(cp, q: EnvState, plan):
-        u, plan, _ = mpc(cp[0], cp[1], q.v_window, q.u_window, plan)
+        u, plan, _ = mpc(*cp[:2], q.v_window, q.u_window, plan, *cp[2:])
         return u, plan
 
     return controller, jnp.zeros(cfg.horizon)
@@ -48,7 +49,7 @@ def make_set(names, *, model=None, fml=None, mpc_cfg: MPCConfig | None = None, p
 
     Args:
       model, fml: the FML model and its (params, norm), for ``"mpc"``.
-      mpc_cfg: MPC settings.
+      mpc_cfg: MPC settings (a residual one corrects the lift_pd setting).
       policy: (policy, params, n_m) of a trained PPO policy, for ``"ppo"``.
       baseline_settings: {family: setting} of the classical controllers (c, or [k_p, k_d]),
         as picked by :func:`jaxfml.control.baselines.sweep`.
@@ -75,5 +76,10 @@ def make_set(names, *, model=None, fml=None, mpc_cfg: MPCConfig | None = None, p
         else:
             if model is None or fml is None or mpc_cfg is None:
                 raise ConfigError("controller 'mpc' needs an FML model and an MPC config")
-            out[name] = (*mpc_controller(model, mpc_cfg), tuple(fml))
+            cp = tuple(fml)
+            if mpc_cfg.residual:
+                if not baseline_settings or "lift_pd" not in baseline_settings:
+                    raise ConfigError("a residual MPC needs the lift_pd setting it corrects")
+                cp = (*cp, jnp.asarray(baseline_settings["lift_pd"], jnp.float32))
+            out[name] = (*mpc_controller(model, mpc_cfg), cp)
     return out

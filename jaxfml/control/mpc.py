@@ -10,12 +10,20 @@ At t_n, minimise a cost of the predicted (C_D, C_L) over (u_n..u_{n+n_P-1}) in
   horizon instead of its last window only.
 
 Either may add ``rate`` * mean((u_{k} - u_{k-1})^2) over the plan (u_{n-1} known), a
-control-rate penalty. The box is handled by the reparametrisation u = tanh(z); Adam
-(optax) runs inside one jitted ``lax.while_loop``. Each iteration evaluates the rollout
-once (``value_and_grad``), keeps the best plan seen so far and applies that one, not the
-last iterate. ``tol = 0`` runs every iteration; ``tol > 0`` stops once an iteration
-improves on the best cost by less than ``tol``. The plan is warm started from the previous
-best one, shifted by a step.
+control-rate penalty.
+
+Beyond the paper, the plan may be a residual one (``residual`` = rho > 0): it holds
+corrections d_k = rho tanh(z_k) to the PD lift law closed around the model's own
+predictions inside the horizon, u_k = 0.5 u_{k-1} + 0.5 clip(a_PD(V_k, V_{k-1}) + d_k)
+(the smoothing of :func:`jaxfml.control.env.smooth`). The zero plan is then the PD law
+itself, so the search starts from the classical controller and keeps a bounded distance
+from it, where the model has seen data.
+
+The box is handled by the reparametrisation u = tanh(z); Adam (optax) runs inside one
+jitted ``lax.while_loop``. Each iteration evaluates the rollout once (``value_and_grad``),
+keeps the best plan seen so far and applies that one, not the last iterate. ``tol = 0``
+runs every iteration; ``tol > 0`` stops once an iteration improves on the best cost by
+less than ``tol``. The plan is warm started from the previous best one, shifted by a step.
 """
 
 from __future__ import annotations
@@ -25,9 +33,12 @@ from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 
+from jaxfml.control.baselines import lift_action
 from jaxfml.control.cost import W_LIFT, WINDOW, cost
+from jaxfml.control.env import smooth
 from jaxfml.errors import ConfigError
 from jaxfml.fml.model import Model
 from jaxfml.fml.rollout import make_rollout
@@ -50,6 +61,8 @@ class MPCConfig:
         horizon).
       rate: weight of the control-rate penalty mean((u_k - u_{k-1})^2) (0: none, as in
         the paper).
+      residual: rho of a residual plan around the PD lift law (0: the plan is u itself,
+        as in the paper); the law's gains are then an argument of each decision.
     """
 
     horizon: int = 20
@@ -59,10 +72,13 @@ class MPCConfig:
     w_lift: float = W_LIFT
     mode: str = "terminal"
     rate: float = 0.05
+    residual: float = 0.0
 
     def __post_init__(self):
         if not (1 <= self.horizon <= 200):
             raise ConfigError(f"horizon must be in [1, 200] steps, got {self.horizon}")
+        if not (np.isfinite(self.residual) and 0.0 <= self.residual <= 2.0):
+            raise ConfigError(f"residual must be in [0, 2], got {self.residual}")
         if self.iters < 1 or not self.lr > 0 or not self.tol >= 0 or not self.rate >= 0:
             raise ConfigError("need iters >= 1, lr > 0, tol >= 0, rate >= 0")
         if self.mode not in MODES:
@@ -98,31 +114,73 @@ def horizon_cost(v_window, pred, mode: str, w_lift: float = W_LIFT):
     return jnp.mean(means[:, 0] + w_lift * jnp.abs(means[:, 1]))
 
 
+def make_pd_rollout(model: Model) -> Callable:
+    """Returns ``rollout(params, norm, v_hist, u_past, d, gains) -> (u [T], V [T, 2])``:
+    G driven by the PD lift law with ``gains`` [k_p, k_d] on its own predictions plus the
+    corrections ``d`` [T], u_k = smooth(u_{k-1}, a_PD(V_k, V_{k-1}) + d_k); ``v_hist``
+    [n_M + 1, 2] and ``u_past`` [n_M] as in :func:`jaxfml.fml.rollout.make_rollout`.
+
+    Raises:
+      ConfigError: n_M = 0 (the law needs C_L(t_{k-1})).
+    """
+    if model.config.n_m < 1:
+        raise ConfigError("the PD law inside the horizon needs n_M >= 1")
+
+    def rollout(params, norm, v_hist, u_past, d, gains):
+        def step(carry, d_k):
+            vh, uh = carry
+            u_k = smooth(uh[-1], lift_action(gains, vh[-1, 1], vh[-2, 1]) + d_k)
+            u_win = jnp.concatenate([uh, u_k[None]])
+            v_next = model.apply(params, norm, vh, u_win)
+            return (jnp.concatenate([vh[1:], v_next[None]]), u_win[1:]), (u_k, v_next)
+
+        _, (u, v) = jax.lax.scan(step, (v_hist, u_past), d)
+        return u, v
+
+    return rollout
+
+
 def make_mpc(model: Model, cfg: MPCConfig = DEFAULT) -> Callable:
-    """Returns ``mpc(fml_params, norm, v_window, u_window, plan) -> (u_n, plan, MPCInfo)``.
+    """Returns ``mpc(fml_params, norm, v_window, u_window, plan, gains=None) -> (u_n,
+    plan, MPCInfo)``.
 
     Args (of the returned function):
       v_window: [>= 50, 2] recent (C_D, C_L), oldest first, V_n last.
       u_window: [n_M] u_{n-n_M}..u_{n-1}.
       plan: [n_P] previous plan in z (zeros to start); the returned plan is the best one
         found, shifted by one step.
+      gains: [k_p, k_d] of the PD law a residual plan corrects (only then).
+
+    Raises:
+      ConfigError: a residual ``cfg`` called without gains, or gains without one.
     """
     n_m = model.config.n_m
     rollout = make_rollout(model)
+    pd_rollout = make_pd_rollout(model) if cfg.residual else None
     opt = optax.adam(cfg.lr)
 
-    def objective(z, fml_params, norm, v_window, u_window):
-        u = jnp.tanh(z)
-        pred = rollout(fml_params, norm, v_window[-(n_m + 1):], u_window, u)
+    def plan_controls(z, fml_params, norm, v_window, u_window, gains):
+        """(u [n_P], predicted V [n_P, 2]) of the plan z."""
+        v_hist = v_window[-(n_m + 1):]
+        if pd_rollout is None:
+            u = jnp.tanh(z)
+            return u, rollout(fml_params, norm, v_hist, u_window, u)
+        return pd_rollout(fml_params, norm, v_hist, u_window, cfg.residual * jnp.tanh(z),
+                          gains)
+
+    def objective(z, fml_params, norm, v_window, u_window, gains):
+        u, pred = plan_controls(z, fml_params, norm, v_window, u_window, gains)
         j = horizon_cost(v_window, pred, cfg.mode, cfg.w_lift)
         if cfg.rate:
             du = jnp.diff(jnp.concatenate([u_window[-1:], u]))
             j = j + cfg.rate * jnp.mean(du**2)
         return j
 
-    def mpc(fml_params, norm, v_window, u_window, plan):
+    def mpc(fml_params, norm, v_window, u_window, plan, gains=None):
+        if (gains is None) != (pd_rollout is None):
+            raise ConfigError("a residual MPC needs the PD gains it corrects, and only it")
         value_grad = jax.value_and_grad(objective)
-        args = (fml_params, norm, v_window, u_window)
+        args = (fml_params, norm, v_window, u_window, gains)
         inf = jnp.asarray(jnp.inf, v_window.dtype)
 
         def cond(c):
@@ -146,7 +204,11 @@ def make_mpc(model: Model, cfg: MPCConfig = DEFAULT) -> Callable:
         j_last = objective(z, *args)  # the last Adam step's plan is not evaluated in the loop
         best_z = jnp.where(j_last < best_j, z, best_z)
         best_j = jnp.minimum(j_last, best_j)
-        u_now = jnp.tanh(best_z[0])
+        if pd_rollout is None:
+            u_now = jnp.tanh(best_z[0])
+        else:  # the plan's first step, which needs no prediction
+            u_now = smooth(u_window[-1], lift_action(gains, v_window[-1, 1], v_window[-2, 1])
+                           + cfg.residual * jnp.tanh(best_z[0]))
         shifted = jnp.concatenate([best_z[1:], best_z[-1:]])
         return u_now, shifted, MPCInfo(j0, best_j, k)
 

@@ -3,7 +3,12 @@ in :mod:`jaxfml.control.env`, written with optax; the whole training run is one 
 function (rollout, GAE, epochs and minibatches are ``lax.scan``s over vmapped envs).
 
 Policy: Gaussian with a state-independent log std, mean from an MLP with two hidden layers
-of 512 (paper section 4.1); a separate value MLP of the same size. Rewards enter as
+of 512 (paper section 4.1); a separate value MLP of the same size. Beyond the paper, the
+policy may be a residual one (Johannink et al. 2019, "Residual reinforcement learning for
+robot control"): the action is the PD lift law a_PD(s_n) of
+:func:`jaxfml.control.baselines.lift_action` plus rho times the network's action clipped to
+[-1, 1], so training starts from the classical controller and the network learns only a
+correction of bounded size around it. Rewards enter as
 (r + j_ref) / j_scale, an affine map that leaves the optimal policy of the fixed-length
 episodes unchanged and keeps values of order one.
 """
@@ -19,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from jaxfml.control.baselines import lift_action
 from jaxfml.control.env import EPISODE, Env
 from jaxfml.errors import ConfigError
 
@@ -38,6 +44,10 @@ class PPOConfig:
       j_ref, j_scale: reward map (r + j_ref) / j_scale.
       seeds: independent runs trained at once (vmapped over PRNG keys); the caller keeps
         the best.
+      residual: rho of a residual policy, a_n = a_PD(s_n) + rho clip(pi(s_n), -1, 1); 0 is
+        the network alone (the paper's).
+      base_gains: [k_p, k_d] of a_PD; None until the caller resolves them (``train_ppo``
+        takes the lift_pd law of its baseline sweep on the same surrogate).
     """
 
     n_envs: int = 50
@@ -56,10 +66,18 @@ class PPOConfig:
     j_ref: float = 0.0
     j_scale: float = 1.0
     seeds: int = 1
+    residual: float = 0.0
+    base_gains: tuple[float, float] | None = None
 
     def __post_init__(self):
         if self.seeds < 1:
             raise ConfigError(f"seeds must be >= 1, got {self.seeds}")
+        if not (np.isfinite(self.residual) and 0.0 <= self.residual <= 2.0):
+            raise ConfigError(f"residual must be in [0, 2], got {self.residual}")
+        if self.base_gains is not None and (len(self.base_gains) != 2 or not np.all(
+                np.isfinite(self.base_gains))):
+            raise ConfigError(f"base_gains must be two finite numbers [k_p, k_d], got "
+                              f"{self.base_gains}")
         if self.n_envs < 1 or self.episodes < self.n_envs or self.episodes % self.n_envs:
             raise ConfigError("episodes must be a positive multiple of n_envs")
         if (self.n_envs * EPISODE) % self.minibatches:
@@ -76,7 +94,34 @@ class PPOConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "PPOConfig":
-        return cls(**{"seeds": 1, **d, "hidden": tuple(d["hidden"])})
+        gains = d.get("base_gains")
+        return cls(**{"seeds": 1, **d, "hidden": tuple(d["hidden"]),
+                      "base_gains": None if gains is None else tuple(gains)})
+
+
+def base_action(cfg: PPOConfig, obs):
+    """a_PD of a residual policy from raw observations [..., 3 n_M + 2] (C_L(t_n) and
+    C_L(t_{n-1}) are entries 1 and 3 of s_n), or 0 for a plain one.
+
+    Raises:
+      ConfigError: a residual policy whose base gains are not resolved, or n_M = 0 (no
+        C_L(t_{n-1}) in s_n).
+    """
+    if not cfg.residual:
+        return jnp.zeros(obs.shape[:-1], obs.dtype)
+    if cfg.base_gains is None:
+        raise ConfigError("a residual policy needs its base_gains [k_p, k_d]")
+    if obs.shape[-1] < 4:
+        raise ConfigError("a residual policy needs n_M >= 1 (C_L(t_{n-1}) in the state)")
+    return lift_action(jnp.asarray(cfg.base_gains, obs.dtype), obs[..., 1], obs[..., 3])
+
+
+def env_action(cfg: PPOConfig, obs, a):
+    """What the environment receives for the network's action ``a`` at raw observation
+    ``obs``: ``a`` itself, or a_PD(obs) + rho clip(a, -1, 1) for a residual policy."""
+    if not cfg.residual:
+        return a
+    return base_action(cfg, obs) + cfg.residual * jnp.clip(a, -1.0, 1.0)
 
 
 class ActorCritic(nn.Module):
@@ -193,6 +238,7 @@ def make_updates(env: Env, cfg: PPOConfig, obs_shift, obs_scale):
     ``obs_shift``, ``obs_scale`` [n_obs] normalise observations inside the networks (they
     are stored with the policy for deployment).
     """
+    base_action(cfg, jnp.zeros(env.obs_size))  # a residual policy's gains resolved, n_M >= 1
     net = ActorCritic(cfg.hidden, cfg.log_std_init)
     opt = optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(cfg.lr))
     loss_fn = ppo_loss(net, cfg)
@@ -214,10 +260,12 @@ def make_updates(env: Env, cfg: PPOConfig, obs_shift, obs_scale):
 
         def act(c, k):
             st = c
-            obs = norm_obs(jax.vmap(env.observe)(st))
+            raw = jax.vmap(env.observe)(st)
+            obs = norm_obs(raw)
             mean, log_std, value = net.apply(params, obs)
             a = mean + jnp.exp(log_std) * jax.random.normal(k, mean.shape)
-            st, r, d = jax.vmap(env.step, in_axes=(None, 0, 0))(env_params, st, a)
+            st, r, d = jax.vmap(env.step, in_axes=(None, 0, 0))(env_params, st,
+                                                                 env_action(cfg, raw, a))
             tr = Transition(obs, a, gaussian_log_prob(a, mean, log_std), value,
                             (r + cfg.j_ref) / cfg.j_scale, d.astype(jnp.float32))
             return st, (tr, r)
@@ -270,14 +318,16 @@ def make_train(env: Env, cfg: PPOConfig, obs_shift, obs_scale):
     return train, net
 
 
-def make_policy(net: ActorCritic, obs_shift, obs_scale):
-    """Deterministic deployment policy ``policy(params, obs) -> a`` (the Gaussian mean,
-    clipped to [-1, 1])."""
+def make_policy(net: ActorCritic, obs_shift, obs_scale, cfg: PPOConfig | None = None):
+    """Deterministic deployment policy ``policy(params, obs) -> a``: the Gaussian mean
+    clipped to [-1, 1], or, for a residual ``cfg``, a_PD(obs) + rho times that."""
     norm_obs = _obs_normaliser(obs_shift, obs_scale)
+    cfg = cfg or PPOConfig()
+    base_action(cfg, jnp.zeros(len(np.asarray(obs_shift))))  # refuses unresolved gains now
 
     def policy(params, obs):
         mean, _, _ = net.apply(params, norm_obs(obs))
-        return jnp.clip(mean, -1.0, 1.0)
+        return env_action(cfg, obs, jnp.clip(mean, -1.0, 1.0))
 
     return policy
 

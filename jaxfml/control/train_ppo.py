@@ -59,8 +59,13 @@ def train_ppo(fml_dir, histories: np.ndarray, cfg: PPOConfig, out_dir, seed: int
     networks and observation scaling must be those this model gives (the closed-loop
     refinement keeps the normaliser, so they are).
 
+    A residual ``cfg`` (``residual > 0``) without ``base_gains`` takes those of
+    ``init_policy``, or else the lift_pd law the baseline sweep picks on this surrogate
+    before training, so the correction is learnt around the best PD law the model knows.
+
     Raises:
-      CheckpointError: ``init_policy`` has other networks, n_M or observation scaling.
+      CheckpointError: ``init_policy`` has other networks, n_M, observation scaling or
+        residual form.
     """
     if cfg.j_ref == 0.0 and cfg.j_scale == 1.0:
         j_ref, j_scale = reward_map(histories)
@@ -70,18 +75,21 @@ def train_ppo(fml_dir, histories: np.ndarray, cfg: PPOConfig, out_dir, seed: int
     n_m = model.config.n_m
     env = make_surrogate_env(model)
     shift, scale = observation_scaling(norm, n_m)
-    train, net = make_train(env, cfg, shift, scale)
     env_params = SurrogateParams(params, norm, jnp.asarray(histories))
-    keys = jax.random.split(jax.random.PRNGKey(seed), cfg.seeds)
+    states = episode_starts(histories, n_m)
+    sweep = pick_baselines(env, env_params, states)
     params0, init_info = None, {}
     if init_policy is not None:
-        params0, init_info = _warm_start(init_policy, cfg, n_m, shift, scale)
+        params0, init_info, cfg = _warm_start(init_policy, cfg, n_m, shift, scale)
+    if cfg.residual and cfg.base_gains is None:
+        cfg = dataclasses.replace(cfg, base_gains=tuple(sweep["lift_pd"]["best"]))
+    train, net = make_train(env, cfg, shift, scale)
+    keys = jax.random.split(jax.random.PRNGKey(seed), cfg.seeds)
     t0 = time.perf_counter()
     result = jax.block_until_ready(
         jax.jit(jax.vmap(train, in_axes=(0, None, None)))(keys, env_params, params0))
     wall = time.perf_counter() - t0
-    policy = make_policy(net, shift, scale)
-    states = episode_starts(histories, n_m)
+    policy = make_policy(net, shift, scale, cfg)
     zero = zero_cd(env, env_params, states)
     ctrl, plan0 = ppo_controller(policy, n_m)
     per_seed = jax.jit(jax.vmap(jax.vmap(make_episode(env, ctrl), in_axes=(None, 0, None, None)),
@@ -109,7 +117,6 @@ def train_ppo(fml_dir, histories: np.ndarray, cfg: PPOConfig, out_dir, seed: int
         "metrics_per_seed": metrics})
     plot_curve(curves, {k: np.asarray(v) for k, v in result.metrics.items()}, best,
                 cfg.n_envs, out / "learning_curve.png")
-    sweep = pick_baselines(env, env_params, states)
     settings = {f: sweep[f]["best"] for f in baselines.FAMILIES}
     names = [*baselines.FAMILIES, "ppo"] + (["mpc"] if mpc_cfg is not None else [])
     ctrls = make_set(names, model=model, fml=(params, norm), mpc_cfg=mpc_cfg,
@@ -139,8 +146,9 @@ def policy_matches(policy_dir, fml_dir) -> bool:
 
 
 def _warm_start(policy_dir, cfg: PPOConfig, n_m: int, shift, scale):
-    """Parameters of the policy in ``policy_dir`` to start training from, and the record of
-    where they came from."""
+    """Parameters of the policy in ``policy_dir`` to start training from, the record of
+    where they came from, and ``cfg`` with that policy's base gains when ``cfg`` is
+    residual and has none (the network's correction is relative to them)."""
     _, params, info = load_policy(policy_dir, n_m=n_m)
     old = PPOConfig.from_dict(info["ppo"])
     if (old.hidden, old.log_std_init) != (cfg.hidden, cfg.log_std_init):
@@ -149,8 +157,13 @@ def _warm_start(policy_dir, cfg: PPOConfig, n_m: int, shift, scale):
     if not (np.allclose(info["obs_shift"], shift) and np.allclose(info["obs_scale"], scale)):
         raise CheckpointError(f"policy {policy_dir} scales its observations otherwise than "
                               "this model's normaliser; train it from scratch")
+    if old.residual != cfg.residual:
+        raise CheckpointError(f"policy {policy_dir} has residual = {old.residual}, cannot "
+                              f"warm-start a policy with residual = {cfg.residual}")
+    if cfg.residual and cfg.base_gains is None:
+        cfg = dataclasses.replace(cfg, base_gains=old.base_gains)
     return params, {"init_policy": str(policy_dir),
-                    "init_digest": digest(params, info["obs_shift"], info["obs_scale"])}
+                    "init_digest": digest(params, info["obs_shift"], info["obs_scale"])}, cfg
 
 
 def load_policy(policy_dir, n_m: int | None = None):
@@ -170,7 +183,8 @@ def load_policy(policy_dir, n_m: int | None = None):
     params = ocp.StandardCheckpointer().restore(
         d / "policy", jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, like))
     shift, scale = np.asarray(info["obs_shift"]), np.asarray(info["obs_scale"])
-    return make_policy(net, shift.astype(np.float32), scale.astype(np.float32)), params, info
+    return (make_policy(net, shift.astype(np.float32), scale.astype(np.float32), cfg), params,
+            info)
 
 
 def plot_curve(curves: np.ndarray, metrics: dict, kept: int, per_update: int,
