@@ -293,8 +293,9 @@ def _data_study(args) -> None:
     print((out / f"study_{args.model}.md").read_text())
 
 
-def _override(cfg, pairs):
-    """``cfg`` with fields replaced from ``KEY=VALUE`` strings (typed like the field)."""
+def _override(cfg, pairs, flag: str = "--ppo"):
+    """``cfg`` with fields replaced from ``KEY=VALUE`` strings (typed like the field), as
+    given to the option ``flag``."""
     import dataclasses
 
     fields = {f.name: f for f in dataclasses.fields(cfg)}
@@ -302,7 +303,7 @@ def _override(cfg, pairs):
     for pair in pairs or ():
         key, sep, value = pair.partition("=")
         if not sep or key not in fields:
-            raise SystemExit(f"--ppo expects KEY=VALUE with KEY one of {', '.join(fields)}; "
+            raise SystemExit(f"{flag} expects KEY=VALUE with KEY one of {', '.join(fields)}; "
                              f"got {pair!r}")
         old = getattr(cfg, key)
         try:
@@ -311,8 +312,15 @@ def _override(cfg, pairs):
                             tuple(float(v) for v in value.split(",")) if key == "base_gains"
                             else type(old)(value))
         except ValueError as exc:
-            raise SystemExit(f"--ppo {pair}: {exc}") from exc
+            raise SystemExit(f"{flag} {pair}: {exc}") from exc
     return dataclasses.replace(cfg, **changes)
+
+
+def _mpc_config(args):
+    """The preset's MPC settings with the ``--mpc`` overrides."""
+    from jaxfml import presets
+
+    return _override(presets.mpc_config(args.preset), args.mpc, "--mpc")
 
 
 def _control_histories(args):
@@ -339,7 +347,7 @@ def _train_ppo(args) -> None:
     hist = _control_histories(args)
     out = args.out or _dir("ppo", args)
     summary = train_ppo(args.fml_dir or _dir("fml", args), hist, cfg,
-                        out, seed=args.seed, mpc_cfg=presets.mpc_config(args.preset))
+                        out, seed=args.seed, mpc_cfg=_mpc_config(args))
     print(json.dumps(summary, indent=1))
 
 
@@ -443,7 +451,7 @@ def _control(args) -> None:
         policy = (fn, pparams, n_m)
         info["ppo_digest"] = digest(pparams, pinfo["obs_shift"], pinfo["obs_scale"],
                                     pinfo["ppo"])
-    mpc_cfg = presets.mpc_config(args.preset)
+    mpc_cfg = _mpc_config(args)
     info["mpc"] = dataclasses.asdict(mpc_cfg)
     controllers = make_set(names, model=model, fml=(fml_params, norm), mpc_cfg=mpc_cfg,
                            policy=policy, baseline_settings=settings)
@@ -490,7 +498,8 @@ def _refine(args) -> None:
     eval_re = ((presets.type1_reynolds(args.preset),) if args.model == "fml1"
                else presets.control_reynolds(args.preset, args.model))
     setup = Setup(train=presets.train_config(args.preset, args.model),
-                  ppo=presets.ppo_config(args.preset), mpc=presets.mpc_config(args.preset),
+                  ppo=_override(presets.ppo_config(args.preset), args.ppo),
+                  mpc=_mpc_config(args),
                   eval_re=eval_re, histories=_control_histories(args),
                   spin_up=presets.spin_up_kwargs(args.preset), explore_re=args.explore_re)
     out = Path(args.out or _dir("refine", args))
@@ -860,8 +869,14 @@ def main(argv=None) -> None:
         if name == "train-ppo":
             p.add_argument("--fml-dir", default=None)
             p.add_argument("--episodes", type=_count, default=None, help="override the preset")
+        if name in ("train-ppo", "refine"):
             p.add_argument("--ppo", action="append", metavar="KEY=VALUE",
-                           help="override a PPOConfig field (repeatable), e.g. seeds=2")
+                           help="override a PPOConfig field (repeatable), e.g. seeds=2 or "
+                                "residual=0.5 (a correction of the PD lift law)")
+        if name in ("train-ppo", "control", "refine"):
+            p.add_argument("--mpc", action="append", metavar="KEY=VALUE",
+                           help="override an MPCConfig field (repeatable), e.g. horizon=30 "
+                                "or residual=0.3 (corrections of the PD lift law)")
         if name in ("generate", "train-fml"):
             p.add_argument("--excitation", type=_mixture, default=None,
                            metavar="KIND:WEIGHT,...",

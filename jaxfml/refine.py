@@ -156,7 +156,7 @@ def _controllers(cfg: RefineConfig, fml_dir, ppo_dir, mpc_cfg):
     if "ppo" in names:
         fn, pparams, _ = load_policy(ppo_dir, n_m=model.config.n_m)
         policy = (fn, pparams, model.config.n_m)
-    if any(n in baselines.FAMILIES for n in names):
+    if any(n in baselines.FAMILIES for n in names) or ("mpc" in names and mpc_cfg.residual):
         settings = baselines.read_settings(Path(ppo_dir) / "surrogate_eval.json")
     return model, params, norm, make_set(names, model=model, fml=(params, norm),
                                          mpc_cfg=mpc_cfg, policy=policy,

@@ -94,6 +94,20 @@ def test_ppo_overrides_are_typed_and_checked():
         _override(PPOConfig(), ["sedes=3"])
     with pytest.raises(SystemExit, match="seeds=x"):
         _override(PPOConfig(), ["seeds=x"])
+    cfg = _override(PPOConfig(), ["residual=0.5", "base_gains=-0.5,-0.375"])
+    assert (cfg.residual, cfg.base_gains) == (0.5, (-0.5, -0.375))
+
+
+def test_mpc_overrides_name_their_option():
+    import pytest
+
+    from jaxfml.cli import _override
+    from jaxfml.control.mpc import DEFAULT
+
+    cfg = _override(DEFAULT, ["residual=0.3", "horizon=30", "mode=summed"], "--mpc")
+    assert (cfg.residual, cfg.horizon, cfg.mode) == (0.3, 30, "summed")
+    with pytest.raises(SystemExit, match="--mpc expects"):
+        _override(DEFAULT, ["horizn=3"], "--mpc")
 
 
 BAD_ARGUMENTS = [
