@@ -354,6 +354,9 @@ def _train_ppo(args) -> None:
 DEFAULT_CONTROLLERS = {"fml1": "constant,lift_p,lift_pd,ppo,mpc",
                        "fml2": "constant,lift_p,lift_pd,ppo,mpc"}
 """Closed-loop runs of ``jaxfml control`` (the uncontrolled baseline always runs)."""
+REPRODUCE_CONTROLLERS = "constant,lift_p,lift_pd,ppo,ppo_residual,mpc"
+"""Closed-loop runs of ``jaxfml reproduce``: the defaults and the residual PPO policy it
+trains on each refined model."""
 SURROGATE_HISTORY = 200
 """Samples of each Re's developed history the surrogate predictions start from."""
 
@@ -397,12 +400,32 @@ def _print_comparison(where: str, table: dict) -> None:
     marg = case_margins({"runs": table})
     if "baseline_best" in marg:
         print(f"{where} best baseline {marg['baseline_best']} {marg['baseline_best_pct']:.1f}%"
-              + "".join(f"; {n} {marg[n + '_margin_pts']:+.1f} pts" for n in ("ppo", "mpc")
-                        if n + "_margin_pts" in marg))
+              + "".join(f"; {n} {marg[n + '_margin_pts']:+.1f} pts"
+                        for n in ("ppo", "ppo_residual", "mpc") if n + "_margin_pts" in marg))
+
+
+def _residual_policy(path, n_m: int):
+    """(policy, params, n_m, folder, digest) of the residual PPO policy in ``path``.
+
+    Raises:
+      ConfigError: no folder given, or the policy there is not a residual one.
+    """
+    from jaxfml.control.ppo import PPOConfig
+    from jaxfml.control.train_ppo import load_policy
+    from jaxfml.errors import ConfigError
+    from jaxfml.io import digest
+
+    if path is None:
+        raise ConfigError("controller 'ppo_residual' needs --ppo-residual-dir (train one with "
+                          "`jaxfml train-ppo --ppo residual=0.5`)")
+    fn, params, info = load_policy(path, n_m=n_m)
+    if not PPOConfig.from_dict(info["ppo"]).residual:
+        raise ConfigError(f"the policy in {path} is not a residual one (residual = 0)")
+    return fn, params, n_m, str(path), digest(params, info["obs_shift"], info["obs_scale"],
+                                              info["ppo"])
 
 
 def _control(args) -> None:
-    import dataclasses
 
     import jax.numpy as jnp
 
@@ -451,10 +474,16 @@ def _control(args) -> None:
         policy = (fn, pparams, n_m)
         info["ppo_digest"] = digest(pparams, pinfo["obs_shift"], pinfo["obs_scale"],
                                     pinfo["ppo"])
+    residual, run_info = None, {}
+    if "ppo_residual" in names:
+        residual = _residual_policy(args.ppo_residual_dir, n_m)
+        run_info["ppo_residual"] = dict(zip(("ppo_residual_dir", "ppo_residual_digest"),
+                                            residual[3:], strict=True))
     mpc_cfg = _mpc_config(args)
-    info["mpc"] = dataclasses.asdict(mpc_cfg)
+    info["mpc"] = mpc_cfg.to_dict()
     controllers = make_set(names, model=model, fml=(fml_params, norm), mpc_cfg=mpc_cfg,
-                           policy=policy, baseline_settings=settings)
+                           policy=policy, baseline_settings=settings,
+                           residual_policy=residual and residual[:3])
     reynolds = (list(args.re) if args.re is not None else
                 [presets.type1_reynolds(args.preset)] if type1 else
                 list(presets.type2_reynolds(args.preset)))
@@ -474,7 +503,7 @@ def _control(args) -> None:
         for phase in args.phases:
             table = run_comparison(cfd, re, controllers, n_m, case_folder(out, re, phase),
                                    t_end=t_end, cache_dir=args.cache, spin_up=spin_up,
-                                   info=info, phase=phase,
+                                   info=info, phase=phase, run_info=run_info,
                                    surrogate={n: r["reduction_pct"] for n, r in pred.items()})
             _print_comparison(f"Re {re:g}" + (f" +{phase:g}" if phase else ""), table)
     report = write_report(out, f"Closed loop: {args.model}, preset {args.preset}")
@@ -645,7 +674,6 @@ def _demo(args) -> None:
 
 def _reproduce(args) -> None:
     """Every stage from nothing into one folder; each stage resumes or skips finished work."""
-    import dataclasses
 
     from jaxfml import presets
     from jaxfml.control.train_ppo import policy_matches
@@ -659,8 +687,9 @@ def _reproduce(args) -> None:
         "fml": {m: presets.fml_config(args.preset, m).to_dict() for m in presets.MODELS},
         "train": presets.train_config(args.preset, "fml1").to_dict(),
         "ppo": presets.ppo_config(args.preset).to_dict(),
+        "ppo_residual_scale": presets.RESIDUAL_SCALE,
         "refine": presets.refine_config(args.preset).to_dict(),
-        "mpc": dataclasses.asdict(presets.mpc_config(args.preset)),
+        "mpc": presets.mpc_config(args.preset).to_dict(),
         "type1_re": presets.type1_reynolds(args.preset),
         "type2_re": list(presets.type2_reynolds(args.preset)),
         "t_end": presets.closed_loop_t_end(args.preset)})
@@ -684,8 +713,15 @@ def _reproduce(args) -> None:
                                    str(root / "data" / m), "--fml-dir", fml, "--ppo-dir",
                                    str(ppo), "--out", str(refined)])
         final = json.loads((refined / "final.json").read_text())
+        residual = root / "ppo_residual" / m
+        if not policy_matches(residual, final["fml_dir"], presets.RESIDUAL_SCALE):
+            timing.run(f"train-ppo {m} residual", [
+                "train-ppo", *common, "--model", m, "--fml-dir", final["fml_dir"], "--ppo",
+                f"residual={presets.RESIDUAL_SCALE}", "--out", str(residual)])
         timing.run(f"control {kind}", ["control", *common, "--model", m, "--fml-dir",
                                        final["fml_dir"], "--ppo-dir", final["ppo_dir"],
+                                       "--ppo-residual-dir", str(residual),
+                                       "--controllers", REPRODUCE_CONTROLLERS,
                                        "--out", str(root / "control" / kind), "--phases",
                                        ",".join(f"{t:g}" for t in
                                                 presets.closed_loop_phases(args.preset, m))])
@@ -833,8 +869,8 @@ def main(argv=None) -> None:
             p.add_argument("--re", type=_re_list, default=None, metavar="RE,RE,...",
                            help="default: 300 for fml1 (Type-I), the six Type-II cases for fml2")
             p.add_argument("--controllers", default=None, metavar="NAME,NAME,...",
-                           help="of constant, lift_p, lift_pd, ppo, mpc (the uncontrolled "
-                                "baseline always runs); default: "
+                           help="of constant, lift_p, lift_pd, ppo, ppo_residual, mpc (the "
+                                "uncontrolled baseline always runs); default: "
                                 f"{DEFAULT_CONTROLLERS['fml1']} (fml1), "
                                 f"{DEFAULT_CONTROLLERS['fml2']} (fml2)")
             p.add_argument("--t-end", type=_closed_loop_time, default=None)
@@ -843,6 +879,8 @@ def main(argv=None) -> None:
                                 "(other shedding phases; default 0)")
             p.add_argument("--fml-dir", default=None)
             p.add_argument("--ppo-dir", default=None)
+            p.add_argument("--ppo-residual-dir", default=None,
+                           help="the residual PPO policy of controller ppo_residual")
             p.add_argument("--baseline-from", default=None, metavar="JSON",
                            help="baseline settings from another sweep (a baselines.json or "
                                 "surrogate_eval.json) instead of a sweep on this model")

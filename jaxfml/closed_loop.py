@@ -152,7 +152,8 @@ def save_run(path, res: LoopResult, setup: dict) -> Path:
                            **res._asdict())
 
 
-_LOCATION_OF = {"fml_dir": "fml_digest", "ppo_dir": "ppo_digest"}
+_LOCATION_OF = {"fml_dir": "fml_digest", "ppo_dir": "ppo_digest",
+                "ppo_residual_dir": "ppo_residual_digest"}
 """Setup entries that say where a model lived, and the entry that says what it was."""
 
 
@@ -196,7 +197,8 @@ def score_window(t_end: float) -> float:
 def run_comparison(cfd: CylinderConfig, re: float, controllers: dict, n_m: int, out,
                    t_end: float = 200.0, cache_dir="runs/cache", progress: bool = True,
                    spin_up: dict | None = None, info: dict | None = None,
-                   surrogate: dict | None = None, phase: float = 0.0) -> dict:
+                   surrogate: dict | None = None, phase: float = 0.0,
+                   run_info: dict | None = None) -> dict:
     """The uncontrolled baseline and each controller from the same developed state.
 
     Args:
@@ -209,6 +211,8 @@ def run_comparison(cfd: CylinderConfig, re: float, controllers: dict, n_m: int, 
         (``"zero"`` for the baseline), kept in ``results.json`` beside the CFD's.
       phase: uncontrolled time after the developed state before every run starts
         (:func:`run_closed_loop`); part of each run's setup when it is not 0.
+      run_info: {name: metadata of that run only} (the folder and digest of a policy only
+        it uses), added to its setup and to ``results.json``.
 
     Returns:
       {name: summary row} (see :func:`summarize`, over :func:`score_window`).
@@ -222,7 +226,7 @@ def run_comparison(cfd: CylinderConfig, re: float, controllers: dict, n_m: int, 
     for name, (ctrl, plan0, cp) in runs.items():
         setup = {"re": float(re), "t_end": float(t_end), "cfd": cfd.key(), "run": name,
                  "n_m": int(n_m), **({"phase": float(phase)} if phase else {}),
-                 **(info or {})}
+                 **(info or {}), **(run_info or {}).get(name, {})}
         path = out / f"{name}.npz"
         if path.exists():
             results[name] = load_run(path, setup)
@@ -237,6 +241,7 @@ def run_comparison(cfd: CylinderConfig, re: float, controllers: dict, n_m: int, 
                                              "phase": float(phase),
                                              "cfd": cfd.to_dict(), "runs": table,
                                              "surrogate_reduction_pct": surrogate or {},
+                                             **({"run_info": run_info} if run_info else {}),
                                              **(info or {})})
     return table
 

@@ -108,7 +108,7 @@ def mpc_study(model, fml_params, norm, histories, cfd, re: float, out, variants=
         rows.append({
             "run": name,
             "settings": (_settings(kw) if kw is not None else f"{settings[name]}"),
-            "mpc": None if kw is None else dataclasses.asdict(variant(kw)),
+            "mpc": None if kw is None else variant(kw).to_dict(),
             "surrogate_reduction_pct": surr[name]["reduction_pct"],
             "surrogate_saturated": surr[name]["u_saturated"],
             "cfd_reduction_pct": c.get("drag_reduction_pct"),

@@ -269,6 +269,11 @@ def ppo_config(preset: str):
             "paper": PPOConfig(n_envs=50, episodes=5000, seeds=4)}[preset]
 
 
+RESIDUAL_SCALE = 0.5
+"""rho of the residual PPO policy the pipeline trains on each refined model: the learnt
+correction moves the PD lift law's action by at most 0.5 (README, "Residual controllers")."""
+
+
 def mpc_config(preset: str):
     """MPC settings: the measured default (``jaxfml.control.mpc.DEFAULT``) for ``quick``,
     the paper's formulation for ``paper``, five iterations for ``tiny``."""

@@ -22,7 +22,7 @@ from jaxfml.plotting import plot_control_runs, plot_type2, plot_vorticity_grid
 COLUMNS = ("Re", "cells/D", "start", "run", "mean C_D", "drag reduction", "vs best baseline",
            "surrogate predicted", "C_L rms", "mean abs u", "saturated",
            "FML error C_D / C_L (T = 2)", "controller p50 / p99", "CFD per interval", "ratio")
-ORDER = ("baseline", "constant", "lift_p", "lift_pd", "ppo", "mpc")
+ORDER = ("baseline", "constant", "lift_p", "lift_pd", "ppo", "ppo_residual", "mpc")
 HORIZON = 20
 """Steps of the surrogate-error windows (T = 2, the MPC horizon and FML-2's check)."""
 
@@ -113,8 +113,9 @@ def write_report(root, title: str = "Closed loop") -> Path:
              f"{cases[0][1]['t_end']:g}. \"vs best baseline\": a learned controller's drag "
              "reduction minus the best classical controller's (constant blowing or lift "
              "feedback, settings from their surrogate sweep) on the same run. \"surrogate "
-             "predicted\": the reduction the controller gets on its own surrogate from the "
-             "same developed history (four 200-step episodes).", "",
+             "predicted\": the reduction the controller gets on its own surrogate, scored like "
+             "the CFD run (as long, over the same closing window) from four starts in the "
+             "same developed history.", "",
              "| " + " | ".join(COLUMNS) + " |",
              "|" + "---|" * len(COLUMNS)]
     panels2, summary, by_phase = [], {}, {}

@@ -8,7 +8,9 @@ finished reproduce run into ``jaxfml/assets/<preset>`` and writes its ``manifest
   PPO policies trained on those;
 * ``refined/<model>/{fml,ppo,measured,refine.json,refine.md}``: the last round of the
   closed-loop refinement and the CFD runs it was measured on (the final round's noise-free
-  runs from the developed state, which that model was not trained on).
+  runs from the developed state, which that model was not trained on);
+* ``refined/<model>/ppo_residual``: the residual PPO policy (a bounded correction of the
+  PD lift law) trained on that refined model.
 
 The manifest records the configs, the PPO policy's surrogate score beside the best
 classical baseline, and the final round's per-controller errors, so that ``tests/
@@ -96,11 +98,15 @@ def _refined(root: Path, preset: str, tmp: Path) -> dict:
             shutil.copy2(runs, dst / "measured" / runs.name)
         for file in ("refine.json", "refine.md"):
             shutil.copy2(src / file, dst / file)
+        shutil.copytree(root / "ppo_residual" / m, dst / "ppo_residual", ignore=_SKIP)
         name = presets.run_name(preset, m)
         ppo_pct, best, best_pct = _score(pair[1])
         out[m] = {"fml_dir": f"refined/{m}/fml", "ppo_dir": f"refined/{m}/ppo",
                   "ppo_surrogate_reduction_pct": ppo_pct, "baseline_best": best,
                   "baseline_best_pct": best_pct,
+                  "ppo_residual_dir": f"refined/{m}/ppo_residual",
+                  "ppo_residual_surrogate_reduction_pct":
+                      _score(root / "ppo_residual" / m)[0],
                   "report": f"refined/{m}/refine.json", "measured": f"refined/{m}/measured",
                   "from": {"fml_dir": f"fml/{name}", "ppo_dir": f"ppo/{name}"},
                   "rounds": rounds, "base_data_key": report["data_key"],

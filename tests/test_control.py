@@ -282,3 +282,11 @@ def test_residual_mpc_starts_from_the_pd_law_and_only_improves_on_it(surrogate):
         make_mpc(model, cfg)(params, norm, v, u_past, jnp.zeros(20))
     with pytest.raises(ConfigError, match="residual"):
         MPCConfig(residual=3.0)
+    with pytest.raises(ConfigError, match="tail"):
+        MPCConfig(tail=5)
+    # With a tail the law runs on uncorrected for 10 more steps before the cost is taken.
+    tail = MPCConfig(iters=1, residual=0.3, rate=0.0, tail=10)
+    *_, info = make_mpc(model, tail)(params, norm, v, u_past, jnp.zeros(20), gains)
+    _, pred = make_pd_rollout(model)(params, norm, v[-4:], u_past, jnp.zeros(30), gains)
+    assert float(info.cost_before) == pytest.approx(float(horizon_cost(v, pred, "terminal")),
+                                                    rel=1e-6)

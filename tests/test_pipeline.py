@@ -119,12 +119,13 @@ def test_ppo_mpc_and_baselines_on_the_tiny_surrogate(tiny_run):
 
 def test_reproduce_runs_type1_and_type2_and_resumes(tiny_run, capsys):
     type1 = json.loads((tiny_run / "control" / "type1" / "re120" / "results.json").read_text())
-    assert set(type1["runs"]) == {"baseline", "constant", "lift_p", "lift_pd", "ppo", "mpc"}
+    assert set(type1["runs"]) == {"baseline", "constant", "lift_p", "lift_pd", "ppo",
+                                  "ppo_residual", "mpc"}
     assert set(type1["surrogate_reduction_pct"]) == {"zero", *type1["runs"]} - {"baseline"}
     type2 = json.loads((tiny_run / "control" / "type2" / "summary.json").read_text())
     assert set(type2) == {"110", "140"} and all(
-        set(r) == {"baseline", "constant", "lift_p", "lift_pd", "ppo", "mpc", "margins"}
-        for r in type2.values())
+        set(r) == {"baseline", "constant", "lift_p", "lift_pd", "ppo", "ppo_residual", "mpc",
+                   "margins"} for r in type2.values())
     m = type2["110"]["margins"]
     red = {n: type2["110"][n]["drag_reduction_pct"] for n in ("constant", "lift_p", "lift_pd")}
     assert m["baseline_best_pct"] == pytest.approx(max(red.values()))
@@ -146,7 +147,17 @@ def test_reproduce_runs_type1_and_type2_and_resumes(tiny_run, capsys):
     calls = json.loads((tiny_run / "timing.json").read_text())["calls"]
     assert len(calls) == 2 and set(calls[0]["stages"]) >= set(calls[1]["stages"]) >= {
         "generate fml1", "train-fml fml2", "refine fml2", "control type2"}
-    assert {"train-ppo fml1", "validate-fml fml2"} <= set(calls[0]["stages"])
+    assert {"train-ppo fml1", "validate-fml fml2", "train-ppo fml2 residual"} <= set(
+        calls[0]["stages"])
+    # The residual policy corrects the lift_pd law its refined surrogate's sweep picked.
+    rinfo = json.loads((tiny_run / "ppo_residual" / "fml1" / "policy.json").read_text())
+    final = json.loads((tiny_run / "refine" / "fml1" / "final.json").read_text())
+    assert rinfo["fml_dir"] == final["fml_dir"]
+    sweep = json.loads((tiny_run / "ppo_residual" / "fml1" / "surrogate_eval.json").read_text())
+    assert rinfo["ppo"]["residual"] == 0.5
+    assert rinfo["ppo"]["base_gains"] == sweep["summary"]["baseline_settings"]["lift_pd"]
+    assert type1["run_info"]["ppo_residual"]["ppo_residual_dir"] == str(
+        tiny_run / "ppo_residual" / "fml1")
     first, second = (c["total_s"] for c in calls)
     assert first == pytest.approx(sum(calls[0]["stages"].values()), abs=0.5)
     assert second < 0.5 * first

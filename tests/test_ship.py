@@ -44,6 +44,10 @@ def test_ship_assembles_what_the_manifest_names(tiny_run, tmp_path):
         model, params, norm, _ = load_fml(dest / ref["fml_dir"])
         _, _, pinfo = load_policy(dest / ref["ppo_dir"], n_m=model.config.n_m)
         assert pinfo["fml_digest"] == digest(params, norm, model.config.to_dict())
+        _, _, rinfo = load_policy(dest / ref["ppo_residual_dir"], n_m=model.config.n_m)
+        assert rinfo["fml_digest"] == pinfo["fml_digest"] and rinfo["ppo"]["residual"] > 0
+        rsum = json.loads((dest / ref["ppo_residual_dir"] / "surrogate_eval.json").read_text())
+        assert ref["ppo_residual_surrogate_reduction_pct"] == rsum["summary"]["ppo_pct"]
         runs = sorted(p.name for p in (dest / ref["measured"]).glob("runs_*.npz"))
         assert runs == sorted(f"runs_{c}.npz" for c in {r["controller"] for r in last})
         with np.load(dest / ref["measured"] / runs[0]) as f:

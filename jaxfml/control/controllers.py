@@ -15,7 +15,7 @@ from jaxfml.control.env import EnvState, observe, smooth
 from jaxfml.control.mpc import MPCConfig, make_mpc
 from jaxfml.errors import ConfigError
 
-NAMES = ("zero", *baselines.FAMILIES, "ppo", "mpc")
+NAMES = ("zero", *baselines.FAMILIES, "ppo", "ppo_residual", "mpc")
 
 __all__ = ["NAMES", "make_set", "mpc_controller", "ppo_controller", "zero_controller"]
 
@@ -44,13 +44,15 @@ def mpc_controller(model, cfg: MPCConfig) -> tuple[Callable, jnp.ndarray]:
 
 
 def make_set(names, *, model=None, fml=None, mpc_cfg: MPCConfig | None = None, policy=None,
-             baseline_settings: dict | None = None) -> dict:
+             baseline_settings: dict | None = None, residual_policy=None) -> dict:
     """{name: (controller, plan0, ctrl_params)} for ``names`` in :data:`NAMES`.
 
     Args:
       model, fml: the FML model and its (params, norm), for ``"mpc"``.
       mpc_cfg: MPC settings (a residual one corrects the lift_pd setting).
       policy: (policy, params, n_m) of a trained PPO policy, for ``"ppo"``.
+      residual_policy: the same of a residual PPO policy (a correction of the PD lift law,
+        :mod:`jaxfml.control.ppo`), for ``"ppo_residual"``.
       baseline_settings: {family: setting} of the classical controllers (c, or [k_p, k_d]),
         as picked by :func:`jaxfml.control.baselines.sweep`.
 
@@ -68,10 +70,11 @@ def make_set(names, *, model=None, fml=None, mpc_cfg: MPCConfig | None = None, p
                 raise ConfigError(f"controller {name!r} needs its setting from the sweep")
             out[name] = (*baselines.make(name),
                          jnp.asarray(baseline_settings[name], jnp.float32))
-        elif name == "ppo":
-            if policy is None:
-                raise ConfigError("controller 'ppo' needs a trained policy")
-            fn, params, n_m = policy
+        elif name in ("ppo", "ppo_residual"):
+            trained = policy if name == "ppo" else residual_policy
+            if trained is None:
+                raise ConfigError(f"controller {name!r} needs a trained policy")
+            fn, params, n_m = trained
             out[name] = (*ppo_controller(fn, n_m), params)
         else:
             if model is None or fml is None or mpc_cfg is None:

@@ -127,7 +127,7 @@ def surrogate_comparison(env: Env, env_params, states: EnvState, controllers: di
     return make_comparison(env, controllers, length, last)(env_params, states)
 
 
-def margins(rows: dict, learned=("ppo", "mpc")) -> dict:
+def margins(rows: dict, learned=("ppo", "ppo_residual", "mpc")) -> dict:
     """The best classical baseline in ``rows`` ({name: {"reduction_pct": ...}}) and each
     learned controller's margin over it in percentage points.
 

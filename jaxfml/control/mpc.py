@@ -17,7 +17,10 @@ corrections d_k = rho tanh(z_k) to the PD lift law closed around the model's own
 predictions inside the horizon, u_k = 0.5 u_{k-1} + 0.5 clip(a_PD(V_k, V_{k-1}) + d_k)
 (the smoothing of :func:`jaxfml.control.env.smooth`). The zero plan is then the PD law
 itself, so the search starts from the classical controller and keeps a bounded distance
-from it, where the model has seen data.
+from it, where the model has seen data. A residual plan may look ``tail`` steps further
+than it plans: the PD law alone runs on after the n_P corrections, and the cost is taken
+at the end of that run (the base policy as the cost-to-go beyond the horizon, as in
+Bertsekas's rollout algorithm), so a correction is judged by the drag it leaves behind.
 
 The box is handled by the reparametrisation u = tanh(z); Adam (optax) runs inside one
 jitted ``lax.while_loop``. Each iteration evaluates the rollout once (``value_and_grad``),
@@ -63,6 +66,8 @@ class MPCConfig:
         the paper).
       residual: rho of a residual plan around the PD lift law (0: the plan is u itself,
         as in the paper); the law's gains are then an argument of each decision.
+      tail: steps the PD law runs on, uncorrected, after a residual plan before the cost
+        is taken (0: none).
     """
 
     horizon: int = 20
@@ -73,12 +78,30 @@ class MPCConfig:
     mode: str = "terminal"
     rate: float = 0.05
     residual: float = 0.0
+    tail: int = 0
 
     def __post_init__(self):
         if not (1 <= self.horizon <= 200):
             raise ConfigError(f"horizon must be in [1, 200] steps, got {self.horizon}")
         if not (np.isfinite(self.residual) and 0.0 <= self.residual <= 2.0):
             raise ConfigError(f"residual must be in [0, 2], got {self.residual}")
+        if self.iters < 1 or not self.lr > 0 or not self.tol >= 0 or not self.rate >= 0:
+            raise ConfigError("need iters >= 1, lr > 0, tol >= 0, rate >= 0")
+        if self.mode not in MODES:
+            raise ConfigError(f"mode must be one of {MODES}, got {self.mode!r}")
+        if not 0 <= self.tail <= 200 or (self.tail and not self.residual):
+            raise ConfigError(f"tail must be in [0, 200] steps and needs a residual plan, got "
+                              f"tail = {self.tail}, residual = {self.residual}")
+
+    def to_dict(self) -> dict:
+        """The settings as stored with closed-loop runs; a plain plan (residual 0) leaves
+        ``residual`` and ``tail`` out, so runs stored before residual plans existed keep
+        their key."""
+        d = dataclasses.asdict(self)
+        if not self.residual:
+            d.pop("residual")
+            d.pop("tail")
+        return d
         if self.iters < 1 or not self.lr > 0 or not self.tol >= 0 or not self.rate >= 0:
             raise ConfigError("need iters >= 1, lr > 0, tol >= 0, rate >= 0")
         if self.mode not in MODES:
@@ -165,8 +188,8 @@ def make_mpc(model: Model, cfg: MPCConfig = DEFAULT) -> Callable:
         if pd_rollout is None:
             u = jnp.tanh(z)
             return u, rollout(fml_params, norm, v_hist, u_window, u)
-        return pd_rollout(fml_params, norm, v_hist, u_window, cfg.residual * jnp.tanh(z),
-                          gains)
+        d = jnp.concatenate([cfg.residual * jnp.tanh(z), jnp.zeros(cfg.tail, z.dtype)])
+        return pd_rollout(fml_params, norm, v_hist, u_window, d, gains)
 
     def objective(z, fml_params, norm, v_window, u_window, gains):
         u, pred = plan_controls(z, fml_params, norm, v_window, u_window, gains)

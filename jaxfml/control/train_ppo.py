@@ -131,15 +131,17 @@ def train_ppo(fml_dir, histories: np.ndarray, cfg: PPOConfig, out_dir, seed: int
                           for k, v in comp.items()}}
 
 
-def policy_matches(policy_dir, fml_dir) -> bool:
+def policy_matches(policy_dir, fml_dir, residual: float = 0.0) -> bool:
     """A finished policy in ``policy_dir`` (its surrogate evaluation written) trained on
-    the model now in ``fml_dir``."""
+    the model now in ``fml_dir``, with the residual scale ``residual``."""
     policy_dir = Path(policy_dir)
     try:
         info = json.loads((policy_dir / "policy.json").read_text())
     except (OSError, ValueError):
         return False
     if not (policy_dir / "surrogate_eval.json").exists():
+        return False
+    if info["ppo"].get("residual", 0.0) != residual:
         return False
     model, params, norm, _ = load_fml(fml_dir)
     return info.get("fml_digest") == digest(params, norm, model.config.to_dict())
