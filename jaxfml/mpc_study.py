@@ -38,10 +38,15 @@ VARIANTS = {
     "rate0.1": dict(rate=0.1),
     "rate0.2": dict(rate=0.2),
     "summed_rate0.1": dict(mode="summed", rate=0.1),
+    "residual0.3": dict(residual=0.3, rate=0.05),
+    "residual0.3_h50": dict(residual=0.3, rate=0.05, horizon=50),
+    "residual0.3_tail30": dict(residual=0.3, rate=0.05, tail=30),
 }
 """MPC variants of the study, as changes to the paper's formulation
 (:data:`jaxfml.control.mpc.PAPER`: terminal J(t_n + 2.0), 40 Adam iterations at lr 0.1, no
-penalty); h47 is one shedding period at Re 300 (St 0.215)."""
+penalty); h47 is one shedding period at Re 300 (St 0.215). The residual variants correct
+the lift_pd law of the study's own sweep by at most 0.3 (h50: the cost window wholly
+predicted; tail30: 20 corrections, then the law alone for 30 steps)."""
 
 COLUMNS = ("run", "MPC settings", "surrogate reduction", "surrogate saturated",
            "CFD reduction", "vs best baseline (CFD)", "CFD mean abs u", "CFD saturated",
@@ -56,7 +61,9 @@ def variant(kw: dict) -> MPCConfig:
 def _settings(kw: dict) -> str:
     cfg = variant(kw)
     return (f"{cfg.mode}, n_P {cfg.horizon}, {cfg.iters} it, lr {cfg.lr:g}"
-            + (f", rate {cfg.rate:g}" if cfg.rate else ""))
+            + (f", rate {cfg.rate:g}" if cfg.rate else "")
+            + (f", residual {cfg.residual:g} on lift_pd" if cfg.residual else "")
+            + (f", tail {cfg.tail}" if cfg.tail else ""))
 
 
 def mpc_study(model, fml_params, norm, histories, cfd, re: float, out, variants=None,
@@ -86,7 +93,10 @@ def mpc_study(model, fml_params, norm, histories, cfd, re: float, out, variants=
     settings = {f: sweep[f]["best"] for f in baselines.FAMILIES}
     ctrls = make_set(baselines.FAMILIES, baseline_settings=settings)
     for name, kw in variants.items():
-        ctrls[f"mpc_{name}"] = (*mpc_controller(model, variant(kw)), (fml_params, norm))
+        cfg = variant(kw)
+        cp = (fml_params, norm) + ((jnp.asarray(settings["lift_pd"], jnp.float32),)
+                                   if cfg.residual else ())
+        ctrls[f"mpc_{name}"] = (*mpc_controller(model, cfg), cp)
     # Predicted like the CFD runs are scored: T = t_end, the same closing window.
     surr = surrogate_comparison(env, env_params, states, ctrls,
                                 length=int(round(t_end / QOI_DT)),
