@@ -272,6 +272,15 @@ def _validate_fml(args) -> None:
         closed_loop_validate(args.model_dir or _dir("fml", args), cases, args.model, out,
                              cache_dir=args.cache, spin=presets.spin_up_kwargs(args.preset))
         print((out / f"closed_loop_{args.model}.md").read_text())
+    if args.drift:
+        from jaxfml.fml.validate import rollout_drift
+
+        res = presets.control_reynolds(args.preset, args.model)
+        cases = [(re, presets.closed_loop_cfd(args.preset, re, args.q_max, args.cells_per_d))
+                 for re in res]
+        rollout_drift(args.model_dir or _dir("fml", args), cases, args.model, out,
+                      cache_dir=args.cache, spin=presets.spin_up_kwargs(args.preset))
+        print((out / f"drift_{args.model}.md").read_text())
 
 
 def _data_study(args) -> None:
@@ -647,23 +656,28 @@ def _figures(args) -> None:
 
 
 def _demo(args) -> None:
-    """Type-I at Re = 300 with the shipped models: baseline, PPO and MPC."""
+    """Type-I at Re = 300 with the shipped models: baseline, the classical controllers,
+    PPO (and, refined, the residual PPO) and MPC."""
     from jaxfml import presets
     from jaxfml.io import read_tagged_json
 
     assets = Path(args.assets) if args.assets else presets.assets("quick")
     if args.models == "refined":
         pick = lambda m: (assets / m["refined"]["fml1"]["fml_dir"],
-                          assets / m["refined"]["fml1"]["ppo_dir"])
+                          assets / m["refined"]["fml1"]["ppo_dir"],
+                          assets / m["refined"]["fml1"]["ppo_residual_dir"])
     else:
         pick = lambda m: (assets / m["models"]["fml1"]["fml_dir"],
-                          assets / m["policies"]["ppo_fml1"]["policy_dir"])
-    _, (fml_dir, ppo_dir) = read_tagged_json(assets / "manifest.json", "jaxfml.assets.v1",
-                                             pick, SystemExit)
+                          assets / m["policies"]["ppo_fml1"]["policy_dir"], None)
+    _, (fml_dir, ppo_dir, residual_dir) = read_tagged_json(
+        assets / "manifest.json", "jaxfml.assets.v1", pick, SystemExit)
+    controllers = args.controllers or (REPRODUCE_CONTROLLERS if residual_dir else
+                                       DEFAULT_CONTROLLERS["fml1"])
     argv = ["control", "--preset", args.preset, "--model", "fml1", "--controllers",
-            args.controllers,
-            "--fml-dir", str(fml_dir), "--ppo-dir", str(ppo_dir), "--out", args.out,
-            "--cache", args.cache]
+            controllers, "--fml-dir", str(fml_dir), "--ppo-dir", str(ppo_dir), "--out",
+            args.out, "--cache", args.cache]
+    if residual_dir:
+        argv += ["--ppo-residual-dir", str(residual_dir)]
     if args.re is not None:
         argv += ["--re", str(args.re)]
     if args.t_end is not None:
@@ -856,6 +870,9 @@ def main(argv=None) -> None:
             p.add_argument("--closed-loop", action="store_true",
                            help="also the error along CFD runs under lift feedback laws "
                                 "(T = 120 each, windows of T = 2 and 20)")
+            p.add_argument("--drift", action="store_true",
+                           help="also G alone with u = 0 for T = 200 from the developed "
+                                "histories of the control Re, against those histories")
         if name == "data-study":
             p.add_argument("--data", default=None)
             p.add_argument("--sizes", default="4,8,16", help="N_sim values")
@@ -988,8 +1005,10 @@ def main(argv=None) -> None:
     p.add_argument("--models", choices=("refined", "base"), default="refined",
                    help="the FML-1 model and PPO policy after closed-loop refinement "
                         "(default), or the ones trained on the random-control data alone")
-    p.add_argument("--controllers", default=DEFAULT_CONTROLLERS["fml1"],
-                   metavar="NAME,NAME,...", help="closed-loop runs beside the baseline")
+    p.add_argument("--controllers", default=None, metavar="NAME,NAME,...",
+                   help="closed-loop runs beside the baseline (default: "
+                        f"{REPRODUCE_CONTROLLERS} with the refined models, "
+                        f"{DEFAULT_CONTROLLERS['fml1']} with the base ones)")
     p.add_argument("--phases", type=_phase_list, default=(0.0,), metavar="T,T,...",
                    help="also start this long after the developed state (mean and spread "
                         "over the starts in the report)")

@@ -44,6 +44,26 @@ def test_validate_fml_writes_table_and_figure(tiny_run):
     assert [r["re"] for r in fml2["rows"]] == [110.0, 140.0]
 
 
+def test_drift_marches_the_model_alone_from_the_developed_histories(tiny_run, tmp_path):
+    from jaxfml.cfd.developed import developed_states
+
+    main(["validate-fml", "--preset", "tiny", "--model", "fml2", "--model-dir",
+          str(tiny_run / "fml" / "fml2"), "--out", str(tmp_path), "--cache",
+          str(tiny_run / "cache"), "--runs", "1", "--drift"])
+    report = json.loads((tmp_path / "drift_fml2.json").read_text())
+    res = presets.control_reynolds("tiny", "fml2")
+    assert [r["re"] for r in report["rows"]] == list(res)
+    for r in report["rows"]:
+        cfd = presets.closed_loop_cfd("tiny", r["re"], None, None)
+        _, hist, _ = developed_states(cfd, [r["re"]], cache_dir=tiny_run / "cache",
+                                      **presets.spin_up_kwargs("tiny"))
+        h = np.asarray(hist[0])
+        assert r["cfd_cd"] == pytest.approx(float(h[:, 0].mean()), rel=1e-5)
+        assert r["cfd_cl_amp"] == pytest.approx(0.5 * float(np.ptp(h[:, 1])), rel=1e-5)
+        assert np.isfinite([r["early_cd"], r["late_cd"], r["late_cl_amp"]]).all()
+    assert "| Re | CFD mean C_D |" in (tmp_path / "drift_fml2.md").read_text()
+
+
 def test_checkpoint_refuses_mismatch_and_resumes(tiny_run, tmp_path):
     with pytest.raises(CheckpointError, match="expected"):
         load_fml(tiny_run / "fml" / "fml1", expect=FMLConfig(n_m=20))

@@ -7,6 +7,12 @@ drive the CFD from a developed state; G is marched from the same first n_M + 1 v
 (relative to the mean C_D) and L2 (rms) and max error of C_L relative to the C_L amplitude
 of the reference.
 
+Drift: G marched alone with u = 0 for T = 200 from the developed history, against that
+history's own mean C_D and C_L amplitude (:func:`rollout_drift`). A model whose long
+rollout leaves the developed shedding cannot predict a T = 200 closed-loop run, however
+small its per-window error; a Re-blind model that knows the Re only through its input
+window may forget it this way.
+
 Closed loop: the CFD runs under fixed feedback laws (:data:`FEEDBACK_LAWS`, the lift
 feedback that reduces drag most among the classical baselines) from the developed state,
 and G is marched with the recorded controls over windows of T = 2 and T = 20 started every
@@ -242,4 +248,55 @@ def closed_loop_validate(model_dir, cases, model_name: str, out_dir, cache_dir="
                       f"{100 * r[f'cl_rms_over_amp_T{t:g}']:.1f}%"]
         lines.append("| " + " | ".join(cells) + " |")
     atomic_write_text(out / f"closed_loop_{model_name}.md", "\n".join(lines) + "\n")
+    return report
+
+
+def _shedding_stats(v: np.ndarray) -> tuple[float, float]:
+    """(mean C_D, C_L amplitude = half its peak-to-peak) of samples [N, 2]."""
+    return float(v[:, 0].mean()), 0.5 * float(v[:, 1].max() - v[:, 1].min())
+
+
+def rollout_drift(model_dir, cases, model_name: str, out_dir, cache_dir="runs/cache",
+                  spin: dict | None = None, t_run: float = 200.0, early: float = 20.0,
+                  last: float = 100.0) -> dict:
+    """Where G goes when marched alone with u = 0 from each case's developed history;
+    writes ``drift_<model>.{json,md}``.
+
+    Args:
+      cases: [(re, cfd config)] whose developed states (cached) the rollouts start from.
+      t_run: length of each rollout; ``early`` and ``last`` are the lengths of its first
+        and closing windows that are scored.
+
+    Returns:
+      the report: per Re the CFD history's mean C_D and C_L amplitude and the rollout's
+      over its first ``early`` and last ``last`` time units.
+    """
+    model, params, norm, _ = load_fml(model_dir)
+    n_m, n = model.config.n_m, int(round(t_run / QOI_DT))
+    roll = jax.jit(make_rollout(model))
+    k_early, k_last = int(round(early / QOI_DT)), int(round(last / QOI_DT))
+    rows = []
+    for re, cfd in cases:
+        _, hist, _ = developed_states(cfd, [float(re)], cache_dir=cache_dir, **(spin or {}))
+        h = np.asarray(hist[0], np.float32)
+        pred = np.asarray(roll(params, norm, jnp.asarray(h[-(n_m + 1):]), jnp.zeros(n_m),
+                               jnp.zeros(n)))
+        (cd, amp), (cd0, amp0), (cd1, amp1) = (
+            _shedding_stats(x) for x in (h, pred[:k_early], pred[-k_last:]))
+        rows.append({"re": float(re), "cfd_cd": cd, "cfd_cl_amp": amp,
+                     "cfd_history_t": len(h) * QOI_DT, "early_cd": cd0, "early_cl_amp": amp0,
+                     "late_cd": cd1, "late_cl_amp": amp1})
+    report = {"model": model_name, "model_dir": str(model_dir), "t_run": t_run,
+              "early": early, "last": last, "rows": rows}
+    out = Path(out_dir)
+    atomic_write_json(out / f"drift_{model_name}.json", report)
+    lines = [f"G alone with u = 0 for T = {t_run:g} from the developed history, against that "
+             "history (C_L amplitude: half the peak-to-peak).", "",
+             "| Re | CFD mean C_D | CFD C_L amplitude | G mean C_D, first "
+             f"{early:g} | G C_L amplitude, first {early:g} | G mean C_D, last {last:g} | "
+             f"G C_L amplitude, last {last:g} |", "|---|---|---|---|---|---|---|"]
+    lines += [f"| {r['re']:g} | {r['cfd_cd']:.3f} | {r['cfd_cl_amp']:.3f} | {r['early_cd']:.3f} "
+              f"| {r['early_cl_amp']:.3f} | {r['late_cd']:.3f} | {r['late_cl_amp']:.3f} |"
+              for r in rows]
+    atomic_write_text(out / f"drift_{model_name}.md", "\n".join(lines) + "\n")
     return report
