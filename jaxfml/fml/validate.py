@@ -268,8 +268,9 @@ def rollout_drift(model_dir, cases, model_name: str, out_dir, cache_dir="runs/ca
         and closing windows that are scored.
 
     Returns:
-      the report: per Re the CFD history's mean C_D and C_L amplitude and the rollout's
-      over its first ``early`` and last ``last`` time units.
+      the report: per Re the mean C_D and C_L amplitude of the last ``early`` time units of
+      the CFD history (its earlier part may still be settling) and the rollout's over its
+      first ``early`` and last ``last`` time units.
     """
     model, params, norm, _ = load_fml(model_dir)
     n_m, n = model.config.n_m, int(round(t_run / QOI_DT))
@@ -282,16 +283,17 @@ def rollout_drift(model_dir, cases, model_name: str, out_dir, cache_dir="runs/ca
         pred = np.asarray(roll(params, norm, jnp.asarray(h[-(n_m + 1):]), jnp.zeros(n_m),
                                jnp.zeros(n)))
         (cd, amp), (cd0, amp0), (cd1, amp1) = (
-            _shedding_stats(x) for x in (h, pred[:k_early], pred[-k_last:]))
+            _shedding_stats(x) for x in (h[-k_early:], pred[:k_early], pred[-k_last:]))
         rows.append({"re": float(re), "cfd_cd": cd, "cfd_cl_amp": amp,
-                     "cfd_history_t": len(h) * QOI_DT, "early_cd": cd0, "early_cl_amp": amp0,
+                     "early_cd": cd0, "early_cl_amp": amp0,
                      "late_cd": cd1, "late_cl_amp": amp1})
     report = {"model": model_name, "model_dir": str(model_dir), "t_run": t_run,
               "early": early, "last": last, "rows": rows}
     out = Path(out_dir)
     atomic_write_json(out / f"drift_{model_name}.json", report)
-    lines = [f"G alone with u = 0 for T = {t_run:g} from the developed history, against that "
-             "history (C_L amplitude: half the peak-to-peak).", "",
+    lines = [f"G alone with u = 0 for T = {t_run:g} from the developed history, against the "
+             f"last {early:g} time units of that history (C_L amplitude: half the "
+             "peak-to-peak).", "",
              "| Re | CFD mean C_D | CFD C_L amplitude | G mean C_D, first "
              f"{early:g} | G C_L amplitude, first {early:g} | G mean C_D, last {last:g} | "
              f"G C_L amplitude, last {last:g} |", "|---|---|---|---|---|---|---|"]
