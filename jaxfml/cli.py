@@ -467,7 +467,8 @@ def _control(args) -> None:
     if args.baseline_from is not None:
         settings = _read_baseline_settings(args.baseline_from)
         info["baseline_from"] = str(args.baseline_from)
-    elif any(n in baselines.FAMILIES for n in names):
+    elif any(n in baselines.FAMILIES for n in names) or (
+            "mpc" in names and _mpc_config(args).residual):  # a residual MPC corrects lift_pd
         settings = _sweep_baselines(args, env, SurrogateParams(fml_params, norm, None), n_m,
                                     fml_dir, out / "baselines.json")
     if settings is not None:
@@ -927,7 +928,9 @@ def main(argv=None) -> None:
         if name in ("train-ppo", "refine"):
             p.add_argument("--ppo", action="append", metavar="KEY=VALUE",
                            help="override a PPOConfig field (repeatable), e.g. seeds=2 or "
-                                "residual=0.5 (a correction of the PD lift law)")
+                                "residual=0.5 (a correction of the PD lift law)"
+                                + ("; refine's retrainings take episodes and seeds from its "
+                                   "own config" if name == "refine" else ""))
         if name in ("train-ppo", "control", "refine"):
             p.add_argument("--mpc", action="append", metavar="KEY=VALUE",
                            help="override an MPCConfig field (repeatable), e.g. horizon=30 "

@@ -38,6 +38,7 @@ from jaxfml.cfd.config import QOI_DT
 from jaxfml.cfd.developed import developed_state
 from jaxfml.closed_loop import controlled_runs
 from jaxfml.control import baselines
+from jaxfml.control import mpc as mpc_lib
 from jaxfml.control.baselines import zero_controller
 from jaxfml.control.controllers import NAMES, make_set
 from jaxfml.control.env import SurrogateParams, initial_state, make_surrogate_env, window_length
@@ -163,12 +164,22 @@ def _controllers(cfg: RefineConfig, fml_dir, ppo_dir, mpc_cfg):
                                          baseline_settings=settings)
 
 
-def _source(cfg: RefineConfig, r: int, name: str, fml_digest: str, eval_re, re_pool) -> str:
-    """Content key of one controller's runs in round ``r``: the settings, the model and
-    the Re they were drawn at."""
+def _controller_settings(setup: Setup) -> list:
+    """The controllers' settings that key their runs: none for the default MPC and a
+    plain PPO (runs stored before these options existed keep their key), else the MPC
+    config and the residual scale."""
+    if setup.mpc == mpc_lib.DEFAULT and not setup.ppo.residual:
+        return []
+    return [setup.mpc.to_dict(), setup.ppo.residual]
+
+
+def _source(cfg: RefineConfig, r: int, name: str, fml_digest: str, eval_re, re_pool,
+            setup: Setup) -> str:
+    """Content key of one controller's runs in round ``r``: the settings, the model, the
+    Re they were drawn at and the controllers' own settings."""
     pool = np.unique(np.asarray(re_pool, np.float64)).tolist()
     blob = json.dumps([FORMAT, cfg.key(), r, name, fml_digest, [float(x) for x in eval_re],
-                       pool]).encode()
+                       pool, *_controller_settings(setup)]).encode()
     return hashlib.sha256(blob).hexdigest()[:12]
 
 
@@ -189,7 +200,7 @@ def collect(cfg: RefineConfig, data_cfg, setup: Setup, r: int, model, fml_digest
     recs = {}
     for c, (name, (ctrl, plan0, cp)) in enumerate(ctrls.items()):
         path = out / f"runs_{name}.npz"
-        source = _source(cfg, r, name, fml_digest, setup.eval_re, re_pool)
+        source = _source(cfg, r, name, fml_digest, setup.eval_re, re_pool, setup)
         if path.exists():
             rec = read_chunk(path, data_cfg)
             with np.load(path) as f:
@@ -313,10 +324,12 @@ def refine(base: Dataset, fml_dir, ppo_dir, cfg: RefineConfig, setup: Setup, out
         train = dataclasses.replace(setup.train, steps=cfg.fml_steps, lr=cfg.fml_lr)
         fit(_aggregate(base, collected), model.config, train, nxt / "fml", progress=progress,
             init=(params, norm))
-        if not policy_matches(nxt / "ppo", nxt / "fml"):
+        if not policy_matches(nxt / "ppo", nxt / "fml", setup.ppo.residual):
             ppo = dataclasses.replace(setup.ppo, episodes=cfg.ppo_episodes, seeds=cfg.ppo_seeds)
+            # A policy of another form (plain or residual) cannot seed this one.
+            init = p_dir if policy_matches(p_dir, f_dir, setup.ppo.residual) else None
             train_ppo(nxt / "fml", setup.histories, ppo, nxt / "ppo", seed=cfg.seed + r + 1,
-                      mpc_cfg=setup.mpc, init_policy=p_dir)
+                      mpc_cfg=setup.mpc, init_policy=init)
         dirs.append((nxt / "fml", nxt / "ppo"))
     atomic_write_json(out / "final.json", {"format": FORMAT, "fml_dir": str(dirs[-1][0]),
                                            "ppo_dir": str(dirs[-1][1]), "rounds": cfg.rounds})

@@ -80,6 +80,7 @@ def _policies(root: Path, preset: str, tmp: Path) -> dict:
 
 def _refined(root: Path, preset: str, tmp: Path) -> dict:
     from jaxfml import presets
+    from jaxfml.control.train_ppo import policy_matches
 
     out = {}
     for m in presets.MODELS:
@@ -98,7 +99,12 @@ def _refined(root: Path, preset: str, tmp: Path) -> dict:
             shutil.copy2(runs, dst / "measured" / runs.name)
         for file in ("refine.json", "refine.md"):
             shutil.copy2(src / file, dst / file)
-        shutil.copytree(root / "ppo_residual" / m, dst / "ppo_residual", ignore=_SKIP)
+        residual = root / "ppo_residual" / m
+        if not policy_matches(residual, pair[0], presets.RESIDUAL_SCALE):
+            raise ConfigError(f"{residual} holds no residual policy (rho = "
+                              f"{presets.RESIDUAL_SCALE}) trained on {pair[0]}: run `jaxfml "
+                              "reproduce` to the end first")
+        shutil.copytree(residual, dst / "ppo_residual", ignore=_SKIP)
         name = presets.run_name(preset, m)
         ppo_pct, best, best_pct = _score(pair[1])
         out[m] = {"fml_dir": f"refined/{m}/fml", "ppo_dir": f"refined/{m}/ppo",

@@ -66,5 +66,14 @@ def test_ship_refuses_other_presets_and_unfinished_runs_and_keeps_the_old(tiny_r
     (partial / "config.json").write_text(json.dumps({"preset": "tiny"}))
     with pytest.raises(ConfigError, match="missing"):
         ship(partial, dest, "tiny")
+    # A residual policy trained on another model than the refined one is refused.
+    import shutil
+
+    other = tmp_path / "other_residual"
+    shutil.copytree(tiny_run, other, ignore=shutil.ignore_patterns("cache"))
+    shutil.rmtree(other / "ppo_residual" / "fml2")
+    shutil.copytree(tiny_run / "ppo_residual" / "fml1", other / "ppo_residual" / "fml2")
+    with pytest.raises(ConfigError, match="no residual policy"):
+        ship(other, dest, "tiny")
     assert (dest / "manifest.json").read_text() == before
     assert not (tmp_path / "assets" / "tiny.tmp").exists()

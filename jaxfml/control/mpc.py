@@ -67,7 +67,8 @@ class MPCConfig:
       residual: rho of a residual plan around the PD lift law (0: the plan is u itself,
         as in the paper); the law's gains are then an argument of each decision.
       tail: steps the PD law runs on, uncorrected, after a residual plan before the cost
-        is taken (0: none).
+        is taken (0: none); the terminal cost is then J at the end of the tail, and the
+        summed cost and the rate penalty cover the plan and the tail together.
     """
 
     horizon: int = 20
@@ -102,10 +103,6 @@ class MPCConfig:
             d.pop("residual")
             d.pop("tail")
         return d
-        if self.iters < 1 or not self.lr > 0 or not self.tol >= 0 or not self.rate >= 0:
-            raise ConfigError("need iters >= 1, lr > 0, tol >= 0, rate >= 0")
-        if self.mode not in MODES:
-            raise ConfigError(f"mode must be one of {MODES}, got {self.mode!r}")
 
 
 class MPCInfo(NamedTuple):

@@ -141,7 +141,7 @@ def policy_matches(policy_dir, fml_dir, residual: float = 0.0) -> bool:
         return False
     if not (policy_dir / "surrogate_eval.json").exists():
         return False
-    if info["ppo"].get("residual", 0.0) != residual:
+    if info.get("ppo", {}).get("residual", 0.0) != residual:
         return False
     model, params, norm, _ = load_fml(fml_dir)
     return info.get("fml_digest") == digest(params, norm, model.config.to_dict())
@@ -164,6 +164,9 @@ def _warm_start(policy_dir, cfg: PPOConfig, n_m: int, shift, scale):
                               f"warm-start a policy with residual = {cfg.residual}")
     if cfg.residual and cfg.base_gains is None:
         cfg = dataclasses.replace(cfg, base_gains=old.base_gains)
+    elif cfg.residual and tuple(cfg.base_gains) != tuple(old.base_gains):
+        raise CheckpointError(f"policy {policy_dir} corrects the PD gains {old.base_gains}, "
+                              f"cannot warm-start a correction of {cfg.base_gains}")
     return params, {"init_policy": str(policy_dir),
                     "init_digest": digest(params, info["obs_shift"], info["obs_scale"])}, cfg
 

@@ -36,6 +36,7 @@ from jaxfml.cfd.grid_study import Law, run_laws
 from jaxfml.data.config import DataConfig
 from jaxfml.data.dataset import DatasetError, chunk_meta, read_chunk
 from jaxfml.data.generate import run_chunk
+from jaxfml.errors import ConfigError
 from jaxfml.fml.checkpoint import load_fml
 from jaxfml.fml.rollout import make_rollout
 from jaxfml.io import atomic_save_npz, atomic_write_json, atomic_write_text
@@ -272,6 +273,9 @@ def rollout_drift(model_dir, cases, model_name: str, out_dir, cache_dir="runs/ca
       the CFD history (its earlier part may still be settling) and the rollout's over its
       first ``early`` and last ``last`` time units.
     """
+    if not (0 < early <= t_run and 0 < last <= t_run):
+        raise ConfigError(f"scored windows of {early:g} and {last:g} must fit in the rollout "
+                          f"of {t_run:g}")
     model, params, norm, _ = load_fml(model_dir)
     n_m, n = model.config.n_m, int(round(t_run / QOI_DT))
     roll = jax.jit(make_rollout(model))
@@ -280,6 +284,9 @@ def rollout_drift(model_dir, cases, model_name: str, out_dir, cache_dir="runs/ca
     for re, cfd in cases:
         _, hist, _ = developed_states(cfd, [float(re)], cache_dir=cache_dir, **(spin or {}))
         h = np.asarray(hist[0], np.float32)
+        if len(h) < max(k_early, n_m + 1):
+            raise ConfigError(f"the developed history at Re = {re:g} has {len(h)} samples; "
+                              f"the drift check needs {max(k_early, n_m + 1)}")
         pred = np.asarray(roll(params, norm, jnp.asarray(h[-(n_m + 1):]), jnp.zeros(n_m),
                                jnp.zeros(n)))
         (cd, amp), (cd0, amp0), (cd1, amp1) = (
