@@ -57,7 +57,7 @@ def test_drift_marches_the_model_alone_from_the_developed_histories(tiny_run, tm
         cfd = presets.closed_loop_cfd("tiny", r["re"], None, None)
         _, hist, _ = developed_states(cfd, [r["re"]], cache_dir=tiny_run / "cache",
                                       **presets.spin_up_kwargs("tiny"))
-        h = np.asarray(hist[0])[-round(report["early"] / 0.1):]
+        h = np.asarray(hist[0])[-round(r["cfd_window"] / 0.1):]
         assert r["cfd_cd"] == pytest.approx(float(h[:, 0].mean()), rel=1e-5)
         assert r["cfd_cl_amp"] == pytest.approx(0.5 * float(np.ptp(h[:, 1])), rel=1e-5)
         assert np.isfinite([r["early_cd"], r["late_cd"], r["late_cl_amp"]]).all()

@@ -270,8 +270,9 @@ def rollout_drift(model_dir, cases, model_name: str, out_dir, cache_dir="runs/ca
 
     Returns:
       the report: per Re the mean C_D and C_L amplitude of the last ``early`` time units of
-      the CFD history (its earlier part may still be settling) and the rollout's over its
-      first ``early`` and last ``last`` time units.
+      the CFD history (its earlier part may still be settling; all of it when shorter,
+      ``cfd_window`` says how long) and the rollout's over its first ``early`` and last
+      ``last`` time units.
     """
     if not (0 < early <= t_run and 0 < last <= t_run):
         raise ConfigError(f"scored windows of {early:g} and {last:g} must fit in the rollout "
@@ -284,14 +285,15 @@ def rollout_drift(model_dir, cases, model_name: str, out_dir, cache_dir="runs/ca
     for re, cfd in cases:
         _, hist, _ = developed_states(cfd, [float(re)], cache_dir=cache_dir, **(spin or {}))
         h = np.asarray(hist[0], np.float32)
-        if len(h) < max(k_early, n_m + 1):
+        if len(h) < n_m + 1:
             raise ConfigError(f"the developed history at Re = {re:g} has {len(h)} samples; "
-                              f"the drift check needs {max(k_early, n_m + 1)}")
+                              f"the model needs {n_m + 1} to start from")
         pred = np.asarray(roll(params, norm, jnp.asarray(h[-(n_m + 1):]), jnp.zeros(n_m),
                                jnp.zeros(n)))
         (cd, amp), (cd0, amp0), (cd1, amp1) = (
             _shedding_stats(x) for x in (h[-k_early:], pred[:k_early], pred[-k_last:]))
         rows.append({"re": float(re), "cfd_cd": cd, "cfd_cl_amp": amp,
+                     "cfd_window": min(len(h), k_early) * QOI_DT,
                      "early_cd": cd0, "early_cl_amp": amp0,
                      "late_cd": cd1, "late_cl_amp": amp1})
     report = {"model": model_name, "model_dir": str(model_dir), "t_run": t_run,
