@@ -279,3 +279,22 @@ def _tiny_setup(tiny_run):
                  mpc=presets.mpc_config("tiny"), eval_re=(120.0,),
                  histories=np.load(tiny_run / "ppo" / "fml1" / "histories.npz")["histories"],
                  spin_up=presets.spin_up_kwargs("tiny"))
+
+
+@pytest.mark.slow
+def test_refine_retrains_a_residual_policy_from_scratch_and_keys_its_runs(tiny_run, tmp_path):
+    """refine --ppo residual=0.5 from a residual policy trained on another model: round 1
+    retrains a residual policy (not seeded by one of another model) around the lift_pd law
+    of its own sweep, and its runs are not those of the plain refinement."""
+    out = tmp_path / "refine_residual"
+    main(["refine", "--preset", "tiny", "--model", "fml1", "--data",
+          str(tiny_run / "data" / "fml1"), "--fml-dir", str(tiny_run / "fml" / "fml1"),
+          "--ppo-dir", str(tiny_run / "ppo_residual" / "fml1"), "--ppo", "residual=0.5",
+          "--out", str(out), "--cache", str(tiny_run / "cache")])
+    policy = json.loads((out / "round_01" / "ppo" / "policy.json").read_text())
+    sweep = json.loads((out / "round_01" / "ppo" / "surrogate_eval.json").read_text())
+    assert policy["ppo"]["residual"] == 0.5 and "init_policy" not in policy
+    assert policy["ppo"]["base_gains"] == sweep["summary"]["baseline_settings"]["lift_pd"]
+    plain = np.load(tiny_run / "refine" / "fml1" / "round_00" / "runs_lift_p.npz")
+    residual = np.load(out / "round_00" / "runs_lift_p.npz")
+    assert str(plain["source"]) != str(residual["source"])
