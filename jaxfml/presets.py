@@ -271,7 +271,7 @@ def ppo_config(preset: str):
 
 RESIDUAL_SCALE = 0.5
 """rho of the residual PPO policy the pipeline trains on each refined model: the learnt
-correction moves the PD lift law's action by at most 0.5 (README, "Residual controllers")."""
+correction moves the PD lift law's action by at most 0.5 (docs/design.md section 12)."""
 
 
 def mpc_config(preset: str):

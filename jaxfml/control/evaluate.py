@@ -52,10 +52,12 @@ def episode_starts(histories, n_m: int, starts: int = STARTS) -> EnvState:
     return jax.tree_util.tree_map(lambda *x: jnp.stack(x), *states)
 
 
-def batched_episode(env: Env, controller: Callable) -> Callable:
+def batched_episode(env: Env, controller: Callable, length: int = EPISODE) -> Callable:
     """:func:`make_episode` vmapped over a batch of starts and jitted:
-    ``episode(env_params, states, ctrl_params, plan0) -> (cd, cl, u)``, each [starts, 200]."""
-    return jax.jit(jax.vmap(make_episode(env, controller), in_axes=(None, 0, None, None)))
+    ``episode(env_params, states, ctrl_params, plan0) -> (cd, cl, u)``, each
+    [starts, length]."""
+    return jax.jit(jax.vmap(make_episode(env, controller, length),
+                            in_axes=(None, 0, None, None)))
 
 
 def run_episodes(env: Env, env_params, states: EnvState, controller: Callable, plan0,
@@ -99,8 +101,7 @@ def make_comparison(env: Env, controllers: dict, length: int = EPISODE,
     if last is not None and not 1 <= last <= length:
         raise ConfigError(f"score window of {last} steps outside an episode of {length}")
     runs = {"zero": (*zero_controller(), None), **controllers}
-    eps = {name: jax.jit(jax.vmap(make_episode(env, c, length), in_axes=(None, 0, None, None)))
-           for name, (c, _, _) in runs.items()}
+    eps = {name: batched_episode(env, c, length) for name, (c, _, _) in runs.items()}
     scored = slice(-(last or length), None)
 
     def compare(env_params, states: EnvState) -> dict:

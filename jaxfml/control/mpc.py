@@ -134,6 +134,12 @@ def horizon_cost(v_window, pred, mode: str, w_lift: float = W_LIFT):
     return jnp.mean(means[:, 0] + w_lift * jnp.abs(means[:, 1]))
 
 
+def pd_control(gains, v_hist, u_prev, d):
+    """u_k = smooth(u_{k-1}, a_PD(V_k, V_{k-1}) + d_k): the PD lift law with ``gains``
+    [k_p, k_d] on the last two samples of ``v_hist`` [>= 2, 2], corrected by ``d``."""
+    return smooth(u_prev, lift_action(gains, v_hist[-1, 1], v_hist[-2, 1]) + d)
+
+
 def make_pd_rollout(model: Model) -> Callable:
     """Returns ``rollout(params, norm, v_hist, u_past, d, gains) -> (u [T], V [T, 2])``:
     G driven by the PD lift law with ``gains`` [k_p, k_d] on its own predictions plus the
@@ -149,7 +155,7 @@ def make_pd_rollout(model: Model) -> Callable:
     def rollout(params, norm, v_hist, u_past, d, gains):
         def step(carry, d_k):
             vh, uh = carry
-            u_k = smooth(uh[-1], lift_action(gains, vh[-1, 1], vh[-2, 1]) + d_k)
+            u_k = pd_control(gains, vh, uh[-1], d_k)
             u_win = jnp.concatenate([uh, u_k[None]])
             v_next = model.apply(params, norm, vh, u_win)
             return (jnp.concatenate([vh[1:], v_next[None]]), u_win[1:]), (u_k, v_next)
@@ -227,8 +233,8 @@ def make_mpc(model: Model, cfg: MPCConfig = DEFAULT) -> Callable:
         if pd_rollout is None:
             u_now = jnp.tanh(best_z[0])
         else:  # the plan's first step, which needs no prediction
-            u_now = smooth(u_window[-1], lift_action(gains, v_window[-1, 1], v_window[-2, 1])
-                           + cfg.residual * jnp.tanh(best_z[0]))
+            u_now = pd_control(gains, v_window, u_window[-1],
+                               cfg.residual * jnp.tanh(best_z[0]))
         shifted = jnp.concatenate([best_z[1:], best_z[-1:]])
         return u_now, shifted, MPCInfo(j0, best_j, k)
 
