@@ -302,24 +302,35 @@ def _data_study(args) -> None:
     print((out / f"study_{args.model}.md").read_text())
 
 
-def _override(cfg, pairs, flag: str = "--ppo"):
-    """``cfg`` with fields replaced from ``KEY=VALUE`` strings (typed like the field), as
-    given to the option ``flag``."""
-    import dataclasses
+def _parse_field(hint, value: str):
+    """``value`` as a config field of type ``hint``: a tuple (``tuple[int, ...]``,
+    ``tuple[float, float] | None``) from comma-separated items, anything else by calling
+    the type (``X | None`` as ``X``)."""
+    import typing
 
-    fields = {f.name: f for f in dataclasses.fields(cfg)}
+    if typing.get_origin(hint) is not tuple:
+        hint = next((a for a in typing.get_args(hint) if a is not type(None)), hint)
+    if typing.get_origin(hint) is tuple:
+        return tuple(typing.get_args(hint)[0](v) for v in value.split(","))
+    return hint(value)
+
+
+def _override(cfg, pairs, flag: str = "--ppo"):
+    """``cfg`` with fields replaced from ``KEY=VALUE`` strings (typed by the field's
+    annotation), as given to the option ``flag``."""
+    import dataclasses
+    import typing
+
+    hints = typing.get_type_hints(type(cfg))
+    fields = [f.name for f in dataclasses.fields(cfg)]
     changes = {}
     for pair in pairs or ():
         key, sep, value = pair.partition("=")
         if not sep or key not in fields:
             raise SystemExit(f"{flag} expects KEY=VALUE with KEY one of {', '.join(fields)}; "
                              f"got {pair!r}")
-        old = getattr(cfg, key)
         try:
-            changes[key] = (tuple(type(old[0])(v) for v in value.split(","))
-                            if isinstance(old, tuple) else
-                            tuple(float(v) for v in value.split(",")) if key == "base_gains"
-                            else type(old)(value))
+            changes[key] = _parse_field(hints[key], value)
         except ValueError as exc:
             raise SystemExit(f"{flag} {pair}: {exc}") from exc
     return dataclasses.replace(cfg, **changes)
@@ -413,8 +424,17 @@ def _print_comparison(where: str, table: dict) -> None:
                         for n in ("ppo", "ppo_residual", "mpc") if n + "_margin_pts" in marg))
 
 
-def _residual_policy(path, n_m: int):
-    """(policy, params, n_m, folder, digest) of the residual PPO policy in ``path``.
+def _policy_digest(params, info: dict) -> str:
+    """What a loaded PPO policy is (parameters, observation scaling, config): the closed-loop
+    runs it makes are keyed by it."""
+    from jaxfml.io import digest
+
+    return digest(params, info["obs_shift"], info["obs_scale"], info["ppo"])
+
+
+def _residual_policy(path, n_m: int) -> tuple[tuple, dict]:
+    """((policy, params, n_m), the setup entries of its runs) of the residual PPO policy in
+    ``path``.
 
     Raises:
       ConfigError: no folder given, or the policy there is not a residual one.
@@ -422,7 +442,6 @@ def _residual_policy(path, n_m: int):
     from jaxfml.control.ppo import PPOConfig
     from jaxfml.control.train_ppo import load_policy
     from jaxfml.errors import ConfigError
-    from jaxfml.io import digest
 
     if path is None:
         raise ConfigError("controller 'ppo_residual' needs --ppo-residual-dir (train one with "
@@ -430,12 +449,11 @@ def _residual_policy(path, n_m: int):
     fn, params, info = load_policy(path, n_m=n_m)
     if not PPOConfig.from_dict(info["ppo"]).residual:
         raise ConfigError(f"the policy in {path} is not a residual one (residual = 0)")
-    return fn, params, n_m, str(path), digest(params, info["obs_shift"], info["obs_scale"],
-                                              info["ppo"])
+    return (fn, params, n_m), {"ppo_residual_dir": str(path),
+                               "ppo_residual_digest": _policy_digest(params, info)}
 
 
 def _control(args) -> None:
-
     import jax.numpy as jnp
 
     from jaxfml import presets
@@ -463,12 +481,14 @@ def _control(args) -> None:
     info = {"model": args.model, "preset": args.preset, "fml_dir": str(fml_dir),
             "fml_digest": digest(fml_params, norm, model.config.to_dict())}
     env = make_surrogate_env(model)
+    mpc_cfg = _mpc_config(args)
+    info["mpc"] = mpc_cfg.to_dict()
     settings = None
     if args.baseline_from is not None:
         settings = _read_baseline_settings(args.baseline_from)
         info["baseline_from"] = str(args.baseline_from)
     elif any(n in baselines.FAMILIES for n in names) or (
-            "mpc" in names and _mpc_config(args).residual):  # a residual MPC corrects lift_pd
+            "mpc" in names and mpc_cfg.residual):  # a residual MPC corrects lift_pd
         settings = _sweep_baselines(args, env, SurrogateParams(fml_params, norm, None), n_m,
                                     fml_dir, out / "baselines.json")
     if settings is not None:
@@ -482,18 +502,13 @@ def _control(args) -> None:
                              "leave ppo out of --controllers")
         fn, pparams, pinfo = load_policy(info["ppo_dir"], n_m=n_m)
         policy = (fn, pparams, n_m)
-        info["ppo_digest"] = digest(pparams, pinfo["obs_shift"], pinfo["obs_scale"],
-                                    pinfo["ppo"])
+        info["ppo_digest"] = _policy_digest(pparams, pinfo)
     residual, run_info = None, {}
     if "ppo_residual" in names:
-        residual = _residual_policy(args.ppo_residual_dir, n_m)
-        run_info["ppo_residual"] = dict(zip(("ppo_residual_dir", "ppo_residual_digest"),
-                                            residual[3:], strict=True))
-    mpc_cfg = _mpc_config(args)
-    info["mpc"] = mpc_cfg.to_dict()
+        residual, run_info["ppo_residual"] = _residual_policy(args.ppo_residual_dir, n_m)
     controllers = make_set(names, model=model, fml=(fml_params, norm), mpc_cfg=mpc_cfg,
                            policy=policy, baseline_settings=settings,
-                           residual_policy=residual and residual[:3])
+                           residual_policy=residual)
     reynolds = (list(args.re) if args.re is not None else
                 [presets.type1_reynolds(args.preset)] if type1 else
                 list(presets.type2_reynolds(args.preset)))
@@ -689,7 +704,6 @@ def _demo(args) -> None:
 
 def _reproduce(args) -> None:
     """Every stage from nothing into one folder; each stage resumes or skips finished work."""
-
     from jaxfml import presets
     from jaxfml.control.train_ppo import policy_matches
     from jaxfml.io import atomic_write_json
