@@ -4,8 +4,9 @@ Prints ms per solver step, Mcell-steps/s and simulated time units per wall secon
 batch sizes 1, 4, 8 over Re on the uniform 20 cells/D mesh (``--quick``: 10 cells/D), and
 the stock ``semi_implicit_navier_stokes`` (van Leer convection, FFT pressure, periodic) on
 the same grid; then the default stretched mesh (:data:`jaxfml.presets.DEFAULT_GRID`) at
-batch 1 and a measured T = 200 run at Re = 300 on it (``--quick``: T = 2), and the
-``quick`` preset's mesh (the family at 26 fine cells/D) beside the first release's
+batch 1 and 8 (``batch8_over_batch1``: the cost of a batch of 8 over a single run on the
+mesh the solver runs on; ``batch8_over_batch1_uniform`` on the uniform one), a measured
+T = 200 run at Re = 300 on it (``--quick``: T = 2), and the ``quick`` preset's mesh (the family at 26 fine cells/D) beside the first release's
 ``quick`` mesh (uniform 14 cells/D, staircase) at batch 1. Compile time
 is reported apart; timings are the best of ``--repeats`` runs.
 
@@ -105,6 +106,9 @@ def main(argv=None) -> dict:
     default = presets.DEFAULT_GRID
     rows.append(time_ours(default, 1, intervals, args.repeats))
     rows[-1]["name"] = f"jaxfml IB, stretched {default.cells_per_d} cells/D"
+    rows.append(time_ours(default, 8, intervals, args.repeats))
+    rows[-1]["name"] = f"jaxfml IB, stretched {default.cells_per_d} cells/D, batch 8"
+    default_batch = {r["batch"]: r for r in rows[-2:]}
     first = CylinderConfig(cells_per_d=14, re_max=500.0, ib="mask")
     rows.append(time_ours(first, 1, intervals, args.repeats))
     rows[-1]["name"] = "jaxfml IB, first release's quick (14, mask)"
@@ -122,7 +126,8 @@ def main(argv=None) -> dict:
         "cells_default": int(np.prod(default.shape)),
         "default_grid": f"{default.shape[0]}x{default.shape[1]}, {default.cells_per_d} cells/D "
                         f"fine, stretch {default.stretch}, dt {default.dt:.4g}",
-        "batch8_over_batch1": ours[8]["ms_per_step"] / ours[1]["ms_per_step"],
+        "batch8_over_batch1": default_batch[8]["ms_per_step"] / default_batch[1]["ms_per_step"],
+        "batch8_over_batch1_uniform": ours[8]["ms_per_step"] / ours[1]["ms_per_step"],
         "quick_sim_time_per_wall_s": rows[-1]["sim_time_per_wall_s"],
         "quick_over_first_release_speed": rows[-1]["sim_time_per_wall_s"] / first_rate,
         "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,

@@ -76,3 +76,26 @@ def test_separable_solver_equals_dct_on_uniform_mesh():
     fd = make_separable_solver(dx, dx, dy, dy)(jnp.asarray(rhs, jnp.float32))
     dct = make_neumann_solver((nx, ny), (h, h))(jnp.asarray(rhs, jnp.float32))
     np.testing.assert_allclose(np.asarray(fd), np.asarray(dct), atol=2e-5)
+
+
+@pytest.mark.parametrize("y_hi", [3.0, 4.0])
+def test_folded_solve_equals_the_dense_one(y_hi):
+    """On a y axis symmetric about the cylinder the even/odd halves are solved apart; the
+    result is the dense fast-diagonalisation solution (and an asymmetric axis keeps the
+    dense path)."""
+    from jaxfml.cfd.mesh import Mesh, axis_edges
+    from jaxfml.cfd.poisson import is_mirror_symmetric, make_separable_solver
+
+    m = Mesh(axis_edges(-4.0, 8.0, (-1.0, 2.0), 0.0, 0.1, 1.08, 0.6),
+             axis_edges(-3.0, y_hi, (-1.0, 1.0), 0.0, 0.1, 1.08, 0.6))
+    assert is_mirror_symmetric(m.dy, m.dyv) == (y_hi == 3.0)
+    rhs = np.random.default_rng(4).standard_normal(m.shape)
+    area = m.dx[:, None] * m.dy[None, :]
+    rhs -= (rhs * area).sum() / area.sum()
+    rhs = jnp.asarray(rhs, jnp.float32)
+    folded = make_separable_solver(m.dx, m.dxu, m.dy, m.dyv)(rhs)
+    dense = make_separable_solver(m.dx, m.dxu, m.dy, m.dyv, fold=False)(rhs)
+    scale = float(jnp.max(jnp.abs(dense)))
+    np.testing.assert_allclose(np.asarray(folded), np.asarray(dense), atol=2e-5 * scale)
+    res = _fv_laplacian(np.asarray(folded, np.float64), m) - np.asarray(rhs, np.float64)
+    assert np.max(np.abs(res)) < 1e-3 * float(jnp.max(jnp.abs(rhs)))

@@ -11,7 +11,8 @@ On a stretched mesh the finite-volume Laplacian is still separable, L = L_x (+) 
 each 1-D factor is similar to a symmetric matrix, so fast diagonalisation (Lynch, Rice &
 Thomas, Numer. Math. 6, 1964) solves it exactly with one small eigendecomposition per axis
 computed once and two dense matrix products per axis per solve
-(:func:`make_separable_solver`).
+(:func:`make_separable_solver`); on a mirror-symmetric axis the even and odd halves are
+solved apart, with half-size products (:func:`folded_factors`).
 """
 
 from __future__ import annotations
@@ -104,6 +105,26 @@ def make_neumann_solver(shape: tuple[int, int], step: tuple[float, float],
     return solve
 
 
+def _neumann_t(widths: np.ndarray, spacing: np.ndarray) -> np.ndarray:
+    """Symmetric part T [n, n] of the 1-D cell-centred Neumann Laplacian L = W^-1 T."""
+    n = len(widths)
+    inv_s = 1.0 / np.asarray(spacing, np.float64)[: n - 1]
+    t = np.zeros((n, n))
+    idx = np.arange(n - 1)
+    t[idx, idx + 1] = t[idx + 1, idx] = inv_s
+    t[idx, idx] -= inv_s
+    t[idx + 1, idx + 1] -= inv_s
+    return t
+
+
+def _eigen_factor(t: np.ndarray, widths: np.ndarray):
+    """(lam ascending, V, V^-1) of L = W^-1 T for symmetric T and cell widths W (float64)."""
+    w = np.asarray(widths, np.float64)
+    r = 1.0 / np.sqrt(w)
+    lam, q = np.linalg.eigh(r[:, None] * t * r[None, :])
+    return lam, r[:, None] * q, q.T * np.sqrt(w)[None, :]
+
+
 def neumann_factor(widths: np.ndarray, spacing: np.ndarray):
     """Eigen-factors of the 1-D cell-centred Neumann Laplacian on a non-uniform axis.
 
@@ -115,39 +136,92 @@ def neumann_factor(widths: np.ndarray, spacing: np.ndarray):
     Returns:
       (lam [n] ascending, the last the null mode ~0; V [n, n]; V^-1 [n, n]) in float64.
     """
+    return _eigen_factor(_neumann_t(widths, spacing), widths)
+
+
+def folded_factors(widths: np.ndarray, spacing: np.ndarray):
+    """Eigen-factors of the even and odd halves of a mirror-symmetric Neumann axis.
+
+    When the widths read the same backwards (n even), L commutes with the reversal, so a
+    field splits into an even part and an odd part that L keeps apart. On the first half
+    (i < n/2) the even part sees the mirror image of its last cell as its neighbour
+    across the middle, phi_{n/2} = phi_{n/2-1} (no flux), the odd part its negative,
+    phi_{n/2} = -phi_{n/2-1}; each is an [n/2, n/2] problem, which halves the cost of the
+    dense transforms along this axis.
+
+    Returns:
+      ((lam, V, V^-1) of the even half, the last its null mode; the same of the odd half,
+      which has none), each on the first n/2 cells, in float64.
+    """
+    h = len(widths) // 2
+    t = _neumann_t(widths, spacing)
+    link = t[h - 1, h]
+    even, odd = t[:h, :h].copy(), t[:h, :h].copy()
+    even[h - 1, h - 1] += link
+    odd[h - 1, h - 1] -= link
+    return _eigen_factor(even, widths[:h]), _eigen_factor(odd, widths[:h])
+
+
+def is_mirror_symmetric(widths: np.ndarray, spacing: np.ndarray, rtol: float = 1e-9) -> bool:
+    """Whether an axis has an even number of cells and its cell widths [n] and centre
+    distances (the first n - 1 entries of ``spacing``) read the same backwards."""
     w = np.asarray(widths, np.float64)
-    inv_s = 1.0 / np.asarray(spacing, np.float64)[: len(w) - 1]
-    t = np.zeros((len(w), len(w)))
-    idx = np.arange(len(w) - 1)
-    t[idx, idx + 1] = t[idx + 1, idx] = inv_s
-    t[idx, idx] -= inv_s
-    t[idx + 1, idx + 1] -= inv_s
-    r = 1.0 / np.sqrt(w)
-    lam, q = np.linalg.eigh(r[:, None] * t * r[None, :])
-    return lam, r[:, None] * q, q.T * np.sqrt(w)[None, :]
+    s = np.asarray(spacing, np.float64)[: len(w) - 1]
+    same = lambda a: bool(np.allclose(a, a[::-1], rtol=rtol, atol=0.0))
+    return len(w) % 2 == 0 and same(w) and same(s)
 
 
 def make_separable_solver(dx: np.ndarray, dxu: np.ndarray, dy: np.ndarray, dyv: np.ndarray,
-                          dtype=jnp.float32) -> Callable[[jnp.ndarray], jnp.ndarray]:
+                          dtype=jnp.float32, fold: bool = True
+                          ) -> Callable[[jnp.ndarray], jnp.ndarray]:
     """Returns ``solve(rhs) -> phi`` for the finite-volume Neumann Laplacian of a
     tensor-product mesh (cell widths ``dx`` [nx], ``dy`` [ny]; centre distances ``dxu``,
     ``dyv``), by fast diagonalisation: phi = V_x [(V_x^-1 rhs V_y^-T) / (lam_x + lam_y)] V_y^T.
 
-    The null mode (constant phi) is dropped, which also removes the part of ``rhs`` that
-    breaks the compatibility condition sum(rhs dx dy) = 0 (round-off).
+    With ``fold`` and a mirror-symmetric y axis (the freestream meshes, centred on the
+    cylinder) the y transforms act on the even and odd halves apart
+    (:func:`folded_factors`): the same solution, with the y products on [nx, ny/2] blocks,
+    a quarter of the work of each. The null mode (constant phi) is dropped, which also
+    removes the part of ``rhs`` that breaks the compatibility condition
+    sum(rhs dx dy) = 0 (round-off).
     """
     lx, vx, ix = neumann_factor(dx, dxu)
-    ly, vy, iy = neumann_factor(dy, dyv)
-    lam = lx[:, None] + ly[None, :]
-    lam[-1, -1] = 1.0
-    inv = 1.0 / lam
-    inv[-1, -1] = 0.0
     as_j = lambda a: jnp.asarray(a, dtype)
-    vx, ix, vy, iy, inv = map(as_j, (vx, ix, vy, iy, inv))
     hi = jax.lax.Precision.HIGHEST
+    vx, ix = as_j(vx), as_j(ix)
 
-    def solve(rhs: jnp.ndarray) -> jnp.ndarray:
+    def inverse(ly: np.ndarray, null: bool) -> jnp.ndarray:
+        lam = lx[:, None] + ly[None, :]
+        if null:
+            lam[-1, -1] = 1.0
+        inv = 1.0 / lam
+        if null:
+            inv[-1, -1] = 0.0
+        return as_j(inv)
+
+    def diagonal_solve(rhs, vy, iy, inv):
         coef = jnp.matmul(jnp.matmul(ix, rhs, precision=hi), iy.T, precision=hi) * inv
         return jnp.matmul(jnp.matmul(vx, coef, precision=hi), vy.T, precision=hi)
+
+    if not (fold and is_mirror_symmetric(dy, dyv)):
+        ly, vy, iy = neumann_factor(dy, dyv)
+        inv, vy, iy = inverse(ly, True), as_j(vy), as_j(iy)
+        return lambda rhs: diagonal_solve(rhs, vy, iy, inv)
+
+    (le, ve, ie), (lo, vo, io) = folded_factors(dy, dyv)
+    inv_e, inv_o = inverse(le, True), inverse(lo, False)
+    # The halves' forward factors carry the 1/2 of (top +- mirrored) / 2.
+    ve, vo, ie, io = as_j(ve), as_j(vo), as_j(0.5 * ie), as_j(0.5 * io)
+    half = len(dy) // 2
+
+    def solve(rhs: jnp.ndarray) -> jnp.ndarray:
+        cx = jnp.matmul(ix, rhs, precision=hi)
+        top, mirrored = cx[:, :half], cx[:, half:][:, ::-1]
+        even = jnp.matmul(jnp.matmul(top + mirrored, ie.T, precision=hi) * inv_e, ve.T,
+                          precision=hi)
+        odd = jnp.matmul(jnp.matmul(top - mirrored, io.T, precision=hi) * inv_o, vo.T,
+                         precision=hi)
+        return jnp.matmul(vx, jnp.concatenate([even + odd, (even - odd)[:, ::-1]], axis=1),
+                          precision=hi)
 
     return solve
