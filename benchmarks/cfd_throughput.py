@@ -6,9 +6,10 @@ the stock ``semi_implicit_navier_stokes`` (van Leer convection, FFT pressure, pe
 the same grid; then the default stretched mesh (:data:`jaxfml.presets.DEFAULT_GRID`) at
 batch 1 and 8 (``batch8_over_batch1``: the cost of a batch of 8 over a single run on the
 mesh the solver runs on; ``batch8_over_batch1_uniform`` on the uniform one), a measured
-T = 200 run at Re = 300 on it (``--quick``: T = 2), and the ``quick`` preset's mesh (the family at 26 fine cells/D) beside the first release's
-``quick`` mesh (uniform 14 cells/D, staircase) at batch 1. Compile time
-is reported apart; timings are the best of ``--repeats`` runs.
+T = 200 run at Re = 300 on it (``--quick``: T = 2), and the ``quick`` preset's mesh
+(the family at 26 fine cells/D) beside the first release's ``quick`` mesh (uniform 14
+cells/D, staircase) at batch 1. Compile time is reported apart; timings are the best of
+``--repeats`` runs.
 
     python benchmarks/cfd_throughput.py [--quick] [--json PATH]
 """

@@ -78,24 +78,24 @@ def test_separable_solver_equals_dct_on_uniform_mesh():
     np.testing.assert_allclose(np.asarray(fd), np.asarray(dct), atol=2e-5)
 
 
-@pytest.mark.parametrize("y_hi", [3.0, 4.0])
-def test_folded_solve_equals_the_dense_one(y_hi):
-    """On a y axis symmetric about the cylinder the even/odd halves are solved apart; the
-    result is the dense fast-diagonalisation solution (and an asymmetric axis keeps the
-    dense path)."""
+def test_separable_solve_equals_a_dense_solve():
+    """On a mesh stretched unevenly on both axes, the partial diagonalisation (y modes,
+    Thomas sweeps along x) gives the dense least-squares solution, up to the constant."""
     from jaxfml.cfd.mesh import Mesh, axis_edges
-    from jaxfml.cfd.poisson import is_mirror_symmetric, make_separable_solver
+    from jaxfml.cfd.poisson import make_separable_solver
 
-    m = Mesh(axis_edges(-4.0, 8.0, (-1.0, 2.0), 0.0, 0.1, 1.08, 0.6),
-             axis_edges(-3.0, y_hi, (-1.0, 1.0), 0.0, 0.1, 1.08, 0.6))
-    assert is_mirror_symmetric(m.dy, m.dyv) == (y_hi == 3.0)
+    m = Mesh(axis_edges(-2.0, 4.0, (-0.5, 1.0), 0.0, 0.25, 1.15, 0.8),
+             axis_edges(-1.5, 2.5, (-0.5, 0.5), 0.0, 0.25, 1.15, 0.8))
+    nx, ny = m.shape
+    assert not np.allclose(m.dy, m.dy[::-1])
+    lap = np.stack([_fv_laplacian(e.reshape(nx, ny), m).ravel()
+                    for e in np.eye(nx * ny)], axis=1)
     rhs = np.random.default_rng(4).standard_normal(m.shape)
     area = m.dx[:, None] * m.dy[None, :]
     rhs -= (rhs * area).sum() / area.sum()
-    rhs = jnp.asarray(rhs, jnp.float32)
-    folded = make_separable_solver(m.dx, m.dxu, m.dy, m.dyv)(rhs)
-    dense = make_separable_solver(m.dx, m.dxu, m.dy, m.dyv, fold=False)(rhs)
-    scale = float(jnp.max(jnp.abs(dense)))
-    np.testing.assert_allclose(np.asarray(folded), np.asarray(dense), atol=2e-5 * scale)
-    res = _fv_laplacian(np.asarray(folded, np.float64), m) - np.asarray(rhs, np.float64)
-    assert np.max(np.abs(res)) < 1e-3 * float(jnp.max(jnp.abs(rhs)))
+    dense = np.linalg.lstsq(lap, rhs.ravel(), rcond=None)[0].reshape(nx, ny)
+    phi = np.asarray(make_separable_solver(m.dx, m.dxu, m.dy, m.dyv)(
+        jnp.asarray(rhs, jnp.float32)), np.float64)
+    weighted_mean = lambda f: (f * area).sum() / area.sum()
+    assert abs(weighted_mean(phi)) < 1e-5 * np.abs(phi).max()
+    np.testing.assert_allclose(phi, dense - weighted_mean(dense), atol=1e-4 * np.abs(dense).max())

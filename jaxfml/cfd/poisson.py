@@ -8,11 +8,10 @@ exact inverse are written here on top of a complex FFT with Makhoul's reordering
 (J. Makhoul, IEEE Trans. ASSP 28, 1980).
 
 On a stretched mesh the finite-volume Laplacian is still separable, L = L_x (+) L_y, and
-each 1-D factor is similar to a symmetric matrix, so fast diagonalisation (Lynch, Rice &
-Thomas, Numer. Math. 6, 1964) solves it exactly with one small eigendecomposition per axis
-computed once and two dense matrix products per axis per solve
-(:func:`make_separable_solver`); on a mirror-symmetric axis the even and odd halves are
-solved apart, with half-size products (:func:`folded_factors`).
+each 1-D factor is similar to a symmetric matrix. :func:`make_separable_solver` solves it
+exactly by partial diagonalisation (after Lynch, Rice & Thomas, Numer. Math. 6, 1964):
+an eigendecomposition along y computed once, then one tridiagonal solve along x per
+y-mode.
 """
 
 from __future__ import annotations
@@ -139,89 +138,79 @@ def neumann_factor(widths: np.ndarray, spacing: np.ndarray):
     return _eigen_factor(_neumann_t(widths, spacing), widths)
 
 
-def folded_factors(widths: np.ndarray, spacing: np.ndarray):
-    """Eigen-factors of the even and odd halves of a mirror-symmetric Neumann axis.
+def thomas_factors(t: np.ndarray, widths: np.ndarray, lam: np.ndarray):
+    """LU factors of the tridiagonal systems (T + lam_k W) c = b, one per shift lam_k.
 
-    When the widths read the same backwards (n even), L commutes with the reversal, so a
-    field splits into an even part and an odd part that L keeps apart. On the first half
-    (i < n/2) the even part sees the mirror image of its last cell as its neighbour
-    across the middle, phi_{n/2} = phi_{n/2-1} (no flux), the odd part its negative,
-    phi_{n/2} = -phi_{n/2-1}; each is an [n/2, n/2] problem, which halves the cost of the
-    dense transforms along this axis.
+    T [n, n] is the symmetric tridiagonal part of a 1-D Neumann Laplacian and W its cell
+    widths; for lam_k < 0 each matrix is strictly diagonally dominant, so elimination
+    without pivoting is stable (the Thomas algorithm). Forward: y_i = b_i - m_i y_{i-1};
+    back: c_i = y_i / p_i - (e_i / p_i) c_{i+1}, with pivots p and super-diagonal e.
 
     Returns:
-      ((lam, V, V^-1) of the even half, the last its null mode; the same of the odd half,
-      which has none), each on the first n/2 cells, in float64.
+      (m, 1/p, e/p), each [n, K] in float64.
     """
-    h = len(widths) // 2
-    t = _neumann_t(widths, spacing)
-    link = t[h - 1, h]
-    even, odd = t[:h, :h].copy(), t[:h, :h].copy()
-    even[h - 1, h - 1] += link
-    odd[h - 1, h - 1] -= link
-    return _eigen_factor(even, widths[:h]), _eigen_factor(odd, widths[:h])
-
-
-def is_mirror_symmetric(widths: np.ndarray, spacing: np.ndarray, rtol: float = 1e-9) -> bool:
-    """Whether an axis has an even number of cells and its cell widths [n] and centre
-    distances (the first n - 1 entries of ``spacing``) read the same backwards."""
     w = np.asarray(widths, np.float64)
-    s = np.asarray(spacing, np.float64)[: len(w) - 1]
-    same = lambda a: bool(np.allclose(a, a[::-1], rtol=rtol, atol=0.0))
-    return len(w) % 2 == 0 and same(w) and same(s)
+    d = np.diag(t)[:, None] + np.asarray(lam, np.float64)[None, :] * w[:, None]
+    e = np.diag(t, 1)
+    m, piv = np.zeros_like(d), d.copy()
+    for i in range(1, len(w)):
+        m[i] = e[i - 1] / piv[i - 1]
+        piv[i] = d[i] - m[i] * e[i - 1]
+    upper = np.zeros_like(d)
+    upper[:-1] = e[:, None] / piv[:-1]
+    return m, 1.0 / piv, upper
 
 
 def make_separable_solver(dx: np.ndarray, dxu: np.ndarray, dy: np.ndarray, dyv: np.ndarray,
-                          dtype=jnp.float32, fold: bool = True
-                          ) -> Callable[[jnp.ndarray], jnp.ndarray]:
+                          dtype=jnp.float32) -> Callable[[jnp.ndarray], jnp.ndarray]:
     """Returns ``solve(rhs) -> phi`` for the finite-volume Neumann Laplacian of a
     tensor-product mesh (cell widths ``dx`` [nx], ``dy`` [ny]; centre distances ``dxu``,
-    ``dyv``), by fast diagonalisation: phi = V_x [(V_x^-1 rhs V_y^-T) / (lam_x + lam_y)] V_y^T.
+    ``dyv``), exactly (to round-off).
 
-    With ``fold`` and a mirror-symmetric y axis (the freestream meshes, centred on the
-    cylinder) the y transforms act on the even and odd halves apart
-    (:func:`folded_factors`): the same solution, with the y products on [nx, ny/2] blocks,
-    a quarter of the work of each. The null mode (constant phi) is dropped, which also
-    removes the part of ``rhs`` that breaks the compatibility condition
-    sum(rhs dx dy) = 0 (round-off).
+    Along y the operator is diagonalised, L_y = V_y diag(lam) V_y^-1, so that the y-modes
+    r = rhs V_y^-T [nx, ny] leave one tridiagonal problem along x per mode k,
+    (L_x + lam_k) c_k = r_k, solved by the Thomas algorithm with factors computed once
+    (:func:`thomas_factors`); then phi = c V_y^T. That is two dense [nx, ny] x [ny, ny]
+    products and one O(nx ny) sweep per solve, where diagonalising x as well (Lynch, Rice
+    & Thomas 1964) adds two [nx, nx] x [nx, ny] products: 2.5 times the work on the
+    default mesh (394 x 258).
+
+    The y null mode (constant in y) leaves a singular Neumann problem along x; it is
+    solved by the eigen-factors of L_x with the constant dropped, which also removes the
+    part of ``rhs`` that breaks the compatibility condition sum(rhs dx dy) = 0.
     """
-    lx, vx, ix = neumann_factor(dx, dxu)
+    tx = _neumann_t(dx, dxu)
+    lx, vx, ix = _eigen_factor(tx, dx)
+    inv_x = 1.0 / np.r_[lx[:-1], 1.0]
+    inv_x[-1] = 0.0  # the constant along x (and y) is dropped
     as_j = lambda a: jnp.asarray(a, dtype)
     hi = jax.lax.Precision.HIGHEST
-    vx, ix = as_j(vx), as_j(ix)
+    lam, vy, iy = neumann_factor(dy, dyv)
+    null = len(lam) - 1
+    vy, iy = as_j(vy), as_j(iy)
+    shifted = lam.copy()
+    shifted[null] = -1.0  # any regular shift: that column is replaced below
+    mult, inv_piv, upper = map(as_j, thomas_factors(tx, dx, shifted))
+    width = as_j(dx)[:, None]
+    vx, ix, inv_x = as_j(vx), as_j(ix), as_j(inv_x)
 
-    def inverse(ly: np.ndarray, null: bool) -> jnp.ndarray:
-        lam = lx[:, None] + ly[None, :]
-        if null:
-            lam[-1, -1] = 1.0
-        inv = 1.0 / lam
-        if null:
-            inv[-1, -1] = 0.0
-        return as_j(inv)
+    def forward(prev, row):
+        b, m = row
+        y = b - m * prev
+        return y, y
 
-    def diagonal_solve(rhs, vy, iy, inv):
-        coef = jnp.matmul(jnp.matmul(ix, rhs, precision=hi), iy.T, precision=hi) * inv
-        return jnp.matmul(jnp.matmul(vx, coef, precision=hi), vy.T, precision=hi)
-
-    if not (fold and is_mirror_symmetric(dy, dyv)):
-        ly, vy, iy = neumann_factor(dy, dyv)
-        inv, vy, iy = inverse(ly, True), as_j(vy), as_j(iy)
-        return lambda rhs: diagonal_solve(rhs, vy, iy, inv)
-
-    (le, ve, ie), (lo, vo, io) = folded_factors(dy, dyv)
-    inv_e, inv_o = inverse(le, True), inverse(lo, False)
-    # The halves' forward factors carry the 1/2 of (top +- mirrored) / 2.
-    ve, vo, ie, io = as_j(ve), as_j(vo), as_j(0.5 * ie), as_j(0.5 * io)
-    half = len(dy) // 2
+    def backward(nxt, row):
+        y, u = row
+        c = y - u * nxt
+        return c, c
 
     def solve(rhs: jnp.ndarray) -> jnp.ndarray:
-        cx = jnp.matmul(ix, rhs, precision=hi)
-        top, mirrored = cx[:, :half], cx[:, half:][:, ::-1]
-        even = jnp.matmul(jnp.matmul(top + mirrored, ie.T, precision=hi) * inv_e, ve.T,
+        modes = jnp.matmul(rhs, iy.T, precision=hi)
+        zero = jnp.zeros_like(modes[0])
+        _, y = jax.lax.scan(forward, zero, (modes * width, mult))
+        _, c = jax.lax.scan(backward, zero, (y * inv_piv, upper), reverse=True)
+        flat = jnp.matmul(vx, inv_x * jnp.matmul(ix, modes[:, null], precision=hi),
                           precision=hi)
-        odd = jnp.matmul(jnp.matmul(top - mirrored, io.T, precision=hi) * inv_o, vo.T,
-                         precision=hi)
-        return jnp.matmul(vx, jnp.concatenate([even + odd, (even - odd)[:, ::-1]], axis=1),
-                          precision=hi)
+        return jnp.matmul(c.at[:, null].set(flat), vy.T, precision=hi)
 
     return solve
