@@ -19,6 +19,19 @@ def best_time(fn, repeats: int) -> float:
     return best
 
 
+def interleaved_best_times(fns: list, repeats: int) -> list[float]:
+    """Shortest wall time in seconds of each of ``fns`` over ``repeats`` rounds, each round
+    calling every function once in turn, so that a machine whose speed drifts (a shared
+    host) weighs on every case alike and ratios between cases stay fair."""
+    best = [float("inf")] * len(fns)
+    for _ in range(repeats):
+        for i, fn in enumerate(fns):
+            t = time.perf_counter()
+            jax.block_until_ready(fn())
+            best[i] = min(best[i], time.perf_counter() - t)
+    return best
+
+
 def finish(rows: list, summary: dict, json_path: str | None, digits: int = 3) -> dict:
     """Prints ``summary`` one figure a line and writes {"rows", "summary"} to ``json_path``."""
     for k, v in summary.items():

@@ -9,7 +9,8 @@ mesh the solver runs on; ``batch8_over_batch1_uniform`` on the uniform one), a m
 T = 200 run at Re = 300 on it (``--quick``: T = 2), and the ``quick`` preset's mesh
 (the family at 26 fine cells/D) beside the first release's ``quick`` mesh (uniform 14
 cells/D, staircase) at batch 1. Compile time is reported apart; timings are the best of
-``--repeats`` runs.
+``--repeats`` rounds, each round timing every case once in turn (a drifting machine speed
+then weighs on every ratio alike).
 
     python benchmarks/cfd_throughput.py [--quick] [--json PATH]
 """
@@ -24,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import jax_cfd.base as jcfd
 import numpy as np
-from _report import best_time, finish
+from _report import finish, interleaved_best_times
 
 from jaxfml import presets
 from jaxfml.cfd import CylinderConfig, initial_state, make_trajectory
@@ -33,8 +34,9 @@ from jaxfml.cfd.solver import jitted_trajectory
 BATCHES = (1, 4, 8)
 
 
-def time_ours(cfg: CylinderConfig, batch: int, intervals: int, repeats: int) -> dict:
-    """Batch 1 is the plain call; larger batches vmap the trajectory over Re."""
+def case_ours(name: str, cfg: CylinderConfig, batch: int, intervals: int) -> dict:
+    """A compiled case of our solver: batch 1 is the plain call; larger batches vmap the
+    trajectory over Re."""
     state = initial_state(cfg, perturb=0.3)
     controls = jnp.zeros((intervals,), jnp.float32)
     re = jnp.float32(300.0)
@@ -44,31 +46,30 @@ def time_ours(cfg: CylinderConfig, batch: int, intervals: int, repeats: int) -> 
         state = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), state)
         controls = jnp.zeros((batch, intervals), jnp.float32)
         re = jnp.linspace(cfg.re_min, min(500.0, cfg.re_max), batch).astype(jnp.float32)
-    t = time.perf_counter()
-    jax.block_until_ready(traj(state, controls, re))
-    compile_s = time.perf_counter() - t
-    wall = best_time(lambda: traj(state, controls, re), repeats)
     steps = intervals * cfg.substeps
-    return _row(f"jaxfml IB, batch {batch}", cfg.shape, batch, steps, wall, compile_s,
-                steps * cfg.dt)
+    return _compiled(name, lambda: traj(state, controls, re), cfg.shape, batch, steps,
+                     steps * cfg.dt)
 
 
-def time_stock(cfg: CylinderConfig, steps: int, repeats: int) -> dict:
+def case_stock(cfg: CylinderConfig, steps: int) -> dict:
     grid = jcfd.grids.Grid(cfg.shape, domain=(cfg.x_range, cfg.y_range))
     bc = jcfd.boundaries.periodic_boundary_conditions(2)
-    x, y = grid.mesh()
     u0 = jcfd.grids.GridVariable(grid.eval_on_mesh(lambda x, y: 1 + 0.1 * jnp.sin(y), (1, .5)),
                                  bc)
     v0 = jcfd.grids.GridVariable(grid.eval_on_mesh(lambda x, y: 0.1 * jnp.sin(x), (.5, 1)), bc)
     step = jcfd.equations.semi_implicit_navier_stokes(density=1.0, viscosity=1 / 300,
                                                        dt=cfg.dt, grid=grid)
     run = jax.jit(jcfd.funcutils.repeated(step, steps))
+    return _compiled("jax-cfd stock periodic (van Leer, FFT)", lambda: run((u0, v0)),
+                     cfg.shape, 1, steps, steps * cfg.dt)
+
+
+def _compiled(name, fn, shape, batch, steps, sim_time) -> dict:
+    """Runs ``fn`` once (compile time) and keeps it for the timed rounds."""
     t = time.perf_counter()
-    jax.block_until_ready(run((u0, v0)))
-    compile_s = time.perf_counter() - t
-    wall = best_time(lambda: run((u0, v0)), repeats)
-    return _row("jax-cfd stock periodic (van Leer, FFT)", cfg.shape, 1, steps, wall, compile_s,
-                steps * cfg.dt)
+    jax.block_until_ready(fn())
+    return {"name": name, "fn": fn, "shape": shape, "batch": batch, "steps": steps,
+            "sim_time": sim_time, "compile_s": time.perf_counter() - t}
 
 
 def time_t200(cfg: CylinderConfig, t_end: float) -> dict:
@@ -85,12 +86,14 @@ def time_t200(cfg: CylinderConfig, t_end: float) -> dict:
     return {"t_end": t_end, "wall_s": wall, "intervals": n}
 
 
-def _row(name, shape, batch, steps, wall, compile_s, sim_time) -> dict:
-    cells = shape[0] * shape[1]
-    return {"name": name, "grid": f"{shape[0]}x{shape[1]}", "batch": batch,
-            "ms_per_step": 1e3 * wall / steps,
+def _row(case: dict, wall: float) -> dict:
+    cells = case["shape"][0] * case["shape"][1]
+    batch, steps = case["batch"], case["steps"]
+    return {"name": case["name"], "grid": f"{case['shape'][0]}x{case['shape'][1]}",
+            "batch": batch, "ms_per_step": 1e3 * wall / steps,
             "mcell_steps_per_s": cells * batch * steps / wall / 1e6,
-            "sim_time_per_wall_s": batch * sim_time / wall, "compile_s": compile_s}
+            "sim_time_per_wall_s": batch * case["sim_time"] / wall,
+            "compile_s": case["compile_s"]}
 
 
 def main(argv=None) -> dict:
@@ -101,22 +104,21 @@ def main(argv=None) -> dict:
     args = ap.parse_args(argv)
     cfg = CylinderConfig(cells_per_d=10, re_max=250.0) if args.quick else CylinderConfig()
     intervals = 2 if args.quick else 10
-    rows = [time_stock(cfg, intervals * cfg.substeps, args.repeats)]
-    rows += [time_ours(cfg, b, intervals, args.repeats) for b in BATCHES]
-    stock, ours = rows[0], {r["batch"]: r for r in rows[1:]}
     default = presets.DEFAULT_GRID
-    rows.append(time_ours(default, 1, intervals, args.repeats))
-    rows[-1]["name"] = f"jaxfml IB, stretched {default.cells_per_d} cells/D"
-    rows.append(time_ours(default, 8, intervals, args.repeats))
-    rows[-1]["name"] = f"jaxfml IB, stretched {default.cells_per_d} cells/D, batch 8"
-    default_batch = {r["batch"]: r for r in rows[-2:]}
     first = CylinderConfig(cells_per_d=14, re_max=500.0, ib="mask")
-    rows.append(time_ours(first, 1, intervals, args.repeats))
-    rows[-1]["name"] = "jaxfml IB, first release's quick (14, mask)"
-    first_rate = rows[-1]["sim_time_per_wall_s"]
     quick = presets.cfd_config("quick")
-    rows.append(time_ours(quick, 1, intervals, args.repeats))
-    rows[-1]["name"] = f"jaxfml IB, quick preset ({quick.cells_per_d} cells/D)"
+    cases = [case_stock(cfg, intervals * cfg.substeps)]
+    cases += [case_ours(f"jaxfml IB, batch {b}", cfg, b, intervals) for b in BATCHES]
+    cases += [case_ours(f"jaxfml IB, stretched {default.cells_per_d} cells/D{tail}", default,
+                        b, intervals) for b, tail in ((1, ""), (8, ", batch 8"))]
+    cases.append(case_ours("jaxfml IB, first release's quick (14, mask)", first, 1, intervals))
+    cases.append(case_ours(f"jaxfml IB, quick preset ({quick.cells_per_d} cells/D)", quick, 1,
+                           intervals))
+    walls = interleaved_best_times([c["fn"] for c in cases], args.repeats)
+    rows = [_row(c, w) for c, w in zip(cases, walls, strict=True)]
+    stock, ours = rows[0], {r["batch"]: r for r in rows[1:1 + len(BATCHES)]}
+    default_batch = {r["batch"]: r for r in rows[1 + len(BATCHES):3 + len(BATCHES)]}
+    first_rate = rows[-2]["sim_time_per_wall_s"]
     t_end = 2.0 if args.quick else 200.0
     measured = time_t200(default, t_end)
     summary = {
