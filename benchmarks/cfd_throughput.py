@@ -6,11 +6,11 @@ the stock ``semi_implicit_navier_stokes`` (van Leer convection, FFT pressure, pe
 the same grid; then the default stretched mesh (:data:`jaxfml.presets.DEFAULT_GRID`) at
 batch 1 and 8 (``batch8_over_batch1``: the cost of a batch of 8 over a single run on the
 mesh the solver runs on; ``batch8_over_batch1_uniform`` on the uniform one), a measured
-T = 200 run at Re = 300 on it (``--quick``: T = 2), and the ``quick`` preset's mesh
-(the family at 26 fine cells/D) beside the first release's ``quick`` mesh (uniform 14
-cells/D, staircase) at batch 1. Compile time is reported apart; timings are the best of
-``--repeats`` rounds, each round timing every case once in turn (a drifting machine speed
-then weighs on every ratio alike).
+T = 200 at Re = 300 on it (the shorter of two runs; ``--quick``: one of T = 2), and the
+``quick`` preset's mesh (the family at 26 fine cells/D) beside the first release's
+``quick`` mesh (uniform 14 cells/D, staircase) at batch 1. Compile time is reported
+apart; timings are the best of ``--repeats`` rounds, each round timing every case once in
+turn (a drifting machine speed then weighs on every ratio alike).
 
     python benchmarks/cfd_throughput.py [--quick] [--json PATH]
 """
@@ -29,7 +29,6 @@ from _report import finish, interleaved_best_times
 
 from jaxfml import presets
 from jaxfml.cfd import CylinderConfig, initial_state, make_trajectory
-from jaxfml.cfd.solver import jitted_trajectory
 
 BATCHES = (1, 4, 8)
 
@@ -72,18 +71,21 @@ def _compiled(name, fn, shape, batch, steps, sim_time) -> dict:
             "sim_time": sim_time, "compile_s": time.perf_counter() - t}
 
 
-def time_t200(cfg: CylinderConfig, t_end: float) -> dict:
-    """One measured run of ``t_end`` at Re = 300 from a sudden start (compile excluded)."""
-    traj = jitted_trajectory(cfg)
+def time_t200(cfg: CylinderConfig, t_end: float, repeats: int) -> dict:
+    """The shortest of ``repeats`` runs of ``t_end`` at Re = 300 from a sudden start, each
+    timed whole (compiled beforehand for that length)."""
     state = initial_state(cfg, perturb=0.3)
-    jax.block_until_ready(traj(state, jnp.zeros(1), 300.0))
     n = int(round(t_end / 0.1))
-    t = time.perf_counter()
-    _, samples = jax.block_until_ready(traj(state, jnp.zeros(n), 300.0))
-    wall = time.perf_counter() - t
-    if not bool(np.all(np.asarray(samples.finite))):
-        raise FloatingPointError("the timed run diverged")
-    return {"t_end": t_end, "wall_s": wall, "intervals": n}
+    controls, re = jnp.zeros(n, jnp.float32), jnp.float32(300.0)
+    traj = jax.jit(make_trajectory(cfg)).lower(state, controls, re).compile()
+    walls = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        _, samples = jax.block_until_ready(traj(state, controls, re))
+        walls.append(time.perf_counter() - t)
+        if not bool(np.all(np.asarray(samples.finite))):
+            raise FloatingPointError("the timed run diverged")
+    return {"t_end": t_end, "wall_s": min(walls), "walls_s": walls, "intervals": n}
 
 
 def _row(case: dict, wall: float) -> dict:
@@ -120,11 +122,13 @@ def main(argv=None) -> dict:
     default_batch = {r["batch"]: r for r in rows[1 + len(BATCHES):3 + len(BATCHES)]}
     first_rate = rows[-2]["sim_time_per_wall_s"]
     t_end = 2.0 if args.quick else 200.0
-    measured = time_t200(default, t_end)
+    measured = time_t200(default, t_end, 1 if args.quick else 2)
     summary = {
         "ratio_vs_jaxcfd": ours[1]["mcell_steps_per_s"] / stock["mcell_steps_per_s"],
         "t200_re300_default_seconds": measured["wall_s"] * 200.0 / t_end,
-        "t200_re300_default_method": ("measured: one T = 200 run" if t_end == 200.0 else
+        "t200_re300_default_method": ("measured: the shorter of two T = 200 runs ("
+                                      + ", ".join(f"{w:.0f}" for w in measured["walls_s"])
+                                      + " s)" if t_end == 200.0 else
                                       f"--quick: a measured T = {t_end:g} run x {200 / t_end:g}"),
         "cells_default": int(np.prod(default.shape)),
         "default_grid": f"{default.shape[0]}x{default.shape[1]}, {default.cells_per_d} cells/D "
