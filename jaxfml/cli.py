@@ -375,8 +375,9 @@ DEFAULT_CONTROLLERS = {"fml1": "constant,lift_p,lift_pd,ppo,mpc",
                        "fml2": "constant,lift_p,lift_pd,ppo,mpc"}
 """Closed-loop runs of ``jaxfml control`` (the uncontrolled baseline always runs)."""
 REPRODUCE_CONTROLLERS = "constant,lift_p,lift_pd,ppo,ppo_residual,mpc"
-"""Closed-loop runs of ``jaxfml reproduce``: the defaults and the residual PPO policy it
-trains on each refined model."""
+"""Closed-loop runs of ``jaxfml reproduce`` for a model of :data:`jaxfml.presets.
+RESIDUAL_MODELS`: the defaults and the residual PPO policy it trains on the refined model
+(the others run :data:`DEFAULT_CONTROLLERS`)."""
 SURROGATE_HISTORY = 200
 """Samples of each Re's developed history the surrogate predictions start from."""
 
@@ -742,18 +743,21 @@ def _reproduce(args) -> None:
                                    str(root / "data" / m), "--fml-dir", fml, "--ppo-dir",
                                    str(ppo), "--out", str(refined)])
         final = json.loads((refined / "final.json").read_text())
-        residual = root / "ppo_residual" / m
-        if not policy_matches(residual, final["fml_dir"], presets.RESIDUAL_SCALE):
-            timing.run(f"train-ppo {m} residual", [
-                "train-ppo", *common, "--model", m, "--fml-dir", final["fml_dir"], "--ppo",
-                f"residual={presets.RESIDUAL_SCALE}", "--out", str(residual)])
+        controllers = ["--controllers", DEFAULT_CONTROLLERS[m]]
+        if m in presets.RESIDUAL_MODELS:
+            residual = root / "ppo_residual" / m
+            if not policy_matches(residual, final["fml_dir"], presets.RESIDUAL_SCALE):
+                timing.run(f"train-ppo {m} residual", [
+                    "train-ppo", *common, "--model", m, "--fml-dir", final["fml_dir"],
+                    "--ppo", f"residual={presets.RESIDUAL_SCALE}", "--out", str(residual)])
+            controllers = ["--ppo-residual-dir", str(residual), "--controllers",
+                           REPRODUCE_CONTROLLERS]
         timing.run(f"control {kind}", ["control", *common, "--model", m, "--fml-dir",
                                        final["fml_dir"], "--ppo-dir", final["ppo_dir"],
-                                       "--ppo-residual-dir", str(residual),
-                                       "--controllers", REPRODUCE_CONTROLLERS,
-                                       "--out", str(root / "control" / kind), "--phases",
-                                       ",".join(f"{t:g}" for t in
-                                                presets.closed_loop_phases(args.preset, m))])
+                                       *controllers, "--out", str(root / "control" / kind),
+                                       "--phases", ",".join(
+                                           f"{t:g}" for t in
+                                           presets.closed_loop_phases(args.preset, m))])
     print(f"reproduced preset {args.preset!r} in {root} ({timing.total_s / 60:.1f} minutes "
           f"in this call; per stage in {timing.path})")
 

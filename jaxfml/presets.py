@@ -270,8 +270,15 @@ def ppo_config(preset: str):
 
 
 RESIDUAL_SCALE = 0.5
-"""rho of the residual PPO policy the pipeline trains on each refined model: the learnt
+"""rho of the residual PPO policy the pipeline trains on a refined model: the learnt
 correction moves the PD lift law's action by at most 0.5 (docs/design.md section 12)."""
+
+RESIDUAL_MODELS = ("fml1",)
+"""The models whose refined surrogate ``jaxfml reproduce`` trains a residual PPO policy on
+(and ``jaxfml ship`` ships): FML-1's, for Type-I. On FML-2 the residual policy lost to the
+best baseline at five of the six Type-II Re and cost about ten minutes of the pipeline's
+two hours (README, "Type-II"); ``jaxfml train-ppo --model fml2 --ppo residual=0.5``
+still trains one."""
 
 
 def mpc_config(preset: str):

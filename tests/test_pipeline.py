@@ -144,8 +144,8 @@ def test_reproduce_runs_type1_and_type2_and_resumes(tiny_run, capsys):
     assert set(type1["surrogate_reduction_pct"]) == {"zero", *type1["runs"]} - {"baseline"}
     type2 = json.loads((tiny_run / "control" / "type2" / "summary.json").read_text())
     assert set(type2) == {"110", "140"} and all(
-        set(r) == {"baseline", "constant", "lift_p", "lift_pd", "ppo", "ppo_residual", "mpc",
-                   "margins"} for r in type2.values())
+        set(r) == {"baseline", "constant", "lift_p", "lift_pd", "ppo", "mpc", "margins"}
+        for r in type2.values())
     m = type2["110"]["margins"]
     red = {n: type2["110"][n]["drag_reduction_pct"] for n in ("constant", "lift_p", "lift_pd")}
     assert m["baseline_best_pct"] == pytest.approx(max(red.values()))
@@ -167,8 +167,11 @@ def test_reproduce_runs_type1_and_type2_and_resumes(tiny_run, capsys):
     calls = json.loads((tiny_run / "timing.json").read_text())["calls"]
     assert len(calls) == 2 and set(calls[0]["stages"]) >= set(calls[1]["stages"]) >= {
         "generate fml1", "train-fml fml2", "refine fml2", "control type2"}
-    assert {"train-ppo fml1", "validate-fml fml2", "train-ppo fml2 residual"} <= set(
+    assert {"train-ppo fml1", "validate-fml fml2", "train-ppo fml1 residual"} <= set(
         calls[0]["stages"])
+    # Only the models of presets.RESIDUAL_MODELS get a residual policy.
+    assert "train-ppo fml2 residual" not in calls[0]["stages"]
+    assert not (tiny_run / "ppo_residual" / "fml2").exists()
     # The residual policy corrects the lift_pd law its refined surrogate's sweep picked.
     rinfo = json.loads((tiny_run / "ppo_residual" / "fml1" / "policy.json").read_text())
     final = json.loads((tiny_run / "refine" / "fml1" / "final.json").read_text())
