@@ -66,6 +66,14 @@ def test_separable_solve_residual_on_stretched_mesh():
     assert np.max(np.abs(res)) < 1e-3 * np.max(np.abs(rhs))
 
 
+def test_separable_solver_refuses_an_unknown_method():
+    from jaxfml.cfd.poisson import make_separable_solver
+
+    h = np.full(4, 0.5)
+    with pytest.raises(ValueError, match="method must be one of"):
+        make_separable_solver(h, h, h, h, method="multigrid")
+
+
 def test_separable_solver_equals_dct_on_uniform_mesh():
     from jaxfml.cfd.poisson import make_separable_solver
 
@@ -78,9 +86,11 @@ def test_separable_solver_equals_dct_on_uniform_mesh():
     np.testing.assert_allclose(np.asarray(fd), np.asarray(dct), atol=2e-5)
 
 
-def test_separable_solve_equals_a_dense_solve():
-    """On a mesh stretched unevenly on both axes, the partial diagonalisation (y modes,
-    Thomas sweeps along x) gives the dense least-squares solution, up to the constant."""
+@pytest.mark.parametrize("method", ["sweep", "dense"])
+def test_separable_solve_equals_a_dense_solve(method):
+    """On a mesh stretched unevenly on both axes, both separable solves (y modes with
+    Thomas sweeps along x, or both axes diagonalised) give the dense least-squares
+    solution, up to the constant."""
     from jaxfml.cfd.mesh import Mesh, axis_edges
     from jaxfml.cfd.poisson import make_separable_solver
 
@@ -94,7 +104,7 @@ def test_separable_solve_equals_a_dense_solve():
     area = m.dx[:, None] * m.dy[None, :]
     rhs -= (rhs * area).sum() / area.sum()
     dense = np.linalg.lstsq(lap, rhs.ravel(), rcond=None)[0].reshape(nx, ny)
-    phi = np.asarray(make_separable_solver(m.dx, m.dxu, m.dy, m.dyv)(
+    phi = np.asarray(make_separable_solver(m.dx, m.dxu, m.dy, m.dyv, method=method)(
         jnp.asarray(rhs, jnp.float32)), np.float64)
     weighted_mean = lambda f: (f * area).sum() / area.sum()
     assert abs(weighted_mean(phi)) < 1e-5 * np.abs(phi).max()

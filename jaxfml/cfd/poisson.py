@@ -11,7 +11,7 @@ On a stretched mesh the finite-volume Laplacian is still separable, L = L_x (+) 
 each 1-D factor is similar to a symmetric matrix. :func:`make_separable_solver` solves it
 exactly by partial diagonalisation (after Lynch, Rice & Thomas, Numer. Math. 6, 1964):
 an eigendecomposition along y computed once, then one tridiagonal solve along x per
-y-mode.
+y-mode (on a CPU; fast diagonalisation of both axes on an accelerator).
 """
 
 from __future__ import annotations
@@ -161,8 +161,12 @@ def thomas_factors(t: np.ndarray, widths: np.ndarray, lam: np.ndarray):
     return m, 1.0 / piv, upper
 
 
+SEPARABLE_METHODS = ("auto", "sweep", "dense")
+
+
 def make_separable_solver(dx: np.ndarray, dxu: np.ndarray, dy: np.ndarray, dyv: np.ndarray,
-                          dtype=jnp.float32) -> Callable[[jnp.ndarray], jnp.ndarray]:
+                          dtype=jnp.float32, method: str = "auto"
+                          ) -> Callable[[jnp.ndarray], jnp.ndarray]:
     """Returns ``solve(rhs) -> phi`` for the finite-volume Neumann Laplacian of a
     tensor-product mesh (cell widths ``dx`` [nx], ``dy`` [ny]; centre distances ``dxu``,
     ``dyv``), exactly (to round-off).
@@ -173,12 +177,22 @@ def make_separable_solver(dx: np.ndarray, dxu: np.ndarray, dy: np.ndarray, dyv: 
     (:func:`thomas_factors`); then phi = c V_y^T. That is two dense [nx, ny] x [ny, ny]
     products and one O(nx ny) sweep per solve, where diagonalising x as well (Lynch, Rice
     & Thomas 1964) adds two [nx, nx] x [nx, ny] products: 2.5 times the work on the
-    default mesh (394 x 258).
+    default mesh (394 x 258). The sweep is ``method="sweep"``, what ``"auto"`` picks on a
+    CPU; ``"dense"`` diagonalises both axes, what ``"auto"`` picks on an accelerator, where
+    2 nx sequential steps of a sweep would each cost a kernel launch and dense products
+    are nearly free.
 
     The y null mode (constant in y) leaves a singular Neumann problem along x; it is
     solved by the eigen-factors of L_x with the constant dropped, which also removes the
     part of ``rhs`` that breaks the compatibility condition sum(rhs dx dy) = 0.
+
+    Raises:
+      ValueError: an unknown ``method``.
     """
+    if method not in SEPARABLE_METHODS:
+        raise ValueError(f"method must be one of {SEPARABLE_METHODS}, not {method!r}")
+    if method == "auto":
+        method = "sweep" if jax.default_backend() == "cpu" else "dense"
     tx = _neumann_t(dx, dxu)
     lx, vx, ix = _eigen_factor(tx, dx)
     inv_x = 1.0 / np.r_[lx[:-1], 1.0]
@@ -187,6 +201,18 @@ def make_separable_solver(dx: np.ndarray, dxu: np.ndarray, dy: np.ndarray, dyv: 
     hi = jax.lax.Precision.HIGHEST
     lam, vy, iy = neumann_factor(dy, dyv)
     null = len(lam) - 1
+    if method == "dense":
+        both = lx[:, None] + lam[None, :]
+        both[-1, -1] = 1.0
+        inv = 1.0 / both
+        inv[-1, -1] = 0.0  # the constant is dropped
+        vx, ix, vy, iy, inv = map(as_j, (vx, ix, vy, iy, inv))
+
+        def dense(rhs: jnp.ndarray) -> jnp.ndarray:
+            coef = jnp.matmul(jnp.matmul(ix, rhs, precision=hi), iy.T, precision=hi) * inv
+            return jnp.matmul(jnp.matmul(vx, coef, precision=hi), vy.T, precision=hi)
+
+        return dense
     vy, iy = as_j(vy), as_j(iy)
     shifted = lam.copy()
     shifted[null] = -1.0  # any regular shift: that column is replaced below
