@@ -375,9 +375,9 @@ DEFAULT_CONTROLLERS = {"fml1": "constant,lift_p,lift_pd,ppo,mpc",
                        "fml2": "constant,lift_p,lift_pd,ppo,mpc"}
 """Closed-loop runs of ``jaxfml control`` (the uncontrolled baseline always runs)."""
 REPRODUCE_CONTROLLERS = "constant,lift_p,lift_pd,ppo,ppo_residual,mpc"
-"""Closed-loop runs of ``jaxfml reproduce`` for a model of :data:`jaxfml.presets.
-RESIDUAL_MODELS`: the defaults and the residual PPO policy it trains on the refined model
-(the others run :data:`DEFAULT_CONTROLLERS`)."""
+"""Closed-loop runs of ``jaxfml reproduce`` for a model of
+:data:`jaxfml.presets.RESIDUAL_MODELS`: the defaults and the residual PPO policy it trains
+on the refined model (the others run :data:`DEFAULT_CONTROLLERS`)."""
 SURROGATE_HISTORY = 200
 """Samples of each Re's developed history the surrogate predictions start from."""
 

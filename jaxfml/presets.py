@@ -275,10 +275,10 @@ correction moves the PD lift law's action by at most 0.5 (docs/design.md section
 
 RESIDUAL_MODELS = ("fml1",)
 """The models whose refined surrogate ``jaxfml reproduce`` trains a residual PPO policy on
-(and ``jaxfml ship`` ships): FML-1's, for Type-I. On FML-2 the residual policy lost to the
-best baseline at five of the six Type-II Re and cost about ten minutes of the pipeline's
-two hours (README, "Type-II"); ``jaxfml train-ppo --model fml2 --ppo residual=0.5``
-still trains one."""
+(and ``jaxfml ship`` ships): FML-1's, for Type-I. On FML-2 the residual policy stayed
+behind the better baseline at all six Type-II Re (within 0.3 points only at Re 400) and
+cost about 9 minutes of the pipeline's two hours (README, "Type-II");
+``jaxfml train-ppo --model fml2 --ppo residual=0.5`` still trains one."""
 
 
 def mpc_config(preset: str):

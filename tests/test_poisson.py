@@ -66,6 +66,20 @@ def test_separable_solve_residual_on_stretched_mesh():
     assert np.max(np.abs(res)) < 1e-3 * np.max(np.abs(rhs))
 
 
+def test_separable_solver_auto_sweeps_on_a_cpu():
+    """``auto`` picks the Thomas sweeps (a scan) on the CPU backend, ``dense`` has none."""
+    import jax
+
+    from jaxfml.cfd.poisson import make_separable_solver
+
+    assert jax.default_backend() == "cpu"
+    h = np.linspace(0.5, 1.0, 6)
+    rhs = jnp.zeros((6, 6), jnp.float32)
+    for method, scans in (("auto", True), ("sweep", True), ("dense", False)):
+        jaxpr = str(jax.make_jaxpr(make_separable_solver(h, h, h, h, method=method))(rhs))
+        assert ("scan" in jaxpr) == scans, method
+
+
 def test_separable_solver_refuses_an_unknown_method():
     from jaxfml.cfd.poisson import make_separable_solver
 

@@ -76,8 +76,9 @@ def test_ship_refuses_other_presets_and_unfinished_runs_and_keeps_the_old(tiny_r
 
     other = tmp_path / "other_residual"
     shutil.copytree(tiny_run, other, ignore=shutil.ignore_patterns("cache"))
-    shutil.rmtree(other / "ppo_residual" / "fml1")
-    shutil.copytree(tiny_run / "ppo" / "fml2", other / "ppo_residual" / "fml1")
+    policy = other / "ppo_residual" / "fml1" / "policy.json"
+    info = json.loads(policy.read_text())
+    policy.write_text(json.dumps({**info, "fml_digest": "0" * len(info["fml_digest"])}))
     with pytest.raises(ConfigError, match="no residual policy"):
         ship(other, dest, "tiny")
     assert (dest / "manifest.json").read_text() == before

@@ -295,7 +295,8 @@ def make_ops(cfg: CylinderConfig) -> Ops:
 
 def make_pressure_solver(cfg: CylinderConfig) -> Callable:
     """``solve(rhs) -> phi`` for the discrete Neumann Laplacian div(grad(phi)) = rhs of
-    ``cfg``'s mesh: the DCT on a uniform mesh, fast diagonalisation on a stretched one."""
+    ``cfg``'s mesh: the DCT on a uniform mesh, the separable solve of
+    :func:`jaxfml.cfd.poisson.make_separable_solver` on a stretched one."""
     m = cfg.mesh()
     if cfg.uniform:
         return make_neumann_solver(m.shape, (cfg.h, cfg.h))
