@@ -718,6 +718,7 @@ def _reproduce(args) -> None:
         "train": presets.train_config(args.preset, "fml1").to_dict(),
         "ppo": presets.ppo_config(args.preset).to_dict(),
         "ppo_residual_scale": presets.RESIDUAL_SCALE,
+        "ppo_residual_models": list(presets.RESIDUAL_MODELS),
         "refine": presets.refine_config(args.preset).to_dict(),
         "mpc": presets.mpc_config(args.preset).to_dict(),
         "type1_re": presets.type1_reynolds(args.preset),

@@ -157,6 +157,7 @@ def test_reproduce_runs_type1_and_type2_and_resumes(tiny_run, capsys):
     assert (tiny_run / "control" / "type2" / "type2.png").stat().st_size > 10_000
     config = json.loads((tiny_run / "config.json").read_text())
     assert config["type2_re"] == [110.0, 140.0]
+    assert config["ppo_residual_models"] == ["fml1"]
     runs = sorted((tiny_run / "control").glob("*/re*/*.npz"))
     stamps = [p.stat().st_mtime_ns for p in runs]
     main(["reproduce", "--preset", "tiny", "--out", str(tiny_run), "--cache",
