@@ -194,31 +194,47 @@ def make_separable_solver(dx: np.ndarray, dxu: np.ndarray, dy: np.ndarray, dyv: 
     if method == "auto":
         method = "sweep" if jax.default_backend() == "cpu" else "dense"
     tx = _neumann_t(dx, dxu)
-    lx, vx, ix = _eigen_factor(tx, dx)
-    inv_x = 1.0 / np.r_[lx[:-1], 1.0]
-    inv_x[-1] = 0.0  # the constant along x (and y) is dropped
-    as_j = lambda a: jnp.asarray(a, dtype)
-    hi = jax.lax.Precision.HIGHEST
-    lam, vy, iy = neumann_factor(dy, dyv)
-    null = len(lam) - 1
-    if method == "dense":
-        both = lx[:, None] + lam[None, :]
-        both[-1, -1] = 1.0
-        inv = 1.0 / both
-        inv[-1, -1] = 0.0  # the constant is dropped
-        vx, ix, vy, iy, inv = map(as_j, (vx, ix, vy, iy, inv))
+    build = _dense_solver if method == "dense" else _sweep_solver
+    return build(tx, dx, _eigen_factor(tx, dx), neumann_factor(dy, dyv), dtype)
 
-        def dense(rhs: jnp.ndarray) -> jnp.ndarray:
-            coef = jnp.matmul(jnp.matmul(ix, rhs, precision=hi), iy.T, precision=hi) * inv
-            return jnp.matmul(jnp.matmul(vx, coef, precision=hi), vy.T, precision=hi)
 
-        return dense
-    vy, iy = as_j(vy), as_j(iy)
-    shifted = lam.copy()
+def _inverse_but_null(lam: np.ndarray) -> np.ndarray:
+    """1 / lam elementwise, with the last entry (the constant null mode, ~0) dropped to 0."""
+    lam = np.array(lam, np.float64)
+    lam.reshape(-1)[-1] = 1.0
+    inv = 1.0 / lam
+    inv.reshape(-1)[-1] = 0.0
+    return inv
+
+
+_HI = jax.lax.Precision.HIGHEST
+
+
+def _dense_solver(tx, dx, x_factor, y_factor, dtype) -> Callable:
+    """Fast diagonalisation of both axes:
+    phi = V_x [(V_x^-1 rhs V_y^-T) / (lam_x + lam_y)] V_y^T."""
+    (lx, vx, ix), (ly, vy, iy) = x_factor, y_factor
+    inv = _inverse_but_null(lx[:, None] + ly[None, :])
+    vx, ix, vy, iy, inv = (jnp.asarray(a, dtype) for a in (vx, ix, vy, iy, inv))
+
+    def solve(rhs: jnp.ndarray) -> jnp.ndarray:
+        coef = jnp.matmul(jnp.matmul(ix, rhs, precision=_HI), iy.T, precision=_HI) * inv
+        return jnp.matmul(jnp.matmul(vx, coef, precision=_HI), vy.T, precision=_HI)
+
+    return solve
+
+
+def _sweep_solver(tx, dx, x_factor, y_factor, dtype) -> Callable:
+    """y-modes, then one Thomas sweep along x per mode; the y null mode (the last) by the
+    x eigen-factors with the constant dropped."""
+    (lx, vx, ix), (ly, vy, iy) = x_factor, y_factor
+    null = len(ly) - 1
+    shifted = ly.copy()
     shifted[null] = -1.0  # any regular shift: that column is replaced below
+    as_j = lambda a: jnp.asarray(a, dtype)
     mult, inv_piv, upper = map(as_j, thomas_factors(tx, dx, shifted))
     width = as_j(dx)[:, None]
-    vx, ix, inv_x = as_j(vx), as_j(ix), as_j(inv_x)
+    vx, ix, vy, iy, inv_x = map(as_j, (vx, ix, vy, iy, _inverse_but_null(lx)))
 
     def forward(prev, row):
         b, m = row
@@ -231,12 +247,12 @@ def make_separable_solver(dx: np.ndarray, dxu: np.ndarray, dy: np.ndarray, dyv: 
         return c, c
 
     def solve(rhs: jnp.ndarray) -> jnp.ndarray:
-        modes = jnp.matmul(rhs, iy.T, precision=hi)
+        modes = jnp.matmul(rhs, iy.T, precision=_HI)
         zero = jnp.zeros_like(modes[0])
         _, y = jax.lax.scan(forward, zero, (modes * width, mult))
         _, c = jax.lax.scan(backward, zero, (y * inv_piv, upper), reverse=True)
-        flat = jnp.matmul(vx, inv_x * jnp.matmul(ix, modes[:, null], precision=hi),
-                          precision=hi)
-        return jnp.matmul(c.at[:, null].set(flat), vy.T, precision=hi)
+        flat = jnp.matmul(vx, inv_x * jnp.matmul(ix, modes[:, null], precision=_HI),
+                          precision=_HI)
+        return jnp.matmul(c.at[:, null].set(flat), vy.T, precision=_HI)
 
     return solve
