@@ -109,22 +109,25 @@ def main(argv=None) -> dict:
     default = presets.DEFAULT_GRID
     first = CylinderConfig(cells_per_d=14, re_max=500.0, ib="mask")
     quick = presets.cfd_config("quick")
-    cases = [case_stock(cfg, intervals * cfg.substeps)]
-    cases += [case_ours(f"jaxfml IB, batch {b}", cfg, b, intervals) for b in BATCHES]
-    cases += [case_ours(f"jaxfml IB, stretched {default.cells_per_d} cells/D{tail}", default,
-                        b, intervals) for b, tail in ((1, ""), (8, ", batch 8"))]
-    cases.append(case_ours("jaxfml IB, first release's quick (14, mask)", first, 1, intervals))
-    cases.append(case_ours(f"jaxfml IB, quick preset ({quick.cells_per_d} cells/D)", quick, 1,
-                           intervals))
-    walls = interleaved_best_times([c["fn"] for c in cases], args.repeats)
-    rows = [_row(c, w) for c, w in zip(cases, walls, strict=True)]
-    stock, ours = rows[0], {r["batch"]: r for r in rows[1:1 + len(BATCHES)]}
-    default_batch = {r["batch"]: r for r in rows[1 + len(BATCHES):3 + len(BATCHES)]}
-    first_rate = rows[-2]["sim_time_per_wall_s"]
+    cases = {"stock": case_stock(cfg, intervals * cfg.substeps)}
+    cases.update({("uniform", b): case_ours(f"jaxfml IB, batch {b}", cfg, b, intervals)
+                  for b in BATCHES})
+    cases.update({("default", b): case_ours(
+        f"jaxfml IB, stretched {default.cells_per_d} cells/D{tail}", default, b, intervals)
+        for b, tail in ((1, ""), (8, ", batch 8"))})
+    cases["first"] = case_ours("jaxfml IB, first release's quick (14, mask)", first, 1,
+                               intervals)
+    cases["quick"] = case_ours(f"jaxfml IB, quick preset ({quick.cells_per_d} cells/D)", quick,
+                               1, intervals)
+    walls = interleaved_best_times([c["fn"] for c in cases.values()], args.repeats)
+    row = {k: _row(c, w) for (k, c), w in zip(cases.items(), walls, strict=True)}
+    rows = list(row.values())
+    per_step = lambda key: row[key]["ms_per_step"]
     t_end = 2.0 if args.quick else 200.0
     measured = time_t200(default, t_end, 1 if args.quick else 2)
     summary = {
-        "ratio_vs_jaxcfd": ours[1]["mcell_steps_per_s"] / stock["mcell_steps_per_s"],
+        "ratio_vs_jaxcfd": (row["uniform", 1]["mcell_steps_per_s"]
+                            / row["stock"]["mcell_steps_per_s"]),
         "t200_re300_default_seconds": measured["wall_s"] * 200.0 / t_end,
         "t200_re300_default_method": ("measured: the shorter of two T = 200 runs ("
                                       + ", ".join(f"{w:.0f}" for w in measured["walls_s"])
@@ -133,10 +136,11 @@ def main(argv=None) -> dict:
         "cells_default": int(np.prod(default.shape)),
         "default_grid": f"{default.shape[0]}x{default.shape[1]}, {default.cells_per_d} cells/D "
                         f"fine, stretch {default.stretch}, dt {default.dt:.4g}",
-        "batch8_over_batch1": default_batch[8]["ms_per_step"] / default_batch[1]["ms_per_step"],
-        "batch8_over_batch1_uniform": ours[8]["ms_per_step"] / ours[1]["ms_per_step"],
-        "quick_sim_time_per_wall_s": rows[-1]["sim_time_per_wall_s"],
-        "quick_over_first_release_speed": rows[-1]["sim_time_per_wall_s"] / first_rate,
+        "batch8_over_batch1": per_step(("default", 8)) / per_step(("default", 1)),
+        "batch8_over_batch1_uniform": per_step(("uniform", 8)) / per_step(("uniform", 1)),
+        "quick_sim_time_per_wall_s": row["quick"]["sim_time_per_wall_s"],
+        "quick_over_first_release_speed": (row["quick"]["sim_time_per_wall_s"]
+                                           / row["first"]["sim_time_per_wall_s"]),
         "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         "device": jax.devices()[0].device_kind, "uniform_cells_per_d": cfg.cells_per_d,
     }
