@@ -75,7 +75,7 @@ def test_committed_policies_score_what_the_manifest_records():
     assert refined == pytest.approx(ref["ppo_surrogate_reduction_pct"], abs=0.05)
     assert refined >= ref["baseline_best_pct"] + 2.0
     # The residual policy corrects the PD law of the same surrogate's sweep and beats it
-    # there too (by 3.0 points; on the CFD it ties with it: README, "Results").
+    # there too (by 6.0 points; on the CFD it trails it by 3.2: README, "Results").
     residual = _surrogate_reduction(ASSETS / ref["fml_dir"], ASSETS / ref["ppo_residual_dir"])
     assert residual == pytest.approx(ref["ppo_residual_surrogate_reduction_pct"], abs=0.05)
     assert residual >= ref["baseline_best_pct"] + 2.0
@@ -127,5 +127,5 @@ def test_refined_models_give_the_errors_their_report_records(name):
             want = rows[(ctrl, float(re[i]))]["cd_err"]
             assert err["cd_rel_l2"] == pytest.approx(want, rel=1e-3), (ctrl, re[i])
             # A guard against a broken model, not the 1% target: the shipped
-            # FML-2 misses that at Re 500 (2.3% along PPO, 3.3% along MPC; README).
+            # FML-2 misses that at Re 300-500 (2.4% along PPO and MPC at Re 500; README).
             assert err["cd_rel_l2"] < 0.04
