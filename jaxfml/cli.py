@@ -374,10 +374,6 @@ def _train_ppo(args) -> None:
 DEFAULT_CONTROLLERS = {"fml1": "constant,lift_p,lift_pd,ppo,mpc",
                        "fml2": "constant,lift_p,lift_pd,ppo,mpc"}
 """Closed-loop runs of ``jaxfml control`` (the uncontrolled baseline always runs)."""
-REPRODUCE_CONTROLLERS = "constant,lift_p,lift_pd,ppo,ppo_residual,mpc"
-"""Closed-loop runs of ``jaxfml reproduce`` for a model of
-:data:`jaxfml.presets.RESIDUAL_MODELS`: the defaults and the residual PPO policy it trains
-on the refined model (the others run :data:`DEFAULT_CONTROLLERS`)."""
 SURROGATE_HISTORY = 200
 """Samples of each Re's developed history the surrogate predictions start from."""
 
@@ -454,28 +450,26 @@ def _residual_policy(path, n_m: int) -> tuple[tuple, dict]:
                                "ppo_residual_digest": _policy_digest(params, info)}
 
 
-def _control(args) -> None:
-    import jax.numpy as jnp
-
+def _control_state(args, settings: dict | None = None) -> dict:
+    """What every closed-loop case of ``jaxfml control`` shares: the model, the controllers
+    and the metadata their runs are keyed by. The classical controllers' settings come from
+    ``--baseline-from``, else ``settings`` (a sweep made already), else a sweep on the
+    model (kept in ``<out>/baselines.json``)."""
     from jaxfml import presets
     from jaxfml.cfd.config import QOI_DT
-    from jaxfml.cfd.developed import developed_states
-    from jaxfml.closed_loop import run_comparison, score_window
+    from jaxfml.closed_loop import score_window
     from jaxfml.control import baselines
     from jaxfml.control.controllers import make_set
     from jaxfml.control.env import SurrogateParams, make_surrogate_env
-    from jaxfml.control.evaluate import episode_starts, make_comparison
+    from jaxfml.control.evaluate import make_comparison
     from jaxfml.control.train_ppo import load_policy
     from jaxfml.fml.checkpoint import load_fml
     from jaxfml.io import digest
-    from jaxfml.report import case_folder, write_report
 
     fml_dir = args.fml_dir or _dir("fml", args)
     model, fml_params, norm, _ = load_fml(fml_dir)
     n_m = model.config.n_m
-    type1 = args.model == "fml1"
-    names = [n for n in (args.controllers or DEFAULT_CONTROLLERS[args.model]).split(",")
-             if n and n != "zero"]
+    names = _control_names(args)
     out = Path(args.out or _dir("control", args))
     # Stored runs are keyed by what the models are, not only where they live: a model or
     # policy retrained in place gets its runs refused instead of silently reused.
@@ -484,12 +478,11 @@ def _control(args) -> None:
     env = make_surrogate_env(model)
     mpc_cfg = _mpc_config(args)
     info["mpc"] = mpc_cfg.to_dict()
-    settings = None
     if args.baseline_from is not None:
         settings = _read_baseline_settings(args.baseline_from)
         info["baseline_from"] = str(args.baseline_from)
-    elif any(n in baselines.FAMILIES for n in names) or (
-            "mpc" in names and mpc_cfg.residual):  # a residual MPC corrects lift_pd
+    elif settings is None and (any(n in baselines.FAMILIES for n in names) or (
+            "mpc" in names and mpc_cfg.residual)):  # a residual MPC corrects lift_pd
         settings = _sweep_baselines(args, env, SurrogateParams(fml_params, norm, None), n_m,
                                     fml_dir, out / "baselines.json")
     if settings is not None:
@@ -510,29 +503,91 @@ def _control(args) -> None:
     controllers = make_set(names, model=model, fml=(fml_params, norm), mpc_cfg=mpc_cfg,
                            policy=policy, baseline_settings=settings,
                            residual_policy=residual)
-    reynolds = (list(args.re) if args.re is not None else
-                [presets.type1_reynolds(args.preset)] if type1 else
-                list(presets.type2_reynolds(args.preset)))
     t_end = presets.closed_loop_t_end(args.preset) if args.t_end is None else args.t_end
-    spin_up = presets.spin_up_kwargs(args.preset)
     # The surrogate predicts each CFD run like for like: as many steps, the same window.
     compare = make_comparison(env, controllers, length=int(round(t_end / QOI_DT)),
                               last=int(round(score_window(t_end) / QOI_DT)))
-    for re in reynolds:
-        cfd = presets.closed_loop_cfd(args.preset, re, args.q_max, args.cells_per_d)
+    return {"args": args, "out": out, "n_m": n_m, "fml": (fml_params, norm), "info": info,
+            "run_info": run_info, "settings": settings, "controllers": controllers,
+            "compare": compare, "t_end": t_end, "predicted": {}}
+
+
+def _control_names(args) -> list[str]:
+    return [n for n in (args.controllers or DEFAULT_CONTROLLERS[args.model]).split(",")
+            if n and n != "zero"]
+
+
+def _control_case(state: dict, case: tuple[float, float], progress: bool = True) -> dict:
+    """One comparison of ``jaxfml control``: every controller and the uncontrolled baseline
+    at Re = ``case[0]`` from the start phase ``case[1]``, beside what the surrogate predicts
+    for each (once per Re and process)."""
+    import jax.numpy as jnp
+
+    from jaxfml import presets
+    from jaxfml.cfd.developed import developed_states
+    from jaxfml.closed_loop import run_comparison
+    from jaxfml.control.env import SurrogateParams
+    from jaxfml.control.evaluate import episode_starts
+    from jaxfml.report import case_folder
+
+    args, (re, phase) = state["args"], case
+    cfd = presets.closed_loop_cfd(args.preset, re, args.q_max, args.cells_per_d)
+    spin_up = presets.spin_up_kwargs(args.preset)
+    if re not in state["predicted"]:
         # What the surrogate itself predicts for each controller, from this Re's developed
         # history (the CFD run's start): a shortfall on the CFD with a high prediction is
         # the model's, a low prediction the optimiser's.
-        _, hist, _ = developed_states(cfd, [re], cache_dir=args.cache, **spin_up)
+        _, hist, _ = developed_states(cfd, [re], cache_dir=args.cache, progress=progress,
+                                      **spin_up)
         h = jnp.asarray(hist[0][None, -SURROGATE_HISTORY:])
-        pred = compare(SurrogateParams(fml_params, norm, h), episode_starts(h, n_m))
-        for phase in args.phases:
-            table = run_comparison(cfd, re, controllers, n_m, case_folder(out, re, phase),
-                                   t_end=t_end, cache_dir=args.cache, spin_up=spin_up,
-                                   info=info, phase=phase, run_info=run_info,
-                                   surrogate={n: r["reduction_pct"] for n, r in pred.items()})
-            _print_comparison(f"Re {re:g}" + (f" +{phase:g}" if phase else ""), table)
-    report = write_report(out, f"Closed loop: {args.model}, preset {args.preset}")
+        state["predicted"][re] = {
+            n: r["reduction_pct"] for n, r in state["compare"](
+                SurrogateParams(*state["fml"], h), episode_starts(h, state["n_m"])).items()}
+    return run_comparison(cfd, re, state["controllers"], state["n_m"],
+                          case_folder(state["out"], re, phase), t_end=state["t_end"],
+                          cache_dir=args.cache, spin_up=spin_up, info=state["info"],
+                          phase=phase, run_info=state["run_info"],
+                          surrogate=state["predicted"][re], progress=progress)
+
+
+def _worker_case(state: dict, case: tuple[float, float]) -> dict:
+    return _control_case(state, case, progress=False)
+
+
+def _case_name(case: tuple[float, float]) -> str:
+    re, phase = case
+    return f"Re {re:g}" + (f" +{phase:g}" if phase else "")
+
+
+def _control(args) -> None:
+    from jaxfml import presets
+    from jaxfml.report import write_report
+
+    state = _control_state(args)
+    reynolds = (list(args.re) if args.re is not None else
+                [presets.type1_reynolds(args.preset)] if args.model == "fml1" else
+                list(presets.type2_reynolds(args.preset)))
+    # The costliest first (a higher Re takes smaller steps), so that workers end together.
+    cases = sorted(((float(re), float(p)) for re in reynolds for p in args.phases),
+                   key=lambda c: -c[0])
+    workers = min(args.workers, len(cases))
+    if workers > 1:
+        from tqdm.auto import tqdm
+
+        from jaxfml.workers import pinned_map
+
+        setup_args = (args, state["settings"])
+        done = pinned_map(_worker_case, cases, _control_state, setup_args, workers)
+        with tqdm(total=len(cases), desc=f"closed loop, {workers} workers",
+                  unit="case") as bar:
+            for i, table in done:
+                bar.update()
+                with bar.external_write_mode():
+                    _print_comparison(_case_name(cases[i]), table)
+    else:
+        for case in sorted(cases):
+            _print_comparison(_case_name(case), _control_case(state, case))
+    report = write_report(state["out"], f"Closed loop: {args.model}, preset {args.preset}")
     print(f"wrote {report}")
 
 
@@ -674,27 +729,22 @@ def _figures(args) -> None:
 
 def _demo(args) -> None:
     """Type-I at Re = 300 with the shipped models: baseline, the classical controllers,
-    PPO (and, refined, the residual PPO) and MPC."""
+    PPO and MPC."""
     from jaxfml import presets
     from jaxfml.io import read_tagged_json
 
     assets = Path(args.assets) if args.assets else presets.assets("quick")
     if args.models == "refined":
         pick = lambda m: (assets / m["refined"]["fml1"]["fml_dir"],
-                          assets / m["refined"]["fml1"]["ppo_dir"],
-                          assets / m["refined"]["fml1"]["ppo_residual_dir"])
+                          assets / m["refined"]["fml1"]["ppo_dir"])
     else:
         pick = lambda m: (assets / m["models"]["fml1"]["fml_dir"],
-                          assets / m["policies"]["ppo_fml1"]["policy_dir"], None)
-    _, (fml_dir, ppo_dir, residual_dir) = read_tagged_json(
+                          assets / m["policies"]["ppo_fml1"]["policy_dir"])
+    _, (fml_dir, ppo_dir) = read_tagged_json(
         assets / "manifest.json", "jaxfml.assets.v1", pick, SystemExit)
-    controllers = args.controllers or (REPRODUCE_CONTROLLERS if residual_dir else
-                                       DEFAULT_CONTROLLERS["fml1"])
     argv = ["control", "--preset", args.preset, "--model", "fml1", "--controllers",
-            controllers, "--fml-dir", str(fml_dir), "--ppo-dir", str(ppo_dir), "--out",
-            args.out, "--cache", args.cache]
-    if residual_dir:
-        argv += ["--ppo-residual-dir", str(residual_dir)]
+            args.controllers or DEFAULT_CONTROLLERS["fml1"], "--fml-dir", str(fml_dir),
+            "--ppo-dir", str(ppo_dir), "--out", args.out, "--cache", args.cache]
     if args.re is not None:
         argv += ["--re", str(args.re)]
     if args.t_end is not None:
@@ -717,8 +767,6 @@ def _reproduce(args) -> None:
         "fml": {m: presets.fml_config(args.preset, m).to_dict() for m in presets.MODELS},
         "train": presets.train_config(args.preset, "fml1").to_dict(),
         "ppo": presets.ppo_config(args.preset).to_dict(),
-        "ppo_residual_scale": presets.RESIDUAL_SCALE,
-        "ppo_residual_models": list(presets.RESIDUAL_MODELS),
         "refine": presets.refine_config(args.preset).to_dict(),
         "mpc": presets.mpc_config(args.preset).to_dict(),
         "type1_re": presets.type1_reynolds(args.preset),
@@ -744,18 +792,11 @@ def _reproduce(args) -> None:
                                    str(root / "data" / m), "--fml-dir", fml, "--ppo-dir",
                                    str(ppo), "--out", str(refined)])
         final = json.loads((refined / "final.json").read_text())
-        controllers = ["--controllers", DEFAULT_CONTROLLERS[m]]
-        if m in presets.RESIDUAL_MODELS:
-            residual = root / "ppo_residual" / m
-            if not policy_matches(residual, final["fml_dir"], presets.RESIDUAL_SCALE):
-                timing.run(f"train-ppo {m} residual", [
-                    "train-ppo", *common, "--model", m, "--fml-dir", final["fml_dir"],
-                    "--ppo", f"residual={presets.RESIDUAL_SCALE}", "--out", str(residual)])
-            controllers = ["--ppo-residual-dir", str(residual), "--controllers",
-                           REPRODUCE_CONTROLLERS]
         timing.run(f"control {kind}", ["control", *common, "--model", m, "--fml-dir",
                                        final["fml_dir"], "--ppo-dir", final["ppo_dir"],
-                                       *controllers, "--out", str(root / "control" / kind),
+                                       "--controllers", DEFAULT_CONTROLLERS[m],
+                                       "--out", str(root / "control" / kind),
+                                       "--workers", str(_case_workers()),
                                        "--phases", ",".join(
                                            f"{t:g}" for t in
                                            presets.closed_loop_phases(args.preset, m))])
@@ -769,6 +810,16 @@ def _ship(args) -> None:
 
     dest = Path(args.to) if args.to else presets.assets_dir(args.preset)
     print(f"wrote {ship(args.root, dest, args.preset)}")
+
+
+def _case_workers() -> int:
+    """Workers of reproduce's closed-loop stages: one per CPU core (at most 4) when JAX runs
+    on the CPU (:mod:`jaxfml.workers`), else 1 (the accelerator runs one case at a time)."""
+    import jax
+
+    from jaxfml.workers import cpu_cores
+
+    return min(len(cpu_cores()), 4) if jax.default_backend() == "cpu" else 1
 
 
 class _StageTimer:
@@ -921,6 +972,10 @@ def main(argv=None) -> None:
             p.add_argument("--baseline-from", default=None, metavar="JSON",
                            help="baseline settings from another sweep (a baselines.json or "
                                 "surrogate_eval.json) instead of a sweep on this model")
+            p.add_argument("--workers", type=_count, default=1,
+                           help="processes the (Re, start phase) cases are shared among, "
+                                "each pinned to one CPU core (on a CPU one core per run is "
+                                "the fastest; default 1: all in this process)")
         if name == "mpc-study":
             p.add_argument("--fml-dir", default=None)
             p.add_argument("--re", type=_re_list, default=None, help="default: the Type-I Re")
@@ -1029,8 +1084,7 @@ def main(argv=None) -> None:
                         "(default), or the ones trained on the random-control data alone")
     p.add_argument("--controllers", default=None, metavar="NAME,NAME,...",
                    help="closed-loop runs beside the baseline (default: "
-                        f"{REPRODUCE_CONTROLLERS} with the refined models, "
-                        f"{DEFAULT_CONTROLLERS['fml1']} with the base ones)")
+                        f"{DEFAULT_CONTROLLERS['fml1']})")
     p.add_argument("--phases", type=_phase_list, default=(0.0,), metavar="T,T,...",
                    help="also start this long after the developed state (mean and spread "
                         "over the starts in the report)")

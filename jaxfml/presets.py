@@ -269,18 +269,6 @@ def ppo_config(preset: str):
             "paper": PPOConfig(n_envs=50, episodes=5000, seeds=4)}[preset]
 
 
-RESIDUAL_SCALE = 0.5
-"""rho of the residual PPO policy the pipeline trains on a refined model: the learnt
-correction moves the PD lift law's action by at most 0.5 (docs/design.md section 12)."""
-
-RESIDUAL_MODELS = ("fml1",)
-"""The models whose refined surrogate ``jaxfml reproduce`` trains a residual PPO policy on
-(and ``jaxfml ship`` ships): FML-1's, for Type-I. On FML-2 the residual policy stayed
-behind the better baseline at all six Type-II Re (within 0.3 points only at Re 400) and
-cost about 9 minutes of the pipeline's two hours (README, "Type-II");
-``jaxfml train-ppo --model fml2 --ppo residual=0.5`` still trains one."""
-
-
 def mpc_config(preset: str):
     """MPC settings: the measured default (``jaxfml.control.mpc.DEFAULT``) for ``quick``,
     the paper's formulation for ``paper``, five iterations for ``tiny``."""

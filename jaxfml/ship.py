@@ -9,9 +9,6 @@ finished reproduce run into ``jaxfml/assets/<preset>`` and writes its ``manifest
 * ``refined/<model>/{fml,ppo,measured,refine.json,refine.md}``: the last round of the
   closed-loop refinement and the CFD runs it was measured on (the final round's noise-free
   runs from the developed state, which that model was not trained on);
-* ``refined/<model>/ppo_residual``: the residual PPO policy (a bounded correction of the
-  PD lift law) trained on that refined model, for the models of
-  :data:`jaxfml.presets.RESIDUAL_MODELS`.
 
 The manifest records the configs, the PPO policy's surrogate score beside the best
 classical baseline, and the final round's per-controller errors, so that ``tests/
@@ -104,33 +101,12 @@ def _refined(root: Path, preset: str, tmp: Path) -> dict:
         out[m] = {"fml_dir": f"refined/{m}/fml", "ppo_dir": f"refined/{m}/ppo",
                   "ppo_surrogate_reduction_pct": ppo_pct, "baseline_best": best,
                   "baseline_best_pct": best_pct,
-                  **_residual(root / "ppo_residual" / m, pair[0], dst, m),
                   "report": f"refined/{m}/refine.json", "measured": f"refined/{m}/measured",
                   "from": {"fml_dir": f"fml/{name}", "ppo_dir": f"ppo/{name}"},
                   "rounds": rounds, "base_data_key": report["data_key"],
                   "final_round": [{k: r[k] for k in _FINAL_KEYS} for r in report["rows"]
                                   if r["round"] == rounds]}
     return out
-
-
-def _residual(src: Path, fml_dir: Path, dst: Path, model: str) -> dict:
-    """Copies the residual policy of ``model`` (one of :data:`presets.RESIDUAL_MODELS`)
-    into ``dst/ppo_residual`` and returns its manifest entries; {} for another model.
-
-    Raises:
-      ConfigError: ``src`` holds no residual policy trained on ``fml_dir``.
-    """
-    from jaxfml import presets
-    from jaxfml.control.train_ppo import policy_matches
-
-    if model not in presets.RESIDUAL_MODELS:
-        return {}
-    if not policy_matches(src, fml_dir, presets.RESIDUAL_SCALE):
-        raise ConfigError(f"{src} holds no residual policy (rho = {presets.RESIDUAL_SCALE}) "
-                          f"trained on {fml_dir}: run `jaxfml reproduce` to the end first")
-    shutil.copytree(src, dst / "ppo_residual", ignore=_SKIP)
-    return {"ppo_residual_dir": f"refined/{model}/ppo_residual",
-            "ppo_residual_surrogate_reduction_pct": _score(src)[0]}
 
 
 def ship(root, dest, preset: str = "quick") -> Path:
