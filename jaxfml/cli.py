@@ -221,7 +221,7 @@ def _generate(args) -> None:
     cfg = presets.data_config(args.preset, args.model, seed=args.seed, q_max=args.q_max,
                               cells_per_d=args.cells_per_d, excitation=args.excitation)
     out = Path(args.out or _dir("data", args))
-    generate(cfg, out, cache_dir=args.cache)
+    generate(cfg, out, cache_dir=args.cache, workers=args.workers)
     ds = load_dataset(out)
     print(f"{out}: {len(ds.re)} trajectories of {cfg.n_step} steps, Re in "
           f"[{ds.re.min():.2f}, {ds.re.max():.2f}], grid {cfg.cfd.shape[0]}x{cfg.cfd.shape[1]}")
@@ -613,7 +613,8 @@ def _refine(args) -> None:
                   eval_re=eval_re, histories=_control_histories(args),
                   spin_up=presets.spin_up_kwargs(args.preset), explore_re=args.explore_re)
     out = Path(args.out or _dir("refine", args))
-    refine(base, fml_dir, ppo_dir, cfg, setup, out, cache_dir=args.cache)
+    refine(base, fml_dir, ppo_dir, cfg, setup, out, cache_dir=args.cache,
+           workers=args.workers)
     print((out / "refine.md").read_text())
     print(f"refined model and policy: {json.loads((out / 'final.json').read_text())}")
 
@@ -773,9 +774,11 @@ def _reproduce(args) -> None:
         "type2_re": list(presets.type2_reynolds(args.preset)),
         "t_end": presets.closed_loop_t_end(args.preset)})
     timing = _StageTimer(root / "timing.json")
+    workers = _cpu_workers()
     for m in presets.MODELS:
         data, fml = root / "data" / m, root / "fml" / m
-        timing.run(f"generate {m}", ["generate", *common, "--model", m, "--out", str(data)])
+        timing.run(f"generate {m}", ["generate", *common, "--model", m, "--out", str(data),
+                                     "--workers", str(workers)])
         timing.run(f"train-fml {m}", ["train-fml", *common, "--model", m, "--data", str(data),
                                       "--out", str(fml)])
         if not (root / "validate_fml" / f"open_loop_{m}.json").exists():
@@ -790,13 +793,13 @@ def _reproduce(args) -> None:
         refined = root / "refine" / m
         timing.run(f"refine {m}", ["refine", *common, "--model", m, "--data",
                                    str(root / "data" / m), "--fml-dir", fml, "--ppo-dir",
-                                   str(ppo), "--out", str(refined)])
+                                   str(ppo), "--out", str(refined), "--workers", str(workers)])
         final = json.loads((refined / "final.json").read_text())
         timing.run(f"control {kind}", ["control", *common, "--model", m, "--fml-dir",
                                        final["fml_dir"], "--ppo-dir", final["ppo_dir"],
                                        "--controllers", DEFAULT_CONTROLLERS[m],
                                        "--out", str(root / "control" / kind),
-                                       "--workers", str(_case_workers()),
+                                       "--workers", str(workers),
                                        "--phases", ",".join(
                                            f"{t:g}" for t in
                                            presets.closed_loop_phases(args.preset, m))])
@@ -812,9 +815,10 @@ def _ship(args) -> None:
     print(f"wrote {ship(args.root, dest, args.preset)}")
 
 
-def _case_workers() -> int:
-    """Workers of reproduce's closed-loop stages: one per CPU core (at most 4) when JAX runs
-    on the CPU (:mod:`jaxfml.workers`), else 1 (the accelerator runs one case at a time)."""
+def _cpu_workers() -> int:
+    """Workers of reproduce's CFD stages (generate, refine, control): one per CPU core (at
+    most 4) when JAX runs on the CPU (:mod:`jaxfml.workers`), else 1 (the accelerator
+    runs the batches)."""
     import jax
 
     from jaxfml.workers import cpu_cores
@@ -972,10 +976,13 @@ def main(argv=None) -> None:
             p.add_argument("--baseline-from", default=None, metavar="JSON",
                            help="baseline settings from another sweep (a baselines.json or "
                                 "surrogate_eval.json) instead of a sweep on this model")
+        if name in ("generate", "refine", "control"):
+            what = {"generate": "the data chunks", "refine": "each round's CFD runs",
+                    "control": "the (Re, start phase) cases"}[name]
             p.add_argument("--workers", type=_count, default=1,
-                           help="processes the (Re, start phase) cases are shared among, "
-                                "each pinned to one CPU core (on a CPU one core per run is "
-                                "the fastest; default 1: all in this process)")
+                           help=f"processes {what} are shared among, each pinned to one CPU "
+                                "core (on a CPU one core per run is the fastest; default 1: "
+                                "all in this process)")
         if name == "mpc-study":
             p.add_argument("--fml-dir", default=None)
             p.add_argument("--re", type=_re_list, default=None, help="default: the Type-I Re")

@@ -275,7 +275,7 @@ def make_batched_loop(cfd: CylinderConfig, controller: Callable) -> Callable:
 
 def controlled_runs(cfd: CylinderConfig, controller: Callable, plan0, ctrl_params, n_m: int,
                     res, k_phase, noise, cache_dir="runs/cache", spin_up: dict | None = None,
-                    progress: bool = False) -> dict:
+                    progress: bool = False, total: int | None = None) -> dict:
     """A batch of closed-loop CFD runs from the developed states at ``res``.
 
     Member i runs ``k_phase[i]`` uncontrolled intervals, then ``N`` controlled ones with
@@ -284,6 +284,8 @@ def controlled_runs(cfd: CylinderConfig, controller: Callable, plan0, ctrl_param
     Args:
       res: [B] Reynolds numbers; k_phase: [B] uncontrolled intervals before control;
       noise: [B, N] exploration noise added to each controlled interval's u.
+      total: intervals the batch runs (at least max(k_phase) + N, the default): one length
+        for batches of different phases keeps them on one compiled segment loop.
 
     Returns:
       {"V": [B', N + 1, 2] (C_D, C_L) from the start of control, "u": [B', N] applied
@@ -301,7 +303,10 @@ def controlled_runs(cfd: CylinderConfig, controller: Callable, plan0, ctrl_param
                                  *[initial_state(jnp.asarray(h[-w:], jnp.float32), n_m)
                                    for h in hist])
     plan = jnp.broadcast_to(jnp.asarray(plan0), (b, *np.shape(plan0)))
-    total = int(k_phase.max()) + n
+    total = int(k_phase.max()) + n if total is None else int(total)
+    if total < int(k_phase.max()) + n:
+        raise ConfigError(f"total = {total} intervals is shorter than max(k_phase) + N = "
+                          f"{int(k_phase.max()) + n}")
     eps, active = np.zeros((b, total), np.float32), np.zeros((b, total), np.float32)
     for i, k in enumerate(k_phase):
         eps[i, k:k + n], active[i, k:k + n] = noise[i], 1.0

@@ -41,5 +41,9 @@ class DivergenceError(RuntimeError):
 
     def __init__(self, message: str, time: float, saved: Path | None = None):
         super().__init__(message + (f"; last good state kept at {saved}" if saved else ""))
-        self.time = time
-        self.saved = saved
+        self.message, self.time, self.saved = message, time, saved
+
+    def __reduce__(self):
+        # Rebuilt from its own fields (not from ``args``): a worker process hands it back
+        # pickled (jaxfml.workers).
+        return type(self), (self.message, self.time, self.saved)

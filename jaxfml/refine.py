@@ -35,7 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxfml.cfd.config import QOI_DT
-from jaxfml.cfd.developed import developed_state
+from jaxfml.cfd.developed import developed_state, developed_states
 from jaxfml.closed_loop import controlled_runs
 from jaxfml.control import baselines
 from jaxfml.control import mpc as mpc_lib
@@ -183,11 +183,88 @@ def _source(cfg: RefineConfig, r: int, name: str, fml_digest: str, eval_re, re_p
     return hashlib.sha256(blob).hexdigest()[:12]
 
 
+def _worker_state(cfg: RefineConfig, dirs: tuple, mpc_cfg, cfd, cache_dir, spin_up) -> dict:
+    """A worker's copy of the round's controllers (built from their folders)."""
+    model, _, _, ctrls = _controllers(cfg, *dirs, mpc_cfg)
+    return {"ctrls": ctrls, "n_m": model.config.n_m, "cfd": cfd, "cache_dir": cache_dir,
+            "spin_up": spin_up}
+
+
+def _member_run(state: dict, item: tuple) -> dict:
+    """One run, (controller, Re, phase intervals, noise [N], total intervals), on a
+    worker."""
+    name, re, k, eps, total = item
+    ctrl, plan0, cp = state["ctrls"][name]
+    return controlled_runs(state["cfd"], ctrl, plan0, cp, state["n_m"], [re], [k], eps[None],
+                           cache_dir=state["cache_dir"], spin_up=state["spin_up"],
+                           total=total)
+
+
+def _stack(parts: list, shape: tuple) -> np.ndarray:
+    """The runs' arrays one after another; [0, *shape] when every run diverged."""
+    return np.concatenate(parts) if parts else np.zeros((0, *shape), np.float32)
+
+
+def _parallel_runs(cfg: RefineConfig, data_cfg, setup: Setup, dirs: tuple, todo: dict,
+                   cache_dir, workers: int, progress: bool) -> dict:
+    """Every run of ``todo`` ({name: (re [B], k_phase [B], noise [B, N])}) one at a time on
+    ``workers`` processes pinned to a core each (:mod:`jaxfml.workers`), as
+    :func:`jaxfml.closed_loop.controlled_runs` returns them per controller; each
+    controller's ``wall_s`` is its share (by the runs' own times) of the wall time of the
+    whole collection."""
+    import time
+
+    from tqdm.auto import tqdm
+
+    from jaxfml.workers import pinned_map
+
+    res_all = np.concatenate([m[0] for m in todo.values()])
+    # Spun up here once: the workers then find every developed state in the cache.
+    developed_states(data_cfg.cfd, np.unique(res_all), cache_dir=cache_dir, progress=progress,
+                     **setup.spin_up)
+    total = data_cfg.n_phase + data_cfg.n_step
+    # The costliest controller's runs first (MPC optimises at every step), so that the
+    # workers end together.
+    order = list(todo.items())[::-1]
+    items = [(name, float(re), int(k), eps, total) for name, (res, ks, noise) in order
+             for re, k, eps in zip(res, ks, noise, strict=True)]
+    owner = [(name, i) for name, (res, _, _) in order for i in range(len(res))]
+    got: dict = {name: [None] * len(m[0]) for name, m in todo.items()}
+    tic = time.perf_counter()
+    state_args = (cfg, tuple(str(d) for d in dirs), setup.mpc, data_cfg.cfd, cache_dir,
+                  setup.spin_up)
+    with tqdm(total=len(items), desc=f"controlled runs, {workers} workers", unit="run",
+              disable=not progress) as bar:
+        for j, run in pinned_map(_member_run, items, _worker_state, state_args, workers):
+            name, i = owner[j]
+            got[name][i] = run
+            bar.update()
+    wall = time.perf_counter() - tic
+    spent = {name: sum(r["wall_s"] for r in runs) for name, runs in got.items()}
+    out, n = {}, data_cfg.n_step
+    for name, runs in got.items():
+        kept = [i for i, r in enumerate(runs) if len(r["keep"])]
+        out[name] = {"V": _stack([runs[i]["V"] for i in kept], (n + 1, 2)),
+                     "u": _stack([runs[i]["u"] for i in kept], (n,)),
+                     "keep": np.asarray(kept, int),
+                     "failed": np.asarray([i for i, r in enumerate(runs) if len(r["failed"])],
+                                          int),
+                     "wall_s": wall * spent[name] / max(sum(spent.values()), 1e-9)}
+    return out
+
+
 def collect(cfg: RefineConfig, data_cfg, setup: Setup, r: int, model, fml_digest: str,
-            ctrls: dict, out, re_pool, cache_dir="runs/cache", progress: bool = True) -> dict:
+            ctrls: dict, out, re_pool, cache_dir="runs/cache", progress: bool = True,
+            workers: int = 1, dirs: tuple | None = None) -> dict:
     """Round ``r``'s CFD runs of every controller in ``ctrls`` (:func:`make_set`), written
     to ``out/runs_<name>.npz`` in the data chunk format (plus ``eval``, ``noise``,
     ``wall_s`` and ``source``), or read back.
+
+    Args:
+      workers: processes the runs are shared among, one run at a time, each pinned to one
+        CPU core; 1 runs each controller's runs here as one vmapped batch.
+      dirs: (FML folder, PPO folder) the controllers were built from, which the workers
+        build them from again (needed when ``workers`` > 1).
 
     Returns:
       {name: arrays of that file}.
@@ -197,24 +274,41 @@ def collect(cfg: RefineConfig, data_cfg, setup: Setup, r: int, model, fml_digest
     """
     out = Path(out)
     e = len(setup.eval_re)
-    recs = {}
-    for c, (name, (ctrl, plan0, cp)) in enumerate(ctrls.items()):
+    recs, todo, sources = {}, {}, {}
+    for c, name in enumerate(ctrls):
         path = out / f"runs_{name}.npz"
-        source = _source(cfg, r, name, fml_digest, setup.eval_re, re_pool, setup)
+        sources[name] = _source(cfg, r, name, fml_digest, setup.eval_re, re_pool, setup)
         if path.exists():
             rec = read_chunk(path, data_cfg)
             with np.load(path) as f:
                 rec.update({k: f[k] for k in ("eval", "noise", "wall_s", "source")})
-            if str(rec["source"]) != source:
+            if str(rec["source"]) != sources[name]:
                 raise DatasetError(f"{path} was collected with other models or settings; "
                                    "delete the round's folder to rerun it")
             recs[name] = rec
+        else:
+            todo[name] = _members(cfg, data_cfg, setup, r, c, re_pool)
+    if workers > 1 and todo:
+        if dirs is None:
+            raise ConfigError("collect with workers > 1 needs the controllers' folders")
+        log.info("round %d: %s on the CFD, %d runs on %d workers", r, ", ".join(todo),
+                 sum(len(m[0]) for m in todo.values()), workers)
+        ran = _parallel_runs(cfg, data_cfg, setup, dirs, todo, cache_dir, workers, progress)
+    else:
+        ran = {}
+    for c, name in enumerate(ctrls):
+        if name not in todo:
             continue
-        res, k_phase, noise = _members(cfg, data_cfg, setup, r, c, re_pool)
-        log.info("round %d: %s on the CFD, %d runs", r, name, len(res))
-        got = controlled_runs(data_cfg.cfd, ctrl, plan0, cp, model.config.n_m, res, k_phase,
-                              noise, cache_dir=cache_dir, spin_up=setup.spin_up,
-                              progress=progress)
+        res, k_phase, noise = todo[name]
+        path, source = out / f"runs_{name}.npz", sources[name]
+        if name in ran:
+            got = ran[name]
+        else:
+            log.info("round %d: %s on the CFD, %d runs", r, name, len(res))
+            ctrl, plan0, cp = ctrls[name]
+            got = controlled_runs(data_cfg.cfd, ctrl, plan0, cp, model.config.n_m, res,
+                                  k_phase, noise, cache_dir=cache_dir, spin_up=setup.spin_up,
+                                  progress=progress)
         keep, member = got["keep"], np.arange(len(res))
         index = 10**6 * (r + 1) + 10**4 * c + member
         rec = {"V": got["V"], "u": got["u"], "re": res[keep], "index": index[keep],
@@ -226,7 +320,7 @@ def collect(cfg: RefineConfig, data_cfg, setup: Setup, r: int, model, fml_digest
                                                    "config": cfg.to_dict()}}
         atomic_save_npz(path, meta=np.asarray(json.dumps(meta)), **rec)
         recs[name] = rec
-    return recs
+    return {name: recs[name] for name in ctrls}
 
 
 def _references(eval_re, model, params, norm, setup: Setup, data_cfg, cache_dir) -> dict:
@@ -290,8 +384,9 @@ def _aggregate(base: Dataset, rounds: list[dict]) -> Dataset:
 
 
 def refine(base: Dataset, fml_dir, ppo_dir, cfg: RefineConfig, setup: Setup, out,
-           cache_dir="runs/cache", progress: bool = True) -> dict:
-    """Runs (or finishes, or extends) the refinement into ``out``.
+           cache_dir="runs/cache", progress: bool = True, workers: int = 1) -> dict:
+    """Runs (or finishes, or extends) the refinement into ``out``; ``workers`` > 1 shares
+    each round's CFD runs among processes pinned to a CPU core each (:func:`collect`).
 
     ``out/round_<r>/`` holds the round's CFD runs and, for r >= 1, ``fml/`` and ``ppo/``
     (the models made from rounds 0..r-1); ``refine.json`` / ``refine.md`` / ``refine.png``
@@ -311,7 +406,7 @@ def refine(base: Dataset, fml_dir, ppo_dir, cfg: RefineConfig, setup: Setup, out
         recs = collect(cfg, data_cfg, setup, r, model,
                        digest(params, norm, model.config.to_dict()), ctrls, rdir,
                        base.re if setup.explore_re is None else setup.explore_re, cache_dir,
-                       progress)
+                       progress, workers=workers, dirs=(f_dir, p_dir))
         refs = _references(setup.eval_re, model, params, norm, setup, data_cfg, cache_dir)
         for name, rec in recs.items():
             rows += [{"round": r, **row} for row in measure(rec, name, model, params, norm,

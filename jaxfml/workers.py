@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import pickle
 from typing import Callable, Iterator, Sequence
 
 _STATE = None
@@ -28,13 +29,15 @@ def cpu_cores() -> list[int]:
     return list(range(os.cpu_count() or 1))
 
 
-def _init(cores, setup: Callable, setup_args: tuple) -> None:
-    """Pins this worker to one core of ``cores`` (a queue) before anything imports JAX,
-    then builds its state."""
+def _init(cores, payload: bytes) -> None:
+    """Pins this worker to one core of ``cores`` (a queue), then builds its state from
+    ``payload``, the pickled (setup, setup_args): unpickling it imports the modules they
+    come from, and with them JAX, which must come after the pin."""
     global _STATE
     core = cores.get()
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {core})
+    setup, setup_args = pickle.loads(payload)
     _STATE = setup(*setup_args)
 
 
@@ -62,5 +65,6 @@ def pinned_map(fn: Callable, items: Sequence, setup: Callable, setup_args: tuple
     for c in mine:
         cores.put(c)
     workers = len(mine)
-    with ctx.Pool(workers, initializer=_init, initargs=(cores, setup, setup_args)) as pool:
+    payload = pickle.dumps((setup, setup_args))
+    with ctx.Pool(workers, initializer=_init, initargs=(cores, payload)) as pool:
         yield from pool.imap_unordered(_call, [(fn, i, it) for i, it in enumerate(items)])

@@ -59,9 +59,8 @@ def _surrogate_reduction(fml_dir, policy_dir) -> float:
 
 def test_committed_policies_score_what_the_manifest_records():
     """The shipped PPO policies, run again on their own surrogates, give the reductions the
-    manifest records; the refined FML-1 policies (plain and residual) beat the best
-    classical baseline there by at least 2 points (the base one does not: README,
-    "Results")."""
+    manifest records; the refined FML-1 policy beats the best classical baseline there by
+    at least 2 points (the base one does not: README, "Results")."""
     manifest = json.loads((ASSETS / "manifest.json").read_text())
     entry = manifest["policies"]["ppo_fml1"]
     _, _, info = load_policy(ASSETS / entry["policy_dir"], n_m=presets.fml_config(
@@ -74,15 +73,6 @@ def test_committed_policies_score_what_the_manifest_records():
     refined = _surrogate_reduction(ASSETS / ref["fml_dir"], ASSETS / ref["ppo_dir"])
     assert refined == pytest.approx(ref["ppo_surrogate_reduction_pct"], abs=0.05)
     assert refined >= ref["baseline_best_pct"] + 2.0
-    # The residual policy corrects the PD law of the same surrogate's sweep and beats it
-    # there too (by 6.0 points; on the CFD it trails it by 3.2: README, "Results").
-    residual = _surrogate_reduction(ASSETS / ref["fml_dir"], ASSETS / ref["ppo_residual_dir"])
-    assert residual == pytest.approx(ref["ppo_residual_surrogate_reduction_pct"], abs=0.05)
-    assert residual >= ref["baseline_best_pct"] + 2.0
-    _, _, rinfo = load_policy(ASSETS / ref["ppo_residual_dir"], n_m=info["n_m"])
-    sweep = json.loads((ASSETS / ref["ppo_dir"] / "surrogate_eval.json").read_text())
-    assert rinfo["ppo"]["residual"] == presets.RESIDUAL_SCALE
-    assert rinfo["ppo"]["base_gains"] == sweep["summary"]["baseline_settings"]["lift_pd"]
 
 
 def test_manifest_names_the_configs_that_made_the_models():

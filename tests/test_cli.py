@@ -1,6 +1,7 @@
 import json
 
 import numpy as np
+import pytest
 
 from jaxfml.cli import main
 
@@ -36,22 +37,19 @@ def test_demo_runs_end_to_end_with_the_shipped_models(tmp_path, capsys):
     main(["demo", "--preset", "tiny", "--out", str(out), "--cache", str(tmp_path / "cache")])
     assert "mean C_D" in capsys.readouterr().out
     res = json.loads((out / "re120" / "results.json").read_text())
-    assert set(res["runs"]) == {"baseline", "constant", "lift_p", "lift_pd", "ppo",
-                                "ppo_residual", "mpc"}
+    assert set(res["runs"]) == {"baseline", "constant", "lift_p", "lift_pd", "ppo", "mpc"}
     sweep = json.loads((out / "baselines.json").read_text())["sweep"]
     assert res["baseline_settings"] == {f: sweep[f]["best"] for f in sweep}
     assert set(res["surrogate_reduction_pct"]) == {"zero", "constant", "lift_p", "lift_pd",
-                                                   "ppo", "ppo_residual", "mpc"}
-    assert res["run_info"]["ppo_residual"]["ppo_residual_dir"].endswith(
-        "refined/fml1/ppo_residual")
+                                                   "ppo", "mpc"}
     assert res["fml_dir"].endswith("refined/fml1/fml") and res["cfd"]["cells_per_d"] == 8
     for name, row in res["runs"].items():
         assert 1.0 < row["cd_mean"] < 2.0 and row["u_abs"] <= 1.0, name
     assert res["runs"]["baseline"]["u_abs"] == 0.0
     table = (out / "results.md").read_text()
-    assert table.count("| 120 | 8 |") == 7
+    assert table.count("| 120 | 8 |") == 6
     # Learned rows carry their margin over the best classical run, which is marked.
-    assert table.count(" pts |") == 3 and table.count("| best |") == 1
+    assert table.count(" pts |") == 2 and table.count("| best |") == 1
     for fig in ("closed_loop.png", "vorticity.png"):
         assert (out / "re120" / fig).stat().st_size > 10_000
     main(["figures", str(out)])  # redrawn from the stored runs alone
@@ -83,6 +81,27 @@ def test_control_refuses_runs_of_a_model_retrained_in_place(tmp_path):
                  info)
     with pytest.raises(RunFileError, match="fml_digest"):
         main(argv)
+
+
+def test_control_on_pinned_workers_gives_the_runs_of_one_process(tmp_path):
+    """--workers 2 shares the (Re, phase) cases among two processes pinned to a core each:
+    the same runs, tables and report as all cases in this process."""
+    from jaxfml import presets
+
+    fml = presets.assets("quick") / "fml" / "fml1_quick"
+    common = ["control", "--preset", "tiny", "--model", "fml1", "--controllers", "lift_p",
+              "--fml-dir", str(fml), "--re", "110,140", "--phases", "0,0.2",
+              "--cache", str(tmp_path / "cache")]
+    main([*common, "--out", str(tmp_path / "one")])
+    main([*common, "--out", str(tmp_path / "two"), "--workers", "2"])
+    for case in ("re110", "re140_phase0.2"):
+        one, two = (json.loads((tmp_path / w / case / "results.json").read_text())
+                    for w in ("one", "two"))
+        assert one["baseline_settings"] == two["baseline_settings"]
+        for name in ("baseline", "lift_p"):
+            assert two["runs"][name]["cd_mean"] == pytest.approx(one["runs"][name]["cd_mean"],
+                                                                 rel=1e-5)
+    assert (tmp_path / "two" / "results.md").read_text().count("| lift_p |") == 4
 
 
 def test_ppo_overrides_are_typed_and_checked():

@@ -139,8 +139,7 @@ def test_ppo_mpc_and_baselines_on_the_tiny_surrogate(tiny_run):
 
 def test_reproduce_runs_type1_and_type2_and_resumes(tiny_run, capsys):
     type1 = json.loads((tiny_run / "control" / "type1" / "re120" / "results.json").read_text())
-    assert set(type1["runs"]) == {"baseline", "constant", "lift_p", "lift_pd", "ppo",
-                                  "ppo_residual", "mpc"}
+    assert set(type1["runs"]) == {"baseline", "constant", "lift_p", "lift_pd", "ppo", "mpc"}
     assert set(type1["surrogate_reduction_pct"]) == {"zero", *type1["runs"]} - {"baseline"}
     type2 = json.loads((tiny_run / "control" / "type2" / "summary.json").read_text())
     assert set(type2) == {"110", "140"} and all(
@@ -157,7 +156,6 @@ def test_reproduce_runs_type1_and_type2_and_resumes(tiny_run, capsys):
     assert (tiny_run / "control" / "type2" / "type2.png").stat().st_size > 10_000
     config = json.loads((tiny_run / "config.json").read_text())
     assert config["type2_re"] == [110.0, 140.0]
-    assert config["ppo_residual_models"] == ["fml1"]
     runs = sorted((tiny_run / "control").glob("*/re*/*.npz"))
     stamps = [p.stat().st_mtime_ns for p in runs]
     main(["reproduce", "--preset", "tiny", "--out", str(tiny_run), "--cache",
@@ -168,20 +166,10 @@ def test_reproduce_runs_type1_and_type2_and_resumes(tiny_run, capsys):
     calls = json.loads((tiny_run / "timing.json").read_text())["calls"]
     assert len(calls) == 2 and set(calls[0]["stages"]) >= set(calls[1]["stages"]) >= {
         "generate fml1", "train-fml fml2", "refine fml2", "control type2"}
-    assert {"train-ppo fml1", "validate-fml fml2", "train-ppo fml1 residual"} <= set(
-        calls[0]["stages"])
-    # Only the models of presets.RESIDUAL_MODELS get a residual policy.
-    assert "train-ppo fml2 residual" not in calls[0]["stages"]
-    assert not (tiny_run / "ppo_residual" / "fml2").exists()
-    # The residual policy corrects the lift_pd law its refined surrogate's sweep picked.
-    rinfo = json.loads((tiny_run / "ppo_residual" / "fml1" / "policy.json").read_text())
-    final = json.loads((tiny_run / "refine" / "fml1" / "final.json").read_text())
-    assert rinfo["fml_dir"] == final["fml_dir"]
-    sweep = json.loads((tiny_run / "ppo_residual" / "fml1" / "surrogate_eval.json").read_text())
-    assert rinfo["ppo"]["residual"] == 0.5
-    assert rinfo["ppo"]["base_gains"] == sweep["summary"]["baseline_settings"]["lift_pd"]
-    assert type1["run_info"]["ppo_residual"]["ppo_residual_dir"] == str(
-        tiny_run / "ppo_residual" / "fml1")
+    assert {"train-ppo fml1", "validate-fml fml2", "train-ppo fml2"} <= set(calls[0]["stages"])
+    # The residual PPO policy is an option of train-ppo, not a stage of the pipeline.
+    assert not any("residual" in s for s in calls[0]["stages"])
+    assert not (tiny_run / "ppo_residual").exists()
     first, second = (c["total_s"] for c in calls)
     assert first == pytest.approx(sum(calls[0]["stages"].values()), abs=0.5)
     assert second < 0.5 * first
@@ -276,6 +264,35 @@ def test_refine_refuses_runs_of_other_settings(tiny_run, tmp_path):
                cache_dir=tiny_run / "cache", progress=False)
 
 
+def test_worker_made_data_and_refine_runs_match_one_process(tiny_run, tmp_path):
+    """reproduce shares the data chunks and each round's CFD runs among one pinned worker
+    per core (two on the suite's machine); made again in one process (chunks and runs as
+    vmapped batches) they agree to round-off."""
+    import dataclasses
+
+    from jaxfml.data import generate
+    from jaxfml.refine import refine
+
+    cfg = presets.data_config("tiny", "fml1")
+    one = load_dataset(generate(cfg, tmp_path / "data", cache_dir=tiny_run / "cache",
+                                progress=False))
+    made = load_dataset(tiny_run / "data" / "fml1")
+    np.testing.assert_array_equal(one.index, made.index)
+    np.testing.assert_allclose(one.V, made.V, rtol=1e-4, atol=1e-5)
+    np.testing.assert_array_equal(one.u, made.u)
+    rcfg = dataclasses.replace(presets.refine_config("tiny"), rounds=0)
+    refine(made, tiny_run / "fml" / "fml1", tiny_run / "ppo" / "fml1", rcfg,
+           _tiny_setup(tiny_run), tmp_path / "refine", cache_dir=tiny_run / "cache",
+           progress=False)
+    for c in rcfg.controllers:
+        with (np.load(tmp_path / "refine" / "round_00" / f"runs_{c}.npz") as a,
+              np.load(tiny_run / "refine" / "fml1" / "round_00" / f"runs_{c}.npz") as b):
+            assert str(a["source"]) == str(b["source"])
+            np.testing.assert_array_equal(a["index"], b["index"])
+            np.testing.assert_allclose(a["V"], b["V"], rtol=1e-4, atol=1e-5)
+            np.testing.assert_allclose(a["u"], b["u"], rtol=1e-4, atol=1e-5)
+
+
 def _tiny_setup(tiny_run):
     from jaxfml.refine import Setup
 
@@ -287,13 +304,23 @@ def _tiny_setup(tiny_run):
 
 @pytest.mark.slow
 def test_refine_retrains_a_residual_policy_from_scratch_and_keys_its_runs(tiny_run, tmp_path):
-    """refine --ppo residual=0.5 from a residual policy trained on another model: round 1
-    retrains a residual policy (not seeded by one of another model) around the lift_pd law
-    of its own sweep, and its runs are not those of the plain refinement."""
+    """refine --ppo residual=0.5 from a residual policy trained on another model (the
+    refined one): round 1 retrains a residual policy (not seeded by one of another model)
+    around the lift_pd law of its own sweep, and its runs are not those of the plain
+    refinement."""
+    final = json.loads((tiny_run / "refine" / "fml1" / "final.json").read_text())
+    trained = tmp_path / "ppo_residual"
+    main(["train-ppo", "--preset", "tiny", "--model", "fml1", "--fml-dir", final["fml_dir"],
+          "--ppo", "residual=0.5", "--out", str(trained), "--cache", str(tiny_run / "cache")])
+    # The residual policy corrects the lift_pd law its surrogate's sweep picked.
+    rinfo = json.loads((trained / "policy.json").read_text())
+    sweep = json.loads((trained / "surrogate_eval.json").read_text())
+    assert rinfo["fml_dir"] == final["fml_dir"] and rinfo["ppo"]["residual"] == 0.5
+    assert rinfo["ppo"]["base_gains"] == sweep["summary"]["baseline_settings"]["lift_pd"]
     out = tmp_path / "refine_residual"
     main(["refine", "--preset", "tiny", "--model", "fml1", "--data",
           str(tiny_run / "data" / "fml1"), "--fml-dir", str(tiny_run / "fml" / "fml1"),
-          "--ppo-dir", str(tiny_run / "ppo_residual" / "fml1"), "--ppo", "residual=0.5",
+          "--ppo-dir", str(trained), "--ppo", "residual=0.5",
           "--out", str(out), "--cache", str(tiny_run / "cache")])
     policy = json.loads((out / "round_01" / "ppo" / "policy.json").read_text())
     sweep = json.loads((out / "round_01" / "ppo" / "surrogate_eval.json").read_text())

@@ -44,15 +44,8 @@ def test_ship_assembles_what_the_manifest_names(tiny_run, tmp_path):
         model, params, norm, _ = load_fml(dest / ref["fml_dir"])
         _, _, pinfo = load_policy(dest / ref["ppo_dir"], n_m=model.config.n_m)
         assert pinfo["fml_digest"] == digest(params, norm, model.config.to_dict())
-        if m not in presets.RESIDUAL_MODELS:
-            assert "ppo_residual_dir" not in ref
-            assert not (dest / "refined" / m / "ppo_residual").exists()
-        else:
-            _, _, rinfo = load_policy(dest / ref["ppo_residual_dir"], n_m=model.config.n_m)
-            assert rinfo["fml_digest"] == pinfo["fml_digest"] and rinfo["ppo"]["residual"] > 0
-            rsum = json.loads((dest / ref["ppo_residual_dir"] / "surrogate_eval.json")
-                              .read_text())
-            assert ref["ppo_residual_surrogate_reduction_pct"] == rsum["summary"]["ppo_pct"]
+        assert "ppo_residual_dir" not in ref
+        assert not (dest / "refined" / m / "ppo_residual").exists()
         runs = sorted(p.name for p in (dest / ref["measured"]).glob("runs_*.npz"))
         assert runs == sorted(f"runs_{c}.npz" for c in {r["controller"] for r in last})
         with np.load(dest / ref["measured"] / runs[0]) as f:
@@ -71,15 +64,5 @@ def test_ship_refuses_other_presets_and_unfinished_runs_and_keeps_the_old(tiny_r
     (partial / "config.json").write_text(json.dumps({"preset": "tiny"}))
     with pytest.raises(ConfigError, match="missing"):
         ship(partial, dest, "tiny")
-    # A residual policy trained on another model than the refined one is refused.
-    import shutil
-
-    other = tmp_path / "other_residual"
-    shutil.copytree(tiny_run, other, ignore=shutil.ignore_patterns("cache"))
-    policy = other / "ppo_residual" / "fml1" / "policy.json"
-    info = json.loads(policy.read_text())
-    policy.write_text(json.dumps({**info, "fml_digest": "0" * len(info["fml_digest"])}))
-    with pytest.raises(ConfigError, match="no residual policy"):
-        ship(other, dest, "tiny")
     assert (dest / "manifest.json").read_text() == before
     assert not (tmp_path / "assets" / "tiny.tmp").exists()

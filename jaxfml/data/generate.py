@@ -10,7 +10,9 @@ signals are all open loop run the controls as given; a chunk with a feedback mem
 every member through the closed-loop law of :class:`jaxfml.data.excitation.Signal`.
 Chunks of trajectories run as one vmapped batch (sharded over the batch axis when several
 devices exist) and are written whole, atomically; a rerun skips finished chunks, and a
-trajectory that diverges is reported and left out, never written as NaN.
+trajectory that diverges is reported and left out, never written as NaN. On a CPU the
+chunks may be shared among worker processes pinned to one core each
+(:mod:`jaxfml.workers`).
 """
 
 from __future__ import annotations
@@ -174,8 +176,39 @@ def run_chunk(cfg: DataConfig, members: list[int], cache_dir, progress: bool = F
             "failed": np.asarray(members, np.int64)[bad]}
 
 
-def generate(cfg: DataConfig, out_dir, cache_dir="runs/cache", progress: bool = True) -> Path:
+def _chunk_state(cfg: DataConfig, out: Path, cache_dir) -> tuple:
+    return cfg, out, cache_dir
+
+
+def _write_chunk(state: tuple, c: int) -> int:
+    """Simulates chunk ``c`` and writes it atomically; returns ``c``."""
+    cfg, out, cache_dir = state
+    arrays = run_chunk(cfg, chunk_members(cfg, c), cache_dir)
+    atomic_save_npz(out / f"chunk_{c:05d}.npz", meta=np.array(json.dumps(chunk_meta(cfg))),
+                    **arrays)
+    return c
+
+
+def _spin_up_shared(cfg: DataConfig, chunks: list[int], cache_dir) -> None:
+    """Developed states of the Re that more than one of ``chunks`` starts from (FML-1's
+    single Re), made here once instead of by every worker at the same time."""
+    seen: dict[float, set] = {}
+    for c in chunks:
+        for j in chunk_members(cfg, c):
+            seen.setdefault(plan(cfg, j)[0], set()).add(c)
+    shared = sorted(re for re, cs in seen.items() if len(cs) > 1)
+    if shared:
+        developed_states(cfg.cfd, np.asarray(shared), cache_dir=cache_dir,
+                         t_min=cfg.spin_up_t_min, t_max=cfg.spin_up_t_max)
+
+
+def generate(cfg: DataConfig, out_dir, cache_dir="runs/cache", progress: bool = True,
+             workers: int = 1) -> Path:
     """Generates (or finishes) the data set in ``out_dir``; returns the folder.
+
+    Args:
+      workers: processes the missing chunks are shared among, each pinned to one CPU core
+        (:func:`jaxfml.workers.pinned_map`); 1 runs them here.
 
     Raises:
       DatasetError: ``out_dir`` already holds a data set made with another config.
@@ -189,14 +222,26 @@ def generate(cfg: DataConfig, out_dir, cache_dir="runs/cache", progress: bool = 
     if not (out / "config.json").exists() or old.n_sim != cfg.n_sim:
         atomic_write_json(out / "config.json", {"format": FORMAT, "config": cfg.to_dict(),
                                                 "version": jaxfml.__version__})
-    bar = tqdm(range(cfg.n_chunks), desc=f"generate {out.name}", unit="chunk",
-               disable=not progress)
-    for c in bar:
+    todo = []
+    for c in range(cfg.n_chunks):
         path = out / f"chunk_{c:05d}.npz"
-        members = chunk_members(cfg, c)
         if path.exists():
-            read_chunk(path, cfg, members)
-            continue
-        arrays = run_chunk(cfg, members, cache_dir)
-        atomic_save_npz(path, meta=np.array(json.dumps(chunk_meta(cfg))), **arrays)
+            read_chunk(path, cfg, chunk_members(cfg, c))
+        else:
+            todo.append(c)
+    state = (cfg, out, cache_dir)
+    workers = min(workers, len(todo))
+    with tqdm(total=cfg.n_chunks, initial=cfg.n_chunks - len(todo), unit="chunk",
+              desc=f"generate {out.name}" + (f", {workers} workers" if workers > 1 else ""),
+              disable=not progress) as bar:
+        if workers > 1:
+            from jaxfml.workers import pinned_map
+
+            _spin_up_shared(cfg, todo, cache_dir)
+            for _ in pinned_map(_write_chunk, todo, _chunk_state, state, workers):
+                bar.update()
+        else:
+            for c in todo:
+                _write_chunk(state, c)
+                bar.update()
     return out
