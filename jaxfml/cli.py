@@ -570,12 +570,21 @@ def _control(args) -> None:
     # The costliest first (a higher Re takes smaller steps), so that workers end together.
     cases = sorted(((float(re), float(p)) for re in reynolds for p in args.phases),
                    key=lambda c: -c[0])
-    workers = min(args.workers, len(cases))
+    from jaxfml.workers import worker_count
+
+    workers = 1 if args.workers <= 1 else worker_count(args.workers, len(cases))
     if workers > 1:
         from tqdm.auto import tqdm
 
+        from jaxfml.cfd.developed import developed_states
         from jaxfml.workers import pinned_map
 
+        # A Re of several start phases is spun up here, alone as in one process, so that
+        # no two workers make the same developed state at once.
+        for re in sorted({re for re, _ in cases if sum(c[0] == re for c in cases) > 1}):
+            developed_states(presets.closed_loop_cfd(args.preset, re, args.q_max,
+                                                     args.cells_per_d), [re],
+                             cache_dir=args.cache, **presets.spin_up_kwargs(args.preset))
         setup_args = (args, state["settings"])
         done = pinned_map(_worker_case, cases, _control_state, setup_args, workers)
         with tqdm(total=len(cases), desc=f"closed loop, {workers} workers",

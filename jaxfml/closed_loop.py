@@ -13,6 +13,7 @@ vmapped, jitted ``lax.scan`` (nothing is timed per call there).
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import time
@@ -246,6 +247,7 @@ def run_comparison(cfd: CylinderConfig, re: float, controllers: dict, n_m: int, 
     return table
 
 
+@functools.lru_cache(maxsize=16)
 def make_batched_loop(cfd: CylinderConfig, controller: Callable) -> Callable:
     """Returns ``run(flow, qoi, plan, seg, ctrl_params, re) -> (flow, qoi, plan, samples,
     u)``, jitted and vmapped over a batch (``ctrl_params`` shared by every member).
@@ -253,7 +255,9 @@ def make_batched_loop(cfd: CylinderConfig, controller: Callable) -> Callable:
     Each interval: u_c = controller(ctrl_params, qoi, plan), u = active * clip(u_c + eps,
     -1, 1), the CFD advances 0.1 with u and (C_D, C_L, u) are pushed onto ``qoi``, so the
     controller's history holds the applied control, noise included. ``seg = (eps [B, S],
-    active [B, S])``; ``active = 0`` runs the flow uncontrolled (a start phase).
+    active [B, S])``; ``active = 0`` runs the flow uncontrolled (a start phase). Cached
+    per (config, controller): a worker running one member after another reuses the
+    compiled loop.
     """
     interval = make_interval(cfd)
 

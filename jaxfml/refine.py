@@ -29,6 +29,7 @@ import hashlib
 import json
 import logging
 from pathlib import Path
+from typing import Callable
 
 import jax
 import jax.numpy as jnp
@@ -206,22 +207,21 @@ def _stack(parts: list, shape: tuple) -> np.ndarray:
 
 
 def _parallel_runs(cfg: RefineConfig, data_cfg, setup: Setup, dirs: tuple, todo: dict,
-                   cache_dir, workers: int, progress: bool) -> dict:
+                   cache_dir, workers: int, progress: bool, done: Callable) -> None:
     """Every run of ``todo`` ({name: (re [B], k_phase [B], noise [B, N])}) one at a time on
-    ``workers`` processes pinned to a core each (:mod:`jaxfml.workers`), as
-    :func:`jaxfml.closed_loop.controlled_runs` returns them per controller; each
-    controller's ``wall_s`` is its share (by the runs' own times) of the wall time of the
-    whole collection."""
-    import time
-
+    processes pinned to a core each (:mod:`jaxfml.workers`); ``done(name, got)`` receives
+    a controller's runs, as :func:`jaxfml.closed_loop.controlled_runs` returns a batch, as
+    soon as its last one is back. Its ``wall_s`` is the CPU seconds of its runs over the
+    number of workers."""
     from tqdm.auto import tqdm
 
-    from jaxfml.workers import pinned_map
+    from jaxfml.workers import pinned_map, worker_count
 
-    res_all = np.concatenate([m[0] for m in todo.values()])
-    # Spun up here once: the workers then find every developed state in the cache.
-    developed_states(data_cfg.cfd, np.unique(res_all), cache_dir=cache_dir, progress=progress,
-                     **setup.spin_up)
+    # The developed states are made here first, controller by controller as the batched
+    # path makes them (a batched spin-up's end depends on the Re spun up together).
+    for res, _, _ in todo.values():
+        developed_states(data_cfg.cfd, res, cache_dir=cache_dir, progress=progress,
+                         **setup.spin_up)
     total = data_cfg.n_phase + data_cfg.n_step
     # The costliest controller's runs first (MPC optimises at every step), so that the
     # workers end together.
@@ -230,27 +230,26 @@ def _parallel_runs(cfg: RefineConfig, data_cfg, setup: Setup, dirs: tuple, todo:
              for re, k, eps in zip(res, ks, noise, strict=True)]
     owner = [(name, i) for name, (res, _, _) in order for i in range(len(res))]
     got: dict = {name: [None] * len(m[0]) for name, m in todo.items()}
-    tic = time.perf_counter()
+    workers = worker_count(workers, len(items))
     state_args = (cfg, tuple(str(d) for d in dirs), setup.mpc, data_cfg.cfd, cache_dir,
                   setup.spin_up)
+    n = data_cfg.n_step
     with tqdm(total=len(items), desc=f"controlled runs, {workers} workers", unit="run",
               disable=not progress) as bar:
         for j, run in pinned_map(_member_run, items, _worker_state, state_args, workers):
             name, i = owner[j]
             got[name][i] = run
             bar.update()
-    wall = time.perf_counter() - tic
-    spent = {name: sum(r["wall_s"] for r in runs) for name, runs in got.items()}
-    out, n = {}, data_cfg.n_step
-    for name, runs in got.items():
-        kept = [i for i, r in enumerate(runs) if len(r["keep"])]
-        out[name] = {"V": _stack([runs[i]["V"] for i in kept], (n + 1, 2)),
-                     "u": _stack([runs[i]["u"] for i in kept], (n,)),
-                     "keep": np.asarray(kept, int),
-                     "failed": np.asarray([i for i, r in enumerate(runs) if len(r["failed"])],
-                                          int),
-                     "wall_s": wall * spent[name] / max(sum(spent.values()), 1e-9)}
-    return out
+            runs = got[name]
+            if any(r is None for r in runs):
+                continue
+            kept = [m for m, r in enumerate(runs) if len(r["keep"])]
+            done(name, {"V": _stack([runs[m]["V"] for m in kept], (n + 1, 2)),
+                        "u": _stack([runs[m]["u"] for m in kept], (n,)),
+                        "keep": np.asarray(kept, int),
+                        "failed": np.asarray([m for m, r in enumerate(runs)
+                                              if len(r["failed"])], int),
+                        "wall_s": sum(r["wall_s"] for r in runs) / workers})
 
 
 def collect(cfg: RefineConfig, data_cfg, setup: Setup, r: int, model, fml_digest: str,
@@ -262,7 +261,8 @@ def collect(cfg: RefineConfig, data_cfg, setup: Setup, r: int, model, fml_digest
 
     Args:
       workers: processes the runs are shared among, one run at a time, each pinned to one
-        CPU core; 1 runs each controller's runs here as one vmapped batch.
+        CPU core (a controller's file is written once its last run is back); 1 runs each
+        controller's runs here as one vmapped batch.
       dirs: (FML folder, PPO folder) the controllers were built from, which the workers
         build them from again (needed when ``workers`` > 1).
 
@@ -274,6 +274,7 @@ def collect(cfg: RefineConfig, data_cfg, setup: Setup, r: int, model, fml_digest
     """
     out = Path(out)
     e = len(setup.eval_re)
+    index_of = {name: c for c, name in enumerate(ctrls)}
     recs, todo, sources = {}, {}, {}
     for c, name in enumerate(ctrls):
         path = out / f"runs_{name}.npz"
@@ -288,38 +289,34 @@ def collect(cfg: RefineConfig, data_cfg, setup: Setup, r: int, model, fml_digest
             recs[name] = rec
         else:
             todo[name] = _members(cfg, data_cfg, setup, r, c, re_pool)
-    if workers > 1 and todo:
-        if dirs is None:
-            raise ConfigError("collect with workers > 1 needs the controllers' folders")
-        log.info("round %d: %s on the CFD, %d runs on %d workers", r, ", ".join(todo),
-                 sum(len(m[0]) for m in todo.values()), workers)
-        ran = _parallel_runs(cfg, data_cfg, setup, dirs, todo, cache_dir, workers, progress)
-    else:
-        ran = {}
-    for c, name in enumerate(ctrls):
-        if name not in todo:
-            continue
-        res, k_phase, noise = todo[name]
-        path, source = out / f"runs_{name}.npz", sources[name]
-        if name in ran:
-            got = ran[name]
-        else:
-            log.info("round %d: %s on the CFD, %d runs", r, name, len(res))
-            ctrl, plan0, cp = ctrls[name]
-            got = controlled_runs(data_cfg.cfd, ctrl, plan0, cp, model.config.n_m, res,
-                                  k_phase, noise, cache_dir=cache_dir, spin_up=setup.spin_up,
-                                  progress=progress)
+
+    def save(name: str, got: dict) -> None:
+        res = todo[name][0]
         keep, member = got["keep"], np.arange(len(res))
-        index = 10**6 * (r + 1) + 10**4 * c + member
+        index = 10**6 * (r + 1) + 10**4 * index_of[name] + member
         rec = {"V": got["V"], "u": got["u"], "re": res[keep], "index": index[keep],
                "failed": index[got["failed"]], "eval": (member < e)[keep],
                "noise": np.where(member < e, 0.0, cfg.noise)[keep],
-               "wall_s": np.float64(got["wall_s"]), "source": np.asarray(source)}
+               "wall_s": np.float64(got["wall_s"]), "source": np.asarray(sources[name])}
         meta = {**chunk_meta(data_cfg), "refine": {"round": r, "controller": name,
                                                    "fml_digest": fml_digest,
                                                    "config": cfg.to_dict()}}
-        atomic_save_npz(path, meta=np.asarray(json.dumps(meta)), **rec)
+        atomic_save_npz(out / f"runs_{name}.npz", meta=np.asarray(json.dumps(meta)), **rec)
         recs[name] = rec
+
+    if workers > 1 and todo:
+        if dirs is None:
+            raise ConfigError("collect with workers > 1 needs the controllers' folders")
+        log.info("round %d: %s on the CFD, %d runs on workers", r, ", ".join(todo),
+                 sum(len(m[0]) for m in todo.values()))
+        _parallel_runs(cfg, data_cfg, setup, dirs, todo, cache_dir, workers, progress, save)
+    else:
+        for name, (res, k_phase, noise) in todo.items():
+            log.info("round %d: %s on the CFD, %d runs", r, name, len(res))
+            ctrl, plan0, cp = ctrls[name]
+            save(name, controlled_runs(data_cfg.cfd, ctrl, plan0, cp, model.config.n_m, res,
+                                       k_phase, noise, cache_dir=cache_dir,
+                                       spin_up=setup.spin_up, progress=progress))
     return {name: recs[name] for name in ctrls}
 
 

@@ -1,3 +1,5 @@
+import os
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -9,6 +11,7 @@ from jaxfml.control.env import SurrogateParams
 from jaxfml.fml.model import FMLConfig, Normalizer, make_model
 
 jax.config.update("jax_numpy_rank_promotion", "raise")
+os.environ["JAX_NUMPY_RANK_PROMOTION"] = "raise"  # and in the worker processes they spawn
 
 
 @pytest.fixture(scope="session")

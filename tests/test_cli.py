@@ -1,4 +1,5 @@
 import json
+import re
 
 import numpy as np
 import pytest
@@ -94,14 +95,15 @@ def test_control_on_pinned_workers_gives_the_runs_of_one_process(tmp_path):
               "--cache", str(tmp_path / "cache")]
     main([*common, "--out", str(tmp_path / "one")])
     main([*common, "--out", str(tmp_path / "two"), "--workers", "2"])
-    for case in ("re110", "re140_phase0.2"):
+    for case in ("re110", "re110_phase0.2", "re140", "re140_phase0.2"):
         one, two = (json.loads((tmp_path / w / case / "results.json").read_text())
                     for w in ("one", "two"))
         assert one["baseline_settings"] == two["baseline_settings"]
         for name in ("baseline", "lift_p"):
             assert two["runs"][name]["cd_mean"] == pytest.approx(one["runs"][name]["cd_mean"],
                                                                  rel=1e-5)
-    assert (tmp_path / "two" / "results.md").read_text().count("| lift_p |") == 4
+    table = (tmp_path / "two" / "results.md").read_text()
+    assert len(re.findall(r"\| \+[\d.]+ \| lift_p \|", table)) == 4  # 2 Re x 2 phases
 
 
 def test_ppo_overrides_are_typed_and_checked():

@@ -23,6 +23,10 @@ def _fail(state, item):
     raise ConfigError(f"item {item} refused")
 
 
+def _bad_setup(offset):
+    raise ConfigError("no model here")
+
+
 def _diverge(state, item):
     raise DivergenceError(f"run {item} diverged", time=12.3, saved=None)
 
@@ -46,3 +50,10 @@ def test_a_diverging_run_in_a_worker_arrives_with_its_time():
     with pytest.raises(DivergenceError, match="run 3 diverged") as info:
         list(pinned_map(_diverge, [3], _setup, (0,), workers=1))
     assert info.value.time == 12.3 and info.value.saved is None
+
+
+def test_a_worker_that_cannot_start_breaks_the_pool_instead_of_hanging_it():
+    from concurrent.futures.process import BrokenProcessPool
+
+    with pytest.raises(BrokenProcessPool):
+        list(pinned_map(_where, [1, 2], _bad_setup, (0,), workers=2))

@@ -17,6 +17,7 @@ chunks may be shared among worker processes pinned to one core each
 
 from __future__ import annotations
 
+import collections
 import functools
 import json
 import logging
@@ -43,6 +44,7 @@ from jaxfml.data.dataset import (
     read_config,
 )
 from jaxfml.io import atomic_save_npz, atomic_write_json
+from jaxfml.workers import pinned_map, worker_count
 
 log = logging.getLogger(__name__)
 
@@ -119,6 +121,8 @@ def from_start(rec: np.ndarray, applied: np.ndarray, starts, n: int, keep):
     """The kept members' records from their start of control: (V [B', n + 1, 2] float32
     from ``rec`` [B, T + 1, 2], u [B', n] float32 from ``applied`` [B, T]), member i
     starting at ``starts[i]``."""
+    if len(keep) == 0:
+        return np.zeros((0, n + 1, 2), np.float32), np.zeros((0, n), np.float32)
     V = np.stack([rec[i, starts[i]:starts[i] + n + 1] for i in keep]).reshape(-1, n + 1, 2)
     u = np.stack([applied[i, starts[i]:starts[i] + n] for i in keep]).reshape(-1, n)
     return V.astype(np.float32), u.astype(np.float32)
@@ -189,17 +193,17 @@ def _write_chunk(state: tuple, c: int) -> int:
     return c
 
 
-def _spin_up_shared(cfg: DataConfig, chunks: list[int], cache_dir) -> None:
-    """Developed states of the Re that more than one of ``chunks`` starts from (FML-1's
-    single Re), made here once instead of by every worker at the same time."""
-    seen: dict[float, set] = {}
+def _spin_up_shared(cfg: DataConfig, chunks: list[int], cache_dir, progress: bool) -> None:
+    """The developed states of every chunk that shares a Re with another one (FML-1's
+    single Re), made here in chunk order before the workers start, so that no two workers
+    spin up one Re and each chunk's spin-up batch is the one a run in one process makes
+    (a batched spin-up's end depends on the Re spun up together)."""
+    res = {c: np.array([plan(cfg, j)[0] for j in chunk_members(cfg, c)]) for c in chunks}
+    count = collections.Counter(re for c in chunks for re in set(res[c].tolist()))
     for c in chunks:
-        for j in chunk_members(cfg, c):
-            seen.setdefault(plan(cfg, j)[0], set()).add(c)
-    shared = sorted(re for re, cs in seen.items() if len(cs) > 1)
-    if shared:
-        developed_states(cfg.cfd, np.asarray(shared), cache_dir=cache_dir,
-                         t_min=cfg.spin_up_t_min, t_max=cfg.spin_up_t_max)
+        if any(count[re] > 1 for re in res[c].tolist()):
+            developed_states(cfg.cfd, res[c], cache_dir=cache_dir, progress=progress,
+                             t_min=cfg.spin_up_t_min, t_max=cfg.spin_up_t_max)
 
 
 def generate(cfg: DataConfig, out_dir, cache_dir="runs/cache", progress: bool = True,
@@ -230,14 +234,12 @@ def generate(cfg: DataConfig, out_dir, cache_dir="runs/cache", progress: bool = 
         else:
             todo.append(c)
     state = (cfg, out, cache_dir)
-    workers = min(workers, len(todo))
+    workers = 1 if workers <= 1 or len(todo) <= 1 else worker_count(workers, len(todo))
     with tqdm(total=cfg.n_chunks, initial=cfg.n_chunks - len(todo), unit="chunk",
               desc=f"generate {out.name}" + (f", {workers} workers" if workers > 1 else ""),
               disable=not progress) as bar:
         if workers > 1:
-            from jaxfml.workers import pinned_map
-
-            _spin_up_shared(cfg, todo, cache_dir)
+            _spin_up_shared(cfg, todo, cache_dir, progress)
             for _ in pinned_map(_write_chunk, todo, _chunk_state, state, workers):
                 bar.update()
         else:
