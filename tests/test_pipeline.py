@@ -267,7 +267,10 @@ def test_refine_refuses_runs_of_other_settings(tiny_run, tmp_path):
 def test_worker_made_data_and_refine_runs_match_one_process(tiny_run, tmp_path):
     """reproduce shares the data chunks and each round's CFD runs among one pinned worker
     per core (two on the suite's machine); made again in one process (chunks and runs as
-    vmapped batches) they agree to round-off."""
+    vmapped batches) they agree: the chunks to round-off, the refinement runs member by
+    member (a run of one and a batch differ by round-off, which the young tiny wake
+    amplifies about 1.7 times per interval, so the runs are compared over their first
+    0.5 time units, where a member mixed up with another would differ at once)."""
     import dataclasses
 
     from jaxfml.data import generate
@@ -288,9 +291,11 @@ def test_worker_made_data_and_refine_runs_match_one_process(tiny_run, tmp_path):
         with (np.load(tmp_path / "refine" / "round_00" / f"runs_{c}.npz") as a,
               np.load(tiny_run / "refine" / "fml1" / "round_00" / f"runs_{c}.npz") as b):
             assert str(a["source"]) == str(b["source"])
-            np.testing.assert_array_equal(a["index"], b["index"])
-            np.testing.assert_allclose(a["V"], b["V"], rtol=1e-4, atol=1e-5)
-            np.testing.assert_allclose(a["u"], b["u"], rtol=1e-4, atol=1e-5)
+            for key in ("index", "eval", "noise", "re"):
+                np.testing.assert_array_equal(a[key], b[key])
+            assert a["V"].shape == b["V"].shape and a["u"].shape == b["u"].shape
+            np.testing.assert_allclose(a["V"][:, :6], b["V"][:, :6], atol=1e-4)
+            np.testing.assert_allclose(a["u"][:, :5], b["u"][:, :5], atol=1e-4)
 
 
 def _tiny_setup(tiny_run):
