@@ -3,8 +3,9 @@ core side by side (what ``jaxfml control --workers`` and ``reproduce`` do), and 
 batch over every core.
 
 Each case runs in fresh processes (XLA sizes its thread pool when it starts, so a pin must
-come before JAX does): ms per 0.1 time units of one run on the ``quick`` mesh at Re = 300
-(``--quick``: the ``tiny`` mesh, fewer intervals), the best of ``--repeats`` calls after
+come before JAX does): ms per 0.1 time units of one run on the ``quick`` mesh at the
+preset's lowest Re (100; a batch spans its Re range) (``--quick``: the ``tiny`` mesh,
+fewer intervals), the best of ``--repeats`` calls after
 compilation, and the runs x intervals per wall second that the case delivers in all.
 
     python benchmarks/cfd_workers.py [--quick] [--json PATH]

@@ -469,7 +469,8 @@ def _control_state(args, settings: dict | None = None) -> dict:
     fml_dir = args.fml_dir or _dir("fml", args)
     model, fml_params, norm, _ = load_fml(fml_dir)
     n_m = model.config.n_m
-    names = _control_names(args)
+    names = [n for n in (args.controllers or DEFAULT_CONTROLLERS[args.model]).split(",")
+             if n and n != "zero"]
     out = Path(args.out or _dir("control", args))
     # Stored runs are keyed by what the models are, not only where they live: a model or
     # policy retrained in place gets its runs refused instead of silently reused.
@@ -510,11 +511,6 @@ def _control_state(args, settings: dict | None = None) -> dict:
     return {"args": args, "out": out, "n_m": n_m, "fml": (fml_params, norm), "info": info,
             "run_info": run_info, "settings": settings, "controllers": controllers,
             "compare": compare, "t_end": t_end, "predicted": {}}
-
-
-def _control_names(args) -> list[str]:
-    return [n for n in (args.controllers or DEFAULT_CONTROLLERS[args.model]).split(",")
-            if n and n != "zero"]
 
 
 def _control_case(state: dict, case: tuple[float, float], progress: bool = True) -> dict:
@@ -560,8 +556,11 @@ def _case_name(case: tuple[float, float]) -> str:
 
 
 def _control(args) -> None:
+    import collections
+
     from jaxfml import presets
     from jaxfml.report import write_report
+    from jaxfml.workers import worker_count
 
     state = _control_state(args)
     reynolds = (list(args.re) if args.re is not None else
@@ -570,9 +569,7 @@ def _control(args) -> None:
     # The costliest first (a higher Re takes smaller steps), so that workers end together.
     cases = sorted(((float(re), float(p)) for re in reynolds for p in args.phases),
                    key=lambda c: -c[0])
-    from jaxfml.workers import worker_count
-
-    workers = 1 if args.workers <= 1 else worker_count(args.workers, len(cases))
+    workers = worker_count(args.workers, len(cases))
     if workers > 1:
         from tqdm.auto import tqdm
 
@@ -581,7 +578,8 @@ def _control(args) -> None:
 
         # A Re of several start phases is spun up here, alone as in one process, so that
         # no two workers make the same developed state at once.
-        for re in sorted({re for re, _ in cases if sum(c[0] == re for c in cases) > 1}):
+        phases_of = collections.Counter(re for re, _ in cases)
+        for re in sorted(re for re, n in phases_of.items() if n > 1):
             developed_states(presets.closed_loop_cfd(args.preset, re, args.q_max,
                                                      args.cells_per_d), [re],
                              cache_dir=args.cache, **presets.spin_up_kwargs(args.preset))

@@ -234,7 +234,7 @@ def generate(cfg: DataConfig, out_dir, cache_dir="runs/cache", progress: bool = 
         else:
             todo.append(c)
     state = (cfg, out, cache_dir)
-    workers = 1 if workers <= 1 or len(todo) <= 1 else worker_count(workers, len(todo))
+    workers = worker_count(workers, len(todo))
     with tqdm(total=cfg.n_chunks, initial=cfg.n_chunks - len(todo), unit="chunk",
               desc=f"generate {out.name}" + (f", {workers} workers" if workers > 1 else ""),
               disable=not progress) as bar:
