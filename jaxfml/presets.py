@@ -280,17 +280,17 @@ def mpc_config(preset: str):
 
 
 def refine_config(preset: str):
-    """Closed-loop data aggregation (:mod:`jaxfml.refine`): three rounds of seven noisy
-    runs per controller for ``quick`` (about a quarter of its data set per round), 15 for
-    ``paper``; one round of one for ``tiny``, without PPO on the CFD (its policy is still
-    retrained, warm-started)."""
+    """Closed-loop data aggregation (:mod:`jaxfml.refine`): three rounds of five noisy
+    runs for each of the four controllers for ``quick`` (about a quarter of its data set
+    per round), 11 for ``paper``; one round of one for ``tiny``, without PPO on the CFD
+    (its policy is still retrained, warm-started)."""
     from jaxfml.refine import RefineConfig
 
     _check(preset, "fml1")
-    return {"tiny": RefineConfig(rounds=1, controllers=("lift_p", "mpc"), n_explore=1,
+    return {"tiny": RefineConfig(rounds=1, controllers=("lift_p", "gain_mpc", "mpc"), n_explore=1,
                                  fml_steps=20, ppo_episodes=4, ppo_seeds=1),
             "quick": RefineConfig(),
-            "paper": RefineConfig(n_explore=15, fml_steps=20_000, ppo_episodes=5000,
+            "paper": RefineConfig(n_explore=11, fml_steps=20_000, ppo_episodes=5000,
                                   ppo_seeds=4)}[preset]
 
 

@@ -77,8 +77,8 @@ class RefineConfig:
     """
 
     rounds: int = 3
-    controllers: tuple[str, ...] = ("lift_p", "ppo", "mpc")
-    n_explore: int = 7
+    controllers: tuple[str, ...] = ("lift_p", "gain_mpc", "ppo", "mpc")
+    n_explore: int = 5
     noise: float = 0.3
     fml_steps: int = 5000
     fml_lr: float = 2e-4
