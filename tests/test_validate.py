@@ -43,3 +43,31 @@ def test_dfg_2d1_markers_converge_to_the_benchmark(tmp_path):
     assert coarse["steady"] and fine["steady"], rows
     assert lo * 0.995 <= fine["cd"] <= hi * 1.005, fine
     assert abs(fine["cd"] - mid) < abs(coarse["cd"] - mid) < abs(mask["cd"] - mid), rows
+
+
+@pytest.mark.slow
+def test_dfg_checks_outflow_time_step_and_force_balance_agree(tmp_path):
+    """The 2D-2 sensitivity checks on the 20 cells/D channel (T = 40): moving the outflow
+    10 D further and halving the time step leave the periodic extremes where they were,
+    and the independent control-volume balance gives the momentum exchange's force over a
+    period, step by step."""
+    from jaxfml.cfd.validate import run_dfg_checks
+
+    out = run_dfg_checks(tmp_path, cells_per_d=20, ib="mask", t_end=40.0)
+    rows = {r["variant"]: r for r in out["rows"]}
+    assert set(rows) == {"base", "outflow at 30 D", "half time step"}
+    base = rows["base"]
+    assert 0.29 < base["st"] < 0.31 and base["cl_max"] > 0.8 and base["cl_min"] < -0.8, base
+    for name in ("outflow at 30 D", "half time step"):
+        r = rows[name]
+        assert r["cd_max"] == pytest.approx(base["cd_max"], rel=0.002), (name, r)
+        assert r["cl_max"] == pytest.approx(base["cl_max"], abs=0.005), (name, r)
+        assert r["st"] == pytest.approx(base["st"], abs=0.002), (name, r)
+    force = out["force"]
+    ex, cv = force["extremes"]["momentum_exchange"], force["extremes"]["control_volume"]
+    assert force["control_volume"][0] == pytest.approx(force["momentum_exchange"][0], rel=0.002)
+    for key in ("cd_max", "cd_min"):
+        assert cv[key] == pytest.approx(ex[key], rel=0.003), (key, ex, cv)
+    for key in ("cl_max", "cl_min"):
+        assert cv[key] == pytest.approx(ex[key], abs=0.003), (key, ex, cv)
+    assert "control volume" in (tmp_path / "dfg_checks.md").read_text()
