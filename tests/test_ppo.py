@@ -15,25 +15,33 @@ from jaxfml.control.ppo import (
     gaussian_log_prob,
     make_policy,
     make_train,
+    make_updates,
     ppo_loss,
 )
 
 
 def test_gae_hand_computed():
-    # gamma 0.9, lambda 0.8; the episode ends after t = 2, so last_value is ignored.
-    # t=2: delta = 2 - 1.0 = 1.0                     -> A = 1.0
-    # t=1: delta = 0 + 0.9 * 1.0 - 0.2 = 0.7         -> A = 0.7 + 0.72 * 1.0 = 1.42
-    # t=0: delta = 1 + 0.9 * 0.2 - 0.5 = 0.68        -> A = 0.68 + 0.72 * 1.42 = 1.7024
+    # gamma 0.9, lambda 0.8, the segment's end bootstrapped with last_value = 3.
+    # t=2: delta = 2 + 0.9 * 3 - 1.0 = 3.7           -> A = 3.7
+    # t=1: delta = 0 + 0.9 * 1.0 - 0.2 = 0.7         -> A = 0.7 + 0.72 * 3.7 = 3.364
+    # t=0: delta = 1 + 0.9 * 0.2 - 0.5 = 0.68        -> A = 0.68 + 0.72 * 3.364 = 3.10208
     adv, ret = compute_gae(jnp.asarray([[1.0], [0.0], [2.0]]), jnp.asarray([[0.5], [0.2], [1.0]]),
-                           jnp.asarray([[0.0], [0.0], [1.0]]), jnp.asarray([9.0]), 0.9, 0.8)
-    np.testing.assert_allclose(np.asarray(adv[:, 0]), [1.7024, 1.42, 1.0], rtol=1e-6)
-    np.testing.assert_allclose(np.asarray(ret[:, 0]), [2.2024, 1.62, 2.0], rtol=1e-6)
+                           jnp.asarray([3.0]), 0.9, 0.8)
+    np.testing.assert_allclose(np.asarray(adv[:, 0]), [3.10208, 3.364, 3.7], rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(ret[:, 0]), [3.60208, 3.564, 4.7], rtol=1e-6)
 
 
-def test_gae_bootstraps_when_not_done():
-    adv, _ = compute_gae(jnp.asarray([[1.0]]), jnp.asarray([[0.0]]), jnp.asarray([[0.0]]),
-                         jnp.asarray([2.0]), 0.5, 1.0)
-    assert float(adv[0, 0]) == pytest.approx(2.0)  # 1 + 0.5 * 2 - 0
+def test_gae_of_a_constant_reward_is_the_discounted_sum_to_infinity():
+    # A continuing task: with V = r / (1 - gamma) everywhere and the end bootstrapped,
+    # every advantage is zero (a time limit is not a terminal state); with the end
+    # terminal, the last step's advantage is r - V.
+    gamma, r = 0.9, 0.5
+    v = r / (1 - gamma)
+    adv, _ = compute_gae(jnp.full((200, 3), r), jnp.full((200, 3), v), jnp.full(3, v),
+                         gamma, 0.95)
+    np.testing.assert_allclose(np.asarray(adv), 0.0, atol=1e-4)
+    adv, _ = compute_gae(jnp.full((200, 3), r), jnp.full((200, 3), v), jnp.zeros(3), gamma, 0.95)
+    np.testing.assert_allclose(np.asarray(adv[-1]), r - v, rtol=1e-6)
 
 
 def test_ppo_loss_pieces_hand_values():
@@ -44,7 +52,7 @@ def test_ppo_loss_pieces_hand_values():
     logp = float(gaussian_log_prob(1.0, 0.0, 0.0))  # -0.5 - log sqrt(2 pi) = -1.418939
     assert logp == pytest.approx(-1.4189385, rel=1e-6)
     tr = Transition(jnp.zeros((2, 3)), jnp.ones(2), jnp.full(2, logp - np.log(1.5)),
-                    jnp.zeros(2), jnp.zeros(2), jnp.zeros(2))
+                    jnp.zeros(2), jnp.zeros(2))
     total, m = ppo_loss(net, cfg)(params, tr, jnp.asarray([1.0, -1.0]), jnp.asarray([2.0, 0.0]))
     # ratio 1.5: A = +1 -> min(1.5, 1.2) = 1.2; A = -1 -> min(-1.5, -1.2) = -1.5
     assert float(m["policy_loss"]) == pytest.approx(0.15, rel=1e-5)
@@ -83,6 +91,33 @@ def test_ppo_learns_a_known_problem():
     for target in (-0.5, 0.0, 0.6):
         a = float(policy(out.params, jnp.asarray([target, 1.0])))
         assert abs(a - target) < 0.2
+
+
+def test_episodes_longer_than_a_segment_carry_the_environments_over():
+    # episode_steps = 400: the toy environments run on through the second update (their
+    # step counter reaches 400, the target drawn at the reset is kept) and restart at the
+    # third.
+    cfg = PPOConfig(n_envs=4, episodes=12, minibatches=4, hidden=(8,), episode_steps=400,
+                    bootstrap=True)
+    init, updates, _ = make_updates(_toy_env(), cfg, np.zeros(2, np.float32),
+                                    np.ones(2, np.float32))
+    run = jax.jit(updates, static_argnums=2)
+    carry = init(jax.random.PRNGKey(0), None)
+    seen = []
+    for _ in range(3):
+        carry, _, _ = run(carry, None, 1)
+        seen.append((np.asarray(carry.env_state.t), np.asarray(carry.env_state.target),
+                     np.asarray(carry.episode_t)))
+    np.testing.assert_array_equal(seen[0][0], 200)
+    np.testing.assert_array_equal(seen[1][0], 400)
+    np.testing.assert_array_equal(seen[2][0], 200)
+    np.testing.assert_array_equal([s[2] for s in seen], [[200] * 4, [400] * 4, [200] * 4])
+    np.testing.assert_array_equal(seen[0][1], seen[1][1])
+    assert not np.any(seen[2][1] == seen[1][1])
+    with pytest.raises(ConfigError, match="episode_steps"):
+        PPOConfig(episode_steps=300, bootstrap=True)
+    with pytest.raises(ConfigError, match="bootstrap"):
+        PPOConfig(episode_steps=400)
 
 
 def test_ppo_config_validation():

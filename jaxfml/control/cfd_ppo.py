@@ -64,7 +64,7 @@ def train_ppo_cfd(cfd: CylinderConfig, reynolds, cfg: PPOConfig, out, *, n_m: in
     meta = {"format": FORMAT, "trained_on": "cfd", "cfd": cfd.key(), "ppo": cfg.to_dict(),
             "n_m": n_m, "reynolds": [float(r) for r in np.atleast_1d(reynolds)],
             "phases": [float(p) for p in phases], "seed": seed}
-    carry = init(jax.random.PRNGKey(seed))
+    carry = init(jax.random.PRNGKey(seed), params)
     history = {"update": [], "mean_return": [], "wall_s": [], "metrics": {}}
     mgr = ocp.CheckpointManager(out / "ckpt", options=ocp.CheckpointManagerOptions(
         max_to_keep=2))

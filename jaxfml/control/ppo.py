@@ -11,6 +11,18 @@ robot control"): the action is the PD lift law a_PD(s_n) of
 correction of bounded size around it. Rewards enter as
 (r + j_ref) / j_scale, an affine map that leaves the optimal policy of the fixed-length
 episodes unchanged and keeps values of order one.
+
+Each update's rollout is one segment of 200 steps, the paper's episode, and by default
+its end is a terminal state for GAE (the value after it is zero), as in the paper. Flow
+control is a continuing task, though, and the episode length a time limit: ``bootstrap``
+takes the value of the state after the segment's last step instead (Pardo et al. 2018,
+"Time limits in reinforcement learning"), and an episode may then span several segments
+(``episode_steps``), the environments carried over from one update to the next and
+restarted from a developed history only when their episode is over, so that training sees
+the controlled flow long after the switch-on transient, where a T = 200 run is scored.
+Neither is the default: on the refined FML-1 neither gave more on the CFD, and both
+widened the gap between the surrogate's prediction and the CFD (README, "Controllers on
+the surrogate").
 """
 
 from __future__ import annotations
@@ -46,6 +58,12 @@ class PPOConfig:
         the best.
       residual: rho of a residual policy, a_n = a_PD(s_n) + rho clip(pi(s_n), -1, 1); 0 is
         the network alone (the paper's).
+      bootstrap: the end of each 200-step segment is bootstrapped with the value of the
+        state after it (a time limit), not a terminal state (False: the paper's).
+      episode_steps: steps of 0.1 an episode lasts before its environment restarts from a
+        developed history, a multiple of the 200-step rollout segment (200: the paper's
+        episodes; longer ones need ``bootstrap``). ``episodes`` counts segments, so the
+        sample budget does not depend on it.
       base_gains: [k_p, k_d] of a_PD; None until the caller resolves them (``train_ppo``
         takes the lift_pd law of its baseline sweep on the same surrogate).
     """
@@ -68,6 +86,8 @@ class PPOConfig:
     seeds: int = 1
     residual: float = 0.0
     base_gains: tuple[float, float] | None = None
+    bootstrap: bool = False
+    episode_steps: int = EPISODE
 
     def __post_init__(self):
         if self.seeds < 1:
@@ -78,6 +98,12 @@ class PPOConfig:
                 np.isfinite(self.base_gains))):
             raise ConfigError(f"base_gains must be two finite numbers [k_p, k_d], got "
                               f"{self.base_gains}")
+        if self.episode_steps < EPISODE or self.episode_steps % EPISODE:
+            raise ConfigError(f"episode_steps must be a positive multiple of {EPISODE}, got "
+                              f"{self.episode_steps}")
+        if self.episode_steps > EPISODE and not self.bootstrap:
+            raise ConfigError("episodes longer than one segment go on after it: they need "
+                              "bootstrap = True")
         if self.n_envs < 1 or self.episodes < self.n_envs or self.episodes % self.n_envs:
             raise ConfigError("episodes must be a positive multiple of n_envs")
         if (self.n_envs * EPISODE) % self.minibatches:
@@ -150,19 +176,20 @@ class Transition(NamedTuple):
     log_prob: jnp.ndarray
     value: jnp.ndarray
     reward: jnp.ndarray
-    done: jnp.ndarray
 
 
 def gaussian_log_prob(x, mean, log_std):
     return -0.5 * ((x - mean) / jnp.exp(log_std)) ** 2 - log_std - 0.5 * jnp.log(2 * jnp.pi)
 
 
-def compute_gae(reward, value, done, last_value, gamma: float, lam: float):
-    """Generalised advantage estimation by a reverse scan.
+def compute_gae(reward, value, last_value, gamma: float, lam: float):
+    """Generalised advantage estimation by a reverse scan over one segment with no terminal
+    state inside it.
 
     Args:
-      reward, value, done: [T, B]; done[t] = 1 if the episode ended after step t.
-      last_value: [B] value of the state after the last step.
+      reward, value: [T, B].
+      last_value: [B] value of the state after the last step (0: the segment's end is
+        terminal).
 
     Returns:
       (advantages [T, B], returns = advantages + value [T, B]).
@@ -170,13 +197,13 @@ def compute_gae(reward, value, done, last_value, gamma: float, lam: float):
 
     def back(carry, x):
         gae, next_value = carry
-        r, v, d = x
-        delta = r + gamma * next_value * (1 - d) - v
-        gae = delta + gamma * lam * (1 - d) * gae
+        r, v = x
+        delta = r + gamma * next_value - v
+        gae = delta + gamma * lam * gae
         return (gae, v), gae
 
-    _, adv = jax.lax.scan(back, (jnp.zeros_like(last_value), last_value),
-                          (reward, value, done), reverse=True)
+    _, adv = jax.lax.scan(back, (jnp.zeros_like(last_value), last_value), (reward, value),
+                          reverse=True)
     return adv, adv + value
 
 
@@ -222,18 +249,27 @@ def _obs_normaliser(shift, scale):
 
 
 class Carry(NamedTuple):
-    """What PPO carries from one update to the next (save it to resume a run)."""
+    """What PPO carries from one update to the next (save it to resume a run).
+
+    Attributes:
+      params, opt_state, key: networks, Adam state, PRNG key.
+      env_state: the batch of environment states where the last segment ended.
+      episode_t: [n_envs] steps each environment's episode has run.
+    """
 
     params: dict
     opt_state: tuple
     key: jnp.ndarray
+    env_state: object
+    episode_t: jnp.ndarray
 
 
 def make_updates(env: Env, cfg: PPOConfig, obs_shift, obs_scale):
-    """Returns ``(init(key, params0=None) -> Carry, updates(carry, env_params, n) ->
-    (carry, returns [n], metrics), net)``: PPO split into a start and ``n`` updates (``n``
-    static), so a long run can be done in chunks with its carry saved between them; the
-    chunks compose to exactly the one-call :func:`make_train`.
+    """Returns ``(init(key, env_params, params0=None) -> Carry, updates(carry, env_params,
+    n) -> (carry, returns [n], metrics), net)``: PPO split into a start and ``n`` updates
+    (``n`` static), so a long run can be done in chunks with its carry saved between them;
+    the chunks compose to exactly the one-call :func:`make_train`. ``returns`` are the mean
+    raw reward sums of each update's 200-step segment.
 
     ``obs_shift``, ``obs_scale`` [n_obs] normalise observations inside the networks (they
     are stored with the policy for deployment).
@@ -246,17 +282,32 @@ def make_updates(env: Env, cfg: PPOConfig, obs_shift, obs_scale):
     batch = cfg.n_envs * EPISODE
     mb = batch // cfg.minibatches
 
-    def init(key, params0=None) -> Carry:
+    def reset_all(env_params, key):
+        return jax.vmap(env.reset, in_axes=(None, 0))(env_params,
+                                                      jax.random.split(key, cfg.n_envs))
+
+    def init(key, env_params, params0=None) -> Carry:
         init_key, key = jax.random.split(key)
         params = (net.init(init_key, jnp.zeros((env.obs_size,))) if params0 is None
                   else params0)
-        return Carry(params, opt.init(params), key)
+        # Every episode counts as over, so the first update restarts them all.
+        states = jax.eval_shape(reset_all, env_params, key)
+        states = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), states)
+        return Carry(params, opt.init(params), key, states,
+                     jnp.full(cfg.n_envs, cfg.episode_steps, jnp.int32))
+
+    def restart(carry: Carry, env_params, key):
+        """The carried states, those whose episode is over replaced by fresh starts."""
+        over = carry.episode_t >= cfg.episode_steps
+        fresh = reset_all(env_params, key)
+        pick = lambda f, s: jnp.where(over.reshape((-1,) + (1,) * (f.ndim - 1)), f, s)
+        return (jax.tree_util.tree_map(pick, fresh, carry.env_state),
+                jnp.where(over, 0, carry.episode_t) + EPISODE)
 
     def update(carry: Carry, env_params):
-        params, opt_state, key = carry
+        params, opt_state, key = carry.params, carry.opt_state, carry.key
         key, reset_key, act_key, perm_key = jax.random.split(key, 4)
-        states = jax.vmap(env.reset, in_axes=(None, 0))(
-            env_params, jax.random.split(reset_key, cfg.n_envs))
+        states, episode_t = restart(carry, env_params, reset_key)
 
         def act(c, k):
             st = c
@@ -264,15 +315,19 @@ def make_updates(env: Env, cfg: PPOConfig, obs_shift, obs_scale):
             obs = norm_obs(raw)
             mean, log_std, value = net.apply(params, obs)
             a = mean + jnp.exp(log_std) * jax.random.normal(k, mean.shape)
-            st, r, d = jax.vmap(env.step, in_axes=(None, 0, 0))(env_params, st,
-                                                                 env_action(cfg, raw, a))
+            # The environments' done flag marks the end of the 200-step segment, which
+            # ``cfg.bootstrap`` decides the meaning of (module docstring).
+            st, r, _ = jax.vmap(env.step, in_axes=(None, 0, 0))(env_params, st,
+                                                                env_action(cfg, raw, a))
             tr = Transition(obs, a, gaussian_log_prob(a, mean, log_std), value,
-                            (r + cfg.j_ref) / cfg.j_scale, d.astype(jnp.float32))
+                            (r + cfg.j_ref) / cfg.j_scale)
             return st, (tr, r)
 
         states, (traj, raw) = jax.lax.scan(act, states, jax.random.split(act_key, EPISODE))
-        adv, ret = compute_gae(traj.reward, traj.value, traj.done,
-                               jnp.zeros(cfg.n_envs), cfg.gamma, cfg.gae_lambda)
+        last_value = (net.apply(params, norm_obs(jax.vmap(env.observe)(states)))[2]
+                      if cfg.bootstrap else jnp.zeros(cfg.n_envs))
+        adv, ret = compute_gae(traj.reward, traj.value, last_value, cfg.gamma,
+                               cfg.gae_lambda)
         flat = jax.tree_util.tree_map(lambda x: x.reshape((batch,) + x.shape[2:]),
                                       (traj, adv, ret))
 
@@ -294,7 +349,7 @@ def make_updates(env: Env, cfg: PPOConfig, obs_shift, obs_scale):
         (params, opt_state), m = jax.lax.scan(epoch, (params, opt_state),
                                               jax.random.split(perm_key, cfg.epochs))
         m = jax.tree_util.tree_map(jnp.mean, m)
-        return Carry(params, opt_state, key), (raw.sum(0).mean(), m)
+        return Carry(params, opt_state, key, states, episode_t), (raw.sum(0).mean(), m)
 
     def updates(carry: Carry, env_params, n: int):
         carry, (returns, metrics) = jax.lax.scan(lambda c, _: update(c, env_params), carry,
@@ -312,7 +367,8 @@ def make_train(env: Env, cfg: PPOConfig, obs_shift, obs_scale):
     init, updates, net = make_updates(env, cfg, obs_shift, obs_scale)
 
     def train(key, env_params, params0=None):
-        carry, returns, metrics = updates(init(key, params0), env_params, cfg.updates)
+        carry, returns, metrics = updates(init(key, env_params, params0), env_params,
+                                          cfg.updates)
         return TrainOut(carry.params, returns, metrics)
 
     return train, net

@@ -46,7 +46,8 @@ def reward_map(histories: np.ndarray) -> tuple[float, float]:
 def train_ppo(fml_dir, histories: np.ndarray, cfg: PPOConfig, out_dir, seed: int = 0,
               mpc_cfg: MPCConfig | None = mpc_lib.DEFAULT, init_policy=None) -> dict:
     """Trains ``cfg.seeds`` policies at once (vmapped) on the surrogate in ``fml_dir``, keeps
-    the one with the best surrogate score and writes ``out_dir``.
+    the one with the best surrogate score (the mean C_D of episodes of ``cfg.episode_steps``
+    from the episode starts) and writes ``out_dir``.
 
     ``cfg.j_ref`` / ``cfg.j_scale`` left at 0 / 1 are replaced by :func:`reward_map`.
     ``histories.npz`` keeps the developed histories the episodes start from, so every
@@ -92,8 +93,10 @@ def train_ppo(fml_dir, histories: np.ndarray, cfg: PPOConfig, out_dir, seed: int
     policy = make_policy(net, shift, scale, cfg)
     zero = zero_cd(env, env_params, states)
     ctrl, plan0 = ppo_controller(policy, n_m)
-    per_seed = jax.jit(jax.vmap(jax.vmap(make_episode(env, ctrl), in_axes=(None, 0, None, None)),
-                                in_axes=(None, None, 0, None)))  # [seeds, starts, 200]
+    # Each seed is scored by episodes of the length it was trained on, from the same starts.
+    episode = make_episode(env, ctrl, cfg.episode_steps)
+    per_seed = jax.jit(jax.vmap(jax.vmap(episode, in_axes=(None, 0, None, None)),
+                                in_axes=(None, None, 0, None)))  # [seeds, starts, steps]
     cd = np.asarray(per_seed(env_params, states, result.params, plan0)[0], np.float64)
     seed_pct = (100.0 * (1.0 - cd.mean(axis=(1, 2)) / zero)).tolist()
     best = int(np.argmax(seed_pct))
