@@ -304,14 +304,18 @@ def _data_study(args) -> None:
 
 def _parse_field(hint, value: str):
     """``value`` as a config field of type ``hint``: a tuple (``tuple[int, ...]``,
-    ``tuple[float, float] | None``) from comma-separated items, anything else by calling
-    the type (``X | None`` as ``X``)."""
+    ``tuple[float, float] | None``) from comma-separated items, a bool from true / false
+    (or 1 / 0), anything else by calling the type (``X | None`` as ``X``)."""
     import typing
 
     if typing.get_origin(hint) is not tuple:
         hint = next((a for a in typing.get_args(hint) if a is not type(None)), hint)
     if typing.get_origin(hint) is tuple:
         return tuple(typing.get_args(hint)[0](v) for v in value.split(","))
+    if hint is bool:  # bool("false") is True
+        if value.lower() not in ("true", "false", "1", "0"):
+            raise ValueError(f"expected true or false, got {value!r}")
+        return value.lower() in ("true", "1")
     return hint(value)
 
 

@@ -121,6 +121,11 @@ def test_ppo_overrides_are_typed_and_checked():
         _override(PPOConfig(), ["sedes=3"])
     with pytest.raises(SystemExit, match="seeds=x"):
         _override(PPOConfig(), ["seeds=x"])
+    assert _override(PPOConfig(), ["bootstrap=false"]).bootstrap is False
+    cfg = _override(PPOConfig(), ["bootstrap=True", "episode_steps=1000"])
+    assert cfg.bootstrap is True and cfg.episode_steps == 1000
+    with pytest.raises(SystemExit, match="true or false"):
+        _override(PPOConfig(), ["bootstrap=yes"])
     cfg = _override(PPOConfig(), ["residual=0.5", "base_gains=-0.5,-0.375"])
     assert (cfg.residual, cfg.base_gains) == (0.5, (-0.5, -0.375))
 
