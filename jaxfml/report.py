@@ -104,7 +104,9 @@ def _row(res: dict, name: str, row: dict, err: dict | None, marg: dict) -> str:
 def write_report(root, title: str = "Closed loop") -> Path:
     """Writes ``root/results.md``, ``root/summary.json``, per Re ``closed_loop.png`` (C_D,
     control, C_L) and ``vorticity.png`` (baseline beside controlled at t_end / 2 and t_end),
-    and ``root/type2.png`` (one C_D panel per Re) when there are several Re. The FML error
+    and ``root/type2.png`` (one C_D panel per Re) when there are several Re. The figures and
+    summary.json show each Re's earliest start phase (``start_phase`` in the summary); the
+    tables every start. The FML error
     column is the run's own surrogate predicting each recorded run (:func:`surrogate_errors`)."""
     root = Path(root)
     cases = load_cases(root)
@@ -119,6 +121,11 @@ def write_report(root, title: str = "Closed loop") -> Path:
              "| " + " | ".join(COLUMNS) + " |",
              "|" + "---|" * len(COLUMNS)]
     panels2, summary, by_phase = [], {}, {}
+    # Figures and summary.json describe each Re's earliest start (the developed state when
+    # it was run; cases come sorted by Re, then phase).
+    earliest = {}
+    for _, res in cases:
+        earliest.setdefault(res["re"], res.get("phase", 0.0))
     for folder, res in cases:
         names = sorted(res["runs"], key=lambda n: (ORDER.index(n) if n in ORDER else 9, n))
         res = {**res, "runs": {n: res["runs"][n] for n in names}}
@@ -130,8 +137,9 @@ def write_report(root, title: str = "Closed loop") -> Path:
             if n != "baseline":
                 by_phase.setdefault((res["re"], n), []).append(
                     (row["drag_reduction_pct"], marg.get(f"{n}_margin_pts")))
-        if res.get("phase", 0.0):
-            continue  # figures and summary.json describe the start from the developed state
+        phase = res.get("phase", 0.0)
+        if phase != earliest[res["re"]]:
+            continue
         plot_control_runs({n: (r.t, r.cd, r.cl, r.u, n) for n, r in runs.items()},
                           folder / "closed_loop.png")
         panels = [(r.snap_x, r.snap_y, r.snap_w[i], f"{n}, Re = {res['re']:g}, t = {t:g}")
@@ -148,7 +156,7 @@ def write_report(root, title: str = "Closed loop") -> Path:
         summary[f"{res['re']:g}"] = {
             **{n: {**row, **({"fml_error": errs[n]} if n in errs else {}),
                    **({"surrogate_reduction_pct": surr[n]} if n in surr else {})}
-               for n, row in res["runs"].items()}, "margins": marg}
+               for n, row in res["runs"].items()}, "margins": marg, "start_phase": phase}
     if len(panels2) > 1:
         plot_type2(panels2, root / "type2.png")
     atomic_write_json(root / "summary.json", summary)

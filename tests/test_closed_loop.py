@@ -135,6 +135,15 @@ def test_later_start_phase_continues_the_same_uncontrolled_flow(tmp_path):
     assert stats[0]["reduction_mean"] == pytest.approx(np.mean(reds))
     assert stats[0]["reduction_min"] == pytest.approx(min(reds))
     assert "Over the start phases" in text and "| +0.3 |" in text
+    # A folder of later starts only is summarised by its earliest one, not left empty.
+    later_only = tmp_path / "later"
+    run_comparison(CFD, 120.0, {"constant": const}, 3, case_folder(later_only, 120.0, 0.3),
+                   phase=0.3, **dict(kw, t_end=0.4))
+    write_report(later_only)
+    summary = json.loads((later_only / "summary.json").read_text())
+    assert summary["120"]["start_phase"] == 0.3
+    assert summary["120"]["constant"]["drag_reduction_pct"] == pytest.approx(reds[1])
+    assert (case_folder(later_only, 120.0, 0.3) / "closed_loop.png").exists()
 
 
 def test_controlled_runs_record_the_applied_law_noise_and_phase(tmp_path):
