@@ -17,7 +17,10 @@ controllers go (README, "Against the classical baselines"). Each round of
    policy on the new model and sweeps the classical baselines on it again.
 
 Round r uses the models of round r (round 0: the ones given); after the last retraining a
-final collection measures the refined models. Every file is written atomically and every
+final collection measures the refined models. The refined model is the last round's; the
+policy is the one of the rounds' PPO policies that this model scores best over a T = 200
+run (:func:`select_policy`), since a warm-started retraining can end on a policy worse
+than an earlier round's. Every file is written atomically and every
 step resumes or is skipped when its output is there, so an interrupted refinement goes on
 where it stopped, and raising ``rounds`` extends a finished one.
 """
@@ -37,13 +40,13 @@ import numpy as np
 
 from jaxfml.cfd.config import QOI_DT
 from jaxfml.cfd.developed import developed_state, developed_states
-from jaxfml.closed_loop import controlled_runs
+from jaxfml.closed_loop import controlled_runs, score_window
 from jaxfml.control import baselines, gain_mpc
 from jaxfml.control import mpc as mpc_lib
 from jaxfml.control.baselines import zero_controller
-from jaxfml.control.controllers import NAMES, make_set
+from jaxfml.control.controllers import NAMES, make_set, ppo_controller
 from jaxfml.control.env import SurrogateParams, initial_state, make_surrogate_env, window_length
-from jaxfml.control.evaluate import make_episode
+from jaxfml.control.evaluate import batched_episode, episode_starts, make_episode
 from jaxfml.control.ppo import PPOConfig
 from jaxfml.control.train_ppo import load_policy, policy_matches, train_ppo
 from jaxfml.data.dataset import Dataset, DatasetError, chunk_meta, read_chunk
@@ -59,6 +62,9 @@ log = logging.getLogger(__name__)
 FORMAT = "jaxfml.refine.v1"
 HORIZON = 2.0
 """Window of the FML error along each run (the T = 2 of the closed-loop check)."""
+SELECT_T = 200.0
+"""Length of the surrogate runs that choose the final PPO policy among the rounds' (that of
+the closed-loop runs it will be judged by, scored like them over the last 100)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -424,9 +430,51 @@ def refine(base: Dataset, fml_dir, ppo_dir, cfg: RefineConfig, setup: Setup, out
             train_ppo(nxt / "fml", setup.histories, ppo, nxt / "ppo", seed=cfg.seed + r + 1,
                       mpc_cfg=setup.mpc, init_policy=init)
         dirs.append((nxt / "fml", nxt / "ppo"))
-    atomic_write_json(out / "final.json", {"format": FORMAT, "fml_dir": str(dirs[-1][0]),
-                                           "ppo_dir": str(dirs[-1][1]), "rounds": cfg.rounds})
+    chosen, scores = select_policy(dirs[-1][0], [p for _, p in dirs], setup.histories)
+    atomic_write_json(out / "final.json", {
+        "format": FORMAT, "fml_dir": str(dirs[-1][0]), "ppo_dir": str(dirs[chosen][1]),
+        "rounds": cfg.rounds, "ppo_round": chosen,
+        "ppo_selection": {"t": SELECT_T, "score_t": score_window(SELECT_T),
+                          "reduction_pct": scores}})
     return report
+
+
+def select_policy(fml_dir, policy_dirs: list, histories: np.ndarray) -> tuple[int, list]:
+    """The policy of ``policy_dirs`` (one per round) that the model in ``fml_dir`` scores
+    best, and every policy's score.
+
+    Each policy runs on the surrogate for :data:`SELECT_T` from the episode starts in the
+    developed ``histories`` [H, L, 2] and is scored by its mean predicted C_D over the last
+    :func:`jaxfml.closed_loop.score_window` against zero control from the same starts
+    (the "surrogate predicted" figure of a closed-loop run). The refined model has been
+    trained on the CFD runs of every earlier round's policy, so it ranks them where it has
+    seen them; the CFD itself takes no part in the choice.
+
+    Returns:
+      (index of the chosen policy, [reduction in percent per policy]).
+    """
+    model, params, norm, _ = load_fml(fml_dir)
+    n_m = model.config.n_m
+    env = make_surrogate_env(model)
+    env_params = SurrogateParams(params, norm, jnp.asarray(histories))
+    starts = episode_starts(histories, n_m)
+    length = int(round(SELECT_T / QOI_DT))
+    scored = int(round(score_window(SELECT_T) / QOI_DT))
+    zero = batched_episode(env, zero_controller()[0], length)
+    cd0 = float(np.asarray(zero(env_params, starts, None, zero_controller()[1])[0])[:, -scored:]
+                .mean())
+    episodes, scores = {}, []
+    for d in policy_dirs:
+        fn, pparams, info = load_policy(d, n_m=n_m)
+        ctrl, plan0 = ppo_controller(fn, n_m)
+        # A policy is its parameters and what its function closes over (networks,
+        # observation scaling, residual form): policies alike in the latter, as the rounds'
+        # are, share one compiled episode.
+        form = json.dumps([info["ppo"], info["obs_shift"], info["obs_scale"]], sort_keys=True)
+        episode = episodes.setdefault(form, batched_episode(env, ctrl, length))
+        cd = np.asarray(episode(env_params, starts, pparams, plan0)[0], np.float64)
+        scores.append(float(100.0 * (1.0 - cd[:, -scored:].mean() / cd0)))
+    return int(np.argmax(scores)), scores
 
 
 def _write_report(out: Path, cfg: RefineConfig, dirs, rows: list[dict], base: Dataset) -> dict:

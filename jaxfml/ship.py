@@ -85,10 +85,12 @@ def _refined(root: Path, preset: str, tmp: Path) -> dict:
         final, report = _read(src / "final.json"), _read(src / "refine.json")
         rounds = int(final["rounds"])
         # The last round's folder inside ``src`` (final.json's paths are relative to where
-        # refine ran); with no rounds the refinement measured the base models alone.
+        # refine ran); with no rounds the refinement measured the base models alone. The
+        # policy is the round's that the refinement chose (round 0: the base policy).
         last = src / f"round_{rounds:02d}"
-        pair = ((last / "fml", last / "ppo") if rounds else
-                (root / "fml" / m, root / "ppo" / m))
+        chosen = int(final.get("ppo_round", rounds))
+        pair = (last / "fml" if rounds else root / "fml" / m,
+                src / f"round_{chosen:02d}" / "ppo" if chosen else root / "ppo" / m)
         shutil.copytree(pair[0], dst / "fml", ignore=_SKIP)
         shutil.copytree(pair[1], dst / "ppo", ignore=_SKIP)
         (dst / "measured").mkdir(parents=True)
@@ -103,7 +105,8 @@ def _refined(root: Path, preset: str, tmp: Path) -> dict:
                   "baseline_best_pct": best_pct,
                   "report": f"refined/{m}/refine.json", "measured": f"refined/{m}/measured",
                   "from": {"fml_dir": f"fml/{name}", "ppo_dir": f"ppo/{name}"},
-                  "rounds": rounds, "base_data_key": report["data_key"],
+                  "rounds": rounds, "ppo_round": chosen,
+                  "base_data_key": report["data_key"],
                   "final_round": [{k: r[k] for k in _FINAL_KEYS} for r in report["rows"]
                                   if r["round"] == rounds]}
     return out

@@ -103,8 +103,17 @@ def test_refined_models_give_the_errors_their_report_records(name):
     # Trained on the base data set plus the refinement's runs.
     assert entry["base_data_key"] == presets.data_config("quick", name).key()
     assert info["summary"]["data_key"] != entry["base_data_key"]
+    # The policy is the round's the refinement chose (refine.select_policy), trained on
+    # that round's model: the refined one, the base one (round 0) or one in between.
     _, _, pinfo = load_policy(ASSETS / entry["ppo_dir"], n_m=model.config.n_m)
-    assert pinfo["fml_digest"] == digest(params, norm, model.config.to_dict())
+    chosen = entry.get("ppo_round", entry["rounds"])
+    if chosen == entry["rounds"]:
+        assert pinfo["fml_digest"] == digest(params, norm, model.config.to_dict())
+    elif chosen == 0:
+        _, bp, bn, _ = load_fml(ASSETS / manifest["models"][name]["fml_dir"])
+        assert pinfo["fml_digest"] == digest(bp, bn, model.config.to_dict())
+    else:
+        assert pinfo["fml_dir"].endswith(f"round_{chosen:02d}/fml")
     rows = {(r["controller"], r["re"]): r for r in entry["final_round"]}
     n_m, h = model.config.n_m, int(round(HORIZON / 0.1))
     for ctrl in ("lift_p", "ppo", "mpc"):

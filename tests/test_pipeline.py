@@ -10,6 +10,10 @@ import pytest
 
 from jaxfml import presets
 from jaxfml.cli import main
+from jaxfml.control.controllers import ppo_controller
+from jaxfml.control.env import SurrogateParams, make_surrogate_env
+from jaxfml.control.evaluate import episode_starts, make_comparison
+from jaxfml.control.train_ppo import load_policy
 from jaxfml.data import load_dataset
 from jaxfml.fml.checkpoint import CheckpointError, load_fml
 from jaxfml.fml.fit import fit
@@ -145,8 +149,9 @@ def test_reproduce_runs_type1_and_type2_and_resumes(tiny_run, capsys):
     type2 = json.loads((tiny_run / "control" / "type2" / "summary.json").read_text())
     assert set(type2) == {"110", "140"} and all(
         set(r) == {"baseline", "constant", "lift_p", "lift_pd", "ppo", "mpc", "gain_mpc",
-                   "margins"}
+                   "margins", "start_phase"}
         for r in type2.values())
+    assert {r["start_phase"] for r in type2.values()} == {0.0}
     m = type2["110"]["margins"]
     red = {n: type2["110"][n]["drag_reduction_pct"] for n in ("constant", "lift_p", "lift_pd")}
     assert m["baseline_best_pct"] == pytest.approx(max(red.values()))
@@ -224,6 +229,22 @@ def test_refine_rounds_measure_append_retrain_and_resume(tiny_run, monkeypatch):
         assert r["re"] == 120.0 and np.isfinite(r["cd_err"]) and r["cfd_wall_s"] > 0
     final = json.loads((root / "final.json").read_text())
     assert final["fml_dir"] == str(root / "round_01" / "fml")
+    # The policy is the one of the two rounds' that the refined model scores best over
+    # T = 200; each score is the "surrogate predicted" figure of a closed-loop run.
+    scores = final["ppo_selection"]["reduction_pct"]
+    assert len(scores) == 2 and np.all(np.isfinite(scores))
+    assert final["ppo_round"] == int(np.argmax(scores))
+    assert final["ppo_dir"] == str((tiny_run / "ppo" / "fml1",
+                                    root / "round_01" / "ppo")[final["ppo_round"]])
+    model, params, norm, _ = load_fml(final["fml_dir"])
+    hist = np.load(root / "round_01" / "ppo" / "histories.npz")["histories"]
+    env = make_surrogate_env(model)
+    fn, pparams, _ = load_policy(root / "round_01" / "ppo", n_m=model.config.n_m)
+    compare = make_comparison(env, {"ppo": (*ppo_controller(fn, model.config.n_m), pparams)},
+                              length=2000, last=1000)
+    rows = compare(SurrogateParams(params, norm, jnp.asarray(hist)),
+                   episode_starts(hist, model.config.n_m))
+    assert scores[1] == pytest.approx(rows["ppo"]["reduction_pct"], abs=1e-3)
     # Round 1 continued from the first model (its normaliser kept) on the aggregated data.
     _, p0, norm0, _ = load_fml(tiny_run / "fml" / "fml1")
     _, p1, norm1, info1 = load_fml(final["fml_dir"])

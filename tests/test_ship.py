@@ -41,7 +41,14 @@ def test_ship_assembles_what_the_manifest_names(tiny_run, tmp_path):
         assert ref["base_data_key"] == presets.data_config("tiny", m).key()
         rsum = json.loads((dest / ref["ppo_dir"] / "surrogate_eval.json").read_text())
         assert ref["ppo_surrogate_reduction_pct"] == rsum["summary"]["ppo_pct"]
-        model, params, norm, _ = load_fml(dest / ref["fml_dir"])
+        # The shipped policy is the one the refinement chose, trained on its round's model.
+        final = json.loads((tiny_run / "refine" / m / "final.json").read_text())
+        chosen = ref["ppo_round"]
+        assert chosen == final["ppo_round"] == int(np.argmax(
+            final["ppo_selection"]["reduction_pct"]))
+        trained_on = (tiny_run / "fml" / m if chosen == 0 else
+                      tiny_run / "refine" / m / f"round_{chosen:02d}" / "fml")
+        model, params, norm, _ = load_fml(trained_on)
         _, _, pinfo = load_policy(dest / ref["ppo_dir"], n_m=model.config.n_m)
         assert pinfo["fml_digest"] == digest(params, norm, model.config.to_dict())
         assert "ppo_residual_dir" not in ref
