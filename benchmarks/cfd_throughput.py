@@ -5,7 +5,9 @@ batch sizes 1, 4, 8 over Re on the uniform 20 cells/D mesh (``--quick``: 10 cell
 the stock ``semi_implicit_navier_stokes`` (van Leer convection, FFT pressure, periodic) on
 the same grid; then the default stretched mesh (:data:`jaxfml.presets.DEFAULT_GRID`) at
 batch 1 and 8 (``batch8_over_batch1``: the cost of a batch of 8 over a single run on the
-mesh the solver runs on; ``batch8_over_batch1_uniform`` on the uniform one), a measured
+mesh the solver runs on; ``batch8_over_batch1_uniform`` on the uniform one; batches are
+mapped as the package maps them, :func:`jaxfml.cfd.solver.over_batch`, and
+``batch8_over_batch1_vmap`` times the plain vmap beside it), a measured
 T = 200 at Re = 300 on it (the shorter of two runs; ``--quick``: one of T = 2), and the
 ``quick`` preset's mesh (the family at 26 fine cells/D) beside the first release's
 ``quick`` mesh (uniform 14 cells/D, staircase) at batch 1. Compile time is reported
@@ -29,19 +31,22 @@ from _report import finish, interleaved_best_times
 
 from jaxfml import presets
 from jaxfml.cfd import CylinderConfig, initial_state, make_trajectory
+from jaxfml.cfd.solver import batch_method, over_batch
 
 BATCHES = (1, 4, 8)
 
 
-def case_ours(name: str, cfg: CylinderConfig, batch: int, intervals: int) -> dict:
-    """A compiled case of our solver: batch 1 is the plain call; larger batches vmap the
-    trajectory over Re."""
+def case_ours(name: str, cfg: CylinderConfig, batch: int, intervals: int,
+              batching=over_batch) -> dict:
+    """A compiled case of our solver: batch 1 is the plain call; larger batches map the
+    trajectory over Re with ``batching`` (the package's :func:`over_batch`, or
+    ``jax.vmap``)."""
     state = initial_state(cfg, perturb=0.3)
     controls = jnp.zeros((intervals,), jnp.float32)
     re = jnp.float32(300.0)
     traj = jax.jit(make_trajectory(cfg))
     if batch > 1:
-        traj = jax.jit(jax.vmap(make_trajectory(cfg)))
+        traj = jax.jit(batching(make_trajectory(cfg)))
         state = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), state)
         controls = jnp.zeros((batch, intervals), jnp.float32)
         re = jnp.linspace(cfg.re_min, min(500.0, cfg.re_max), batch).astype(jnp.float32)
@@ -115,6 +120,9 @@ def main(argv=None) -> dict:
     cases.update({("default", b): case_ours(
         f"jaxfml IB, stretched {default.cells_per_d} cells/D{tail}", default, b, intervals)
         for b, tail in ((1, ""), (8, ", batch 8"))})
+    cases["default", 8, "vmap"] = case_ours(
+        f"jaxfml IB, stretched {default.cells_per_d} cells/D, batch 8, vmap", default, 8,
+        intervals, batching=jax.vmap)
     cases["first"] = case_ours("jaxfml IB, first release's quick (14, mask)", first, 1,
                                intervals)
     cases["quick"] = case_ours(f"jaxfml IB, quick preset ({quick.cells_per_d} cells/D)", quick,
@@ -138,6 +146,8 @@ def main(argv=None) -> dict:
                         f"fine, stretch {default.stretch}, dt {default.dt:.4g}",
         "batch8_over_batch1": per_step(("default", 8)) / per_step(("default", 1)),
         "batch8_over_batch1_uniform": per_step(("uniform", 8)) / per_step(("uniform", 1)),
+        "batch8_over_batch1_vmap": per_step(("default", 8, "vmap")) / per_step(("default", 1)),
+        "batching": batch_method(),
         "quick_sim_time_per_wall_s": row["quick"]["sim_time_per_wall_s"],
         "quick_over_first_release_speed": (row["quick"]["sim_time_per_wall_s"]
                                            / row["first"]["sim_time_per_wall_s"]),

@@ -431,11 +431,15 @@ def refine(base: Dataset, fml_dir, ppo_dir, cfg: RefineConfig, setup: Setup, out
                       mpc_cfg=setup.mpc, init_policy=init)
         dirs.append((nxt / "fml", nxt / "ppo"))
     chosen, scores = select_policy(dirs[-1][0], [p for _, p in dirs], setup.histories)
+    # The final collection ran the last round's policy; each round's own noise-free runs
+    # are the CFD's figure for that round's policy (the chosen one's included).
+    cfd = [{f"{row['re']:g}": row["cfd_reduction_pct"] for row in rows
+            if row["round"] == k and row["controller"] == "ppo"} for k in range(len(dirs))]
     atomic_write_json(out / "final.json", {
         "format": FORMAT, "fml_dir": str(dirs[-1][0]), "ppo_dir": str(dirs[chosen][1]),
         "rounds": cfg.rounds, "ppo_round": chosen,
         "ppo_selection": {"t": SELECT_T, "score_t": score_window(SELECT_T),
-                          "reduction_pct": scores}})
+                          "reduction_pct": scores, "cfd_reduction_pct": cfd}})
     return report
 
 

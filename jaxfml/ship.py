@@ -108,7 +108,13 @@ def _refined(root: Path, preset: str, tmp: Path) -> dict:
                   "rounds": rounds, "ppo_round": chosen,
                   "base_data_key": report["data_key"],
                   "final_round": [{k: r[k] for k in _FINAL_KEYS} for r in report["rows"]
-                                  if r["round"] == rounds]}
+                                  if r["round"] == rounds],
+                  # The final round ran the last round's policy: the shipped one's CFD
+                  # figure is from the round it was chosen from.
+                  "ppo_cfd_reduction_pct": {f"{r['re']:g}": r["cfd_reduction_pct"]
+                                            for r in report["rows"]
+                                            if r["round"] == chosen
+                                            and r["controller"] == "ppo"}}
     return out
 
 

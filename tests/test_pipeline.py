@@ -245,6 +245,11 @@ def test_refine_rounds_measure_append_retrain_and_resume(tiny_run, monkeypatch):
     rows = compare(SurrogateParams(params, norm, jnp.asarray(hist)),
                    episode_starts(hist, model.config.n_m))
     assert scores[1] == pytest.approx(rows["ppo"]["reduction_pct"], abs=1e-3)
+    # Beside each score, the CFD's figure for that policy from its own round's runs (none
+    # here: the tiny refinement does not run PPO on the CFD).
+    assert final["ppo_selection"]["cfd_reduction_pct"] == [
+        {f"{r['re']:g}": r["cfd_reduction_pct"] for r in report["rows"]
+         if r["round"] == k and r["controller"] == "ppo"} for k in (0, 1)]
     # Round 1 continued from the first model (its normaliser kept) on the aggregated data.
     _, p0, norm0, _ = load_fml(tiny_run / "fml" / "fml1")
     _, p1, norm1, info1 = load_fml(final["fml_dir"])

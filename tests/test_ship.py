@@ -46,6 +46,8 @@ def test_ship_assembles_what_the_manifest_names(tiny_run, tmp_path):
         chosen = ref["ppo_round"]
         assert chosen == final["ppo_round"] == int(np.argmax(
             final["ppo_selection"]["reduction_pct"]))
+        assert ref["ppo_cfd_reduction_pct"] == final["ppo_selection"]["cfd_reduction_pct"][
+            chosen]
         trained_on = (tiny_run / "fml" / m if chosen == 0 else
                       tiny_run / "refine" / m / f"round_{chosen:02d}" / "fml")
         model, params, norm, _ = load_fml(trained_on)
