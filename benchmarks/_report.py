@@ -3,10 +3,11 @@ the summary and writes ``--json``."""
 
 from __future__ import annotations
 
-import json
 import time
 
 import jax
+
+from jaxfml.io import atomic_write_json
 
 
 def best_time(fn, repeats: int) -> float:
@@ -33,10 +34,10 @@ def interleaved_best_times(fns: list, repeats: int) -> list[float]:
 
 
 def finish(rows: list, summary: dict, json_path: str | None, digits: int = 3) -> dict:
-    """Prints ``summary`` one figure a line and writes {"rows", "summary"} to ``json_path``."""
+    """Prints ``summary`` one figure a line and writes {"rows", "summary"} to ``json_path``
+    (atomically, its folder made if missing: a long benchmark never ends on a lost file)."""
     for k, v in summary.items():
         print(f"{k}: {v:.{digits}f}" if isinstance(v, float) else f"{k}: {v}")
     if json_path:
-        with open(json_path, "w") as f:
-            json.dump({"rows": rows, "summary": summary}, f, indent=2)
+        atomic_write_json(json_path, {"rows": rows, "summary": summary})
     return summary
