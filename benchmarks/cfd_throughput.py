@@ -5,9 +5,9 @@ batch sizes 1, 4, 8 over Re on the uniform 20 cells/D mesh (``--quick``: 10 cell
 the stock ``semi_implicit_navier_stokes`` (van Leer convection, FFT pressure, periodic) on
 the same grid; then the default stretched mesh (:data:`jaxfml.presets.DEFAULT_GRID`) at
 batch 1 and 8 (``batch8_over_batch1``: the cost of a batch of 8 over a single run on the
-mesh the solver runs on; ``batch8_over_batch1_uniform`` on the uniform one; batches are
-mapped as the package maps them, :func:`jaxfml.cfd.solver.over_batch`, and
-``batch8_over_batch1_vmap`` times the plain vmap beside it), a measured
+mesh the solver runs on; ``batch8_over_batch1_uniform`` on the uniform one;
+``batch8_over_batch1_loop`` the same batch as a loop over the members inside one program,
+``lax.map``, the alternative to ``vmap`` on a CPU, also on the ``quick`` mesh), a measured
 T = 200 at Re = 300 on it (the shorter of two runs; ``--quick``: one of T = 2), and the
 ``quick`` preset's mesh (the family at 26 fine cells/D) beside the first release's
 ``quick`` mesh (uniform 14 cells/D, staircase) at batch 1. Compile time is reported
@@ -31,16 +31,20 @@ from _report import finish, interleaved_best_times
 
 from jaxfml import presets
 from jaxfml.cfd import CylinderConfig, initial_state, make_trajectory
-from jaxfml.cfd.solver import batch_method, over_batch
 
 BATCHES = (1, 4, 8)
 
 
+def loop(fn):
+    """``fn`` mapped over the leading axis of every argument by ``lax.map`` (a loop over the
+    members inside one program), the alternative to ``jax.vmap`` timed beside it."""
+    return lambda *args: jax.lax.map(lambda xs: fn(*xs), args)
+
+
 def case_ours(name: str, cfg: CylinderConfig, batch: int, intervals: int,
-              batching=over_batch) -> dict:
+              batching=jax.vmap) -> dict:
     """A compiled case of our solver: batch 1 is the plain call; larger batches map the
-    trajectory over Re with ``batching`` (the package's :func:`over_batch`, or
-    ``jax.vmap``)."""
+    trajectory over Re with ``batching`` (``jax.vmap``, the package's, or :func:`loop`)."""
     state = initial_state(cfg, perturb=0.3)
     controls = jnp.zeros((intervals,), jnp.float32)
     re = jnp.float32(300.0)
@@ -120,13 +124,16 @@ def main(argv=None) -> dict:
     cases.update({("default", b): case_ours(
         f"jaxfml IB, stretched {default.cells_per_d} cells/D{tail}", default, b, intervals)
         for b, tail in ((1, ""), (8, ", batch 8"))})
-    cases["default", 8, "vmap"] = case_ours(
-        f"jaxfml IB, stretched {default.cells_per_d} cells/D, batch 8, vmap", default, 8,
-        intervals, batching=jax.vmap)
+    cases["default", 8, "loop"] = case_ours(
+        f"jaxfml IB, stretched {default.cells_per_d} cells/D, batch 8, loop", default, 8,
+        intervals, batching=loop)
     cases["first"] = case_ours("jaxfml IB, first release's quick (14, mask)", first, 1,
                                intervals)
     cases["quick"] = case_ours(f"jaxfml IB, quick preset ({quick.cells_per_d} cells/D)", quick,
                                1, intervals)
+    for tail, batching in (("", jax.vmap), (", loop", loop)):
+        cases["quick", 8, tail] = case_ours(
+            f"jaxfml IB, quick preset, batch 8{tail}", quick, 8, intervals, batching=batching)
     walls = interleaved_best_times([c["fn"] for c in cases.values()], args.repeats)
     row = {k: _row(c, w) for (k, c), w in zip(cases.items(), walls, strict=True)}
     rows = list(row.values())
@@ -146,8 +153,9 @@ def main(argv=None) -> dict:
                         f"fine, stretch {default.stretch}, dt {default.dt:.4g}",
         "batch8_over_batch1": per_step(("default", 8)) / per_step(("default", 1)),
         "batch8_over_batch1_uniform": per_step(("uniform", 8)) / per_step(("uniform", 1)),
-        "batch8_over_batch1_vmap": per_step(("default", 8, "vmap")) / per_step(("default", 1)),
-        "batching": batch_method(),
+        "batch8_over_batch1_loop": per_step(("default", 8, "loop")) / per_step(("default", 1)),
+        "batch8_over_batch1_quick": per_step(("quick", 8, "")) / per_step("quick"),
+        "batch8_over_batch1_quick_loop": per_step(("quick", 8, ", loop")) / per_step("quick"),
         "quick_sim_time_per_wall_s": row["quick"]["sim_time_per_wall_s"],
         "quick_over_first_release_speed": (row["quick"]["sim_time_per_wall_s"]
                                            / row["first"]["sim_time_per_wall_s"]),

@@ -8,7 +8,7 @@ the loop is on the host so that each controller call is timed beside the CFD int
 
 :func:`controlled_runs` is the offline twin for data collection: a batch of runs, each
 with its own Re, start phase and exploration noise, with the controller inside one
-batched, jitted ``lax.scan`` (nothing is timed per call there).
+vmapped, jitted ``lax.scan`` (nothing is timed per call there).
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ from tqdm.auto import tqdm
 from jaxfml.cfd.config import QOI_DT, CylinderConfig, check_re
 from jaxfml.cfd.developed import check_health, developed_state, developed_states
 from jaxfml.cfd.diagnostics import vorticity_window
-from jaxfml.cfd.solver import make_interval, over_batch
+from jaxfml.cfd.solver import make_interval
 from jaxfml.control.baselines import zero_controller
 from jaxfml.control.env import initial_state, push, window_length
 from jaxfml.data.generate import SEGMENT, from_start, healthy_intervals
@@ -250,8 +250,7 @@ def run_comparison(cfd: CylinderConfig, re: float, controllers: dict, n_m: int, 
 @functools.lru_cache(maxsize=16)
 def make_batched_loop(cfd: CylinderConfig, controller: Callable) -> Callable:
     """Returns ``run(flow, qoi, plan, seg, ctrl_params, re) -> (flow, qoi, plan, samples,
-    u)``, jitted and mapped over a batch (:func:`jaxfml.cfd.solver.over_batch`;
-    ``ctrl_params`` shared by every member).
+    u)``, jitted and vmapped over a batch (``ctrl_params`` shared by every member).
 
     Each interval: u_c = controller(ctrl_params, qoi, plan), u = active * clip(u_c + eps,
     -1, 1), the CFD advances 0.1 with u and (C_D, C_L, u) are pushed onto ``qoi``, so the
@@ -275,7 +274,7 @@ def make_batched_loop(cfd: CylinderConfig, controller: Callable) -> Callable:
         (flow, qoi, plan), (samples, u) = jax.lax.scan(body, (flow, qoi, plan), seg)
         return flow, qoi, plan, samples, u
 
-    return jax.jit(over_batch(run, in_axes=(0, 0, 0, 0, None, 0)))
+    return jax.jit(jax.vmap(run, in_axes=(0, 0, 0, 0, None, 0)))
 
 
 def controlled_runs(cfd: CylinderConfig, controller: Callable, plan0, ctrl_params, n_m: int,

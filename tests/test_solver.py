@@ -1,7 +1,6 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
 
 from jaxfml.cfd import (
     CylinderConfig,
@@ -11,7 +10,7 @@ from jaxfml.cfd import (
     make_step,
     make_trajectory,
 )
-from jaxfml.cfd.solver import inflow_profile, jitted_trajectory, over_batch
+from jaxfml.cfd.solver import inflow_profile, jitted_trajectory
 
 
 def test_divergence_free_every_step(small_cfg):
@@ -34,29 +33,6 @@ def test_vmap_over_re_matches_loop(small_cfg, warm_state):
         one = jax.jit(traj)(warm_state, controls, re)[1]
         np.testing.assert_allclose(np.asarray(batched.cd[i]), np.asarray(one.cd), rtol=1e-4)
         np.testing.assert_allclose(np.asarray(batched.cl[i]), np.asarray(one.cl), atol=1e-4)
-
-
-def test_over_batch_matches_vmap_with_shared_arguments_and_gradients(small_cfg, warm_state):
-    traj = make_trajectory(small_cfg)
-    res = jnp.asarray([100.0, 130.0, 150.0], jnp.float32)
-    controls = jnp.asarray([[0.3] * 4, [-0.5] * 4, [1.0] * 4], jnp.float32)
-    axes = (None, 0, 0)
-    mapped = jax.jit(over_batch(traj, in_axes=axes))(warm_state, controls, res)[1]
-    vmapped = jax.jit(jax.vmap(traj, in_axes=axes))(warm_state, controls, res)[1]
-    assert mapped.cd.shape == (3, 4)
-    np.testing.assert_allclose(np.asarray(mapped.cd), np.asarray(vmapped.cd), rtol=1e-4)
-    np.testing.assert_allclose(np.asarray(mapped.cl), np.asarray(vmapped.cl), atol=1e-4)
-
-    def total_cd(batch, u):
-        controls_u = jnp.broadcast_to(u, (3, 2))
-        return jnp.sum(batch(traj, in_axes=axes)(warm_state, controls_u, res)[1].cd)
-
-    g_map = jax.jit(jax.grad(lambda u: total_cd(over_batch, u)))(jnp.float32(0.2))
-    g_vmap = jax.jit(jax.grad(lambda u: total_cd(jax.vmap, u)))(jnp.float32(0.2))
-    assert abs(float(g_map)) > 1e-4
-    np.testing.assert_allclose(float(g_map), float(g_vmap), rtol=1e-3)
-    with pytest.raises(ValueError, match="in_axes"):
-        over_batch(traj, in_axes=(0, 1, 0))(warm_state, controls, res)
 
 
 def test_constant_jet_changes_forces_smoothly(small_cfg, warm_state):

@@ -147,7 +147,7 @@ def _batched_initial(cfg: CylinderConfig, b: int) -> FlowState:
 def spin_up(cfg: CylinderConfig, re, *, t_min: float = 60.0, t_max: float = 400.0,
             chunk_time: float = 10.0, n_periods: int = 5, tol: float = 0.01,
             checkpoint=None, progress: bool = True, return_extremes: bool = False):
-    """Sudden start to developed shedding for a batch of Reynolds numbers (one batch).
+    """Sudden start to developed shedding for a batch of Reynolds numbers (vmapped).
 
     Args:
       cfg: solver config.
@@ -220,7 +220,7 @@ def cache_path(cache_dir, cfg: CylinderConfig, re: float,
 
 def developed_states(cfg: CylinderConfig, re, cache_dir="runs/cache", progress=True, **kw):
     """Developed states for [B] Reynolds numbers, loaded from ``cache_dir`` or spun up
-    (the missing ones together, as one batch) and saved there.
+    (the missing ones together, vmapped) and saved there.
 
     Args:
       kw: spin-up settings (the fields of :class:`SpinUpConfig`); they are part of the

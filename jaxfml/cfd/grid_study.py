@@ -1,7 +1,7 @@
 """Grid convergence of what control depends on: the drag reduction of fixed actuation laws.
 
 For each mesh and Reynolds number the developed (cached) state is run for ``t_end`` under
-four laws, run as one batch: no control, constant jets u = +1 and u = -1, and the
+four laws, vmapped as one batch: no control, constant jets u = +1 and u = -1, and the
 proportional lift law u_n = s u_{n-1} + (1 - s) clip(-k C_L, -1, 1) with k = 1, s = 0.5
 (the PPO action smoothing). Each law is judged on the mean C_D over the last half of the
 run, and its reduction against the uncontrolled run from the same state. Rows are
@@ -21,7 +21,7 @@ import numpy as np
 from jaxfml.cfd import diagnostics
 from jaxfml.cfd.config import QOI_DT, CylinderConfig
 from jaxfml.cfd.developed import developed_states
-from jaxfml.cfd.solver import make_interval, over_batch
+from jaxfml.cfd.solver import make_interval
 from jaxfml.io import atomic_write_json, atomic_write_text
 
 
@@ -60,7 +60,7 @@ def make_law_run(cfg: CylinderConfig, n: int) -> Callable:
 
 def run_laws(cfg: CylinderConfig, state, laws: dict, re: float, n: int):
     """The laws ``{name: Law}`` for ``n`` intervals from one developed ``state`` (leading
-    batch axis of 1), run as one batch (:func:`jaxfml.cfd.solver.over_batch`).
+    batch axis of 1), vmapped as one batch.
 
     Returns:
       (cd, cl, u), each [len(laws), n] numpy arrays.
@@ -71,7 +71,7 @@ def run_laws(cfg: CylinderConfig, state, laws: dict, re: float, n: int):
     law = Law(*(jnp.asarray(v, jnp.float32) for v in zip(*laws.values(), strict=True)))
     batch = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (len(laws),) + x.shape[1:]),
                                    state)
-    run = jax.jit(over_batch(make_law_run(cfg, n), in_axes=(0, 0, None)))
+    run = jax.jit(jax.vmap(make_law_run(cfg, n), in_axes=(0, 0, None)))
     cd, cl, u = map(np.asarray, run(batch, law, jnp.float32(re)))
     if not np.all(np.isfinite(cd)):
         raise FloatingPointError(f"non-finite drag at Re = {re:g} on {cfg.shape}")

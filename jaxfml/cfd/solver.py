@@ -456,55 +456,14 @@ def make_trajectory(cfg: CylinderConfig) -> Callable:
     return trajectory
 
 
-def batch_method() -> str:
-    """How :func:`over_batch` maps a batch here: ``"lax.map"`` on a single CPU device,
-    else ``"vmap"``."""
-    return "lax.map" if jax.default_backend() == "cpu" and jax.device_count() == 1 else "vmap"
-
-
-def over_batch(fn: Callable, in_axes=0) -> Callable:
-    """``fn`` mapped over the leading axis of its arguments: ``jax.vmap(fn, in_axes)``, or
-    on a single CPU device the same map as a loop over the members inside one compiled
-    program (``lax.map``).
-
-    A vmapped solver step streams every member's fields through each stencil pass, which
-    a CPU's caches do not hold for a batch of meshes this size: a batch of eight cost 8.5
-    times one member where the loop costs 7.8 (README, "Speed"). On an accelerator, or
-    with the batch sharded over several devices, the vmap is kept. The two agree to
-    round-off; both compose with ``jit`` and ``grad``.
-
-    Args:
-      fn: the function of one member.
-      in_axes: 0 (every argument batched) or a tuple of 0 / None per positional argument
-        (None: shared by every member).
-    """
-    if batch_method() == "vmap":
-        return jax.vmap(fn, in_axes=in_axes)
-
-    def mapped(*args):
-        axes = (0,) * len(args) if in_axes == 0 else tuple(in_axes)
-        if len(axes) != len(args) or any(a not in (0, None) for a in axes):
-            raise ValueError(f"in_axes must be 0 or a tuple of 0 / None per argument, got "
-                             f"{in_axes} for {len(args)} arguments")
-        batched = [a for a, ax in zip(args, axes, strict=True) if ax == 0]
-
-        def member(xs):
-            it = iter(xs)
-            return fn(*(next(it) if ax == 0 else a for a, ax in zip(args, axes, strict=True)))
-
-        return jax.lax.map(member, batched)
-
-    return mapped
-
-
 @functools.lru_cache(maxsize=None)
 def jitted_trajectory(cfg: CylinderConfig, batched: bool = False) -> Callable:
-    """Cached ``jit`` of :func:`make_trajectory` (mapped over a leading axis by
-    :func:`over_batch` if ``batched``), so repeated calls with one config compile once;
-    concrete controls and Re are checked before the call (:func:`check_inputs`)."""
+    """Cached ``jit`` of :func:`make_trajectory` (``vmap``-ed over a leading axis if
+    ``batched``), so repeated calls with one config compile once; concrete controls and Re
+    are checked before the call (:func:`check_inputs`)."""
     fn = make_trajectory(cfg)
     if batched:
-        fn = over_batch(fn)
+        fn = jax.vmap(fn)
     jitted = jax.jit(fn)
 
     @functools.wraps(jitted)

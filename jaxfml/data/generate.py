@@ -8,9 +8,8 @@ uncontrolled state at Re_j, runs k_j uncontrolled intervals, then N controlled o
 keep V_0..V_N and the applied u_0..u_{N-1} from the start of control. Chunks whose
 signals are all open loop run the controls as given; a chunk with a feedback member runs
 every member through the closed-loop law of :class:`jaxfml.data.excitation.Signal`.
-Chunks of trajectories run as one batch (:func:`jaxfml.cfd.solver.over_batch`: a loop
-inside one program on a CPU, vmapped and sharded over the batch axis when several devices
-exist) and are written whole, atomically; a rerun skips finished chunks, and a
+Chunks of trajectories run as one vmapped batch (sharded over the batch axis when several
+devices exist) and are written whole, atomically; a rerun skips finished chunks, and a
 trajectory that diverges is reported and left out, never written as NaN. On a CPU the
 chunks may be shared among worker processes pinned to one core each
 (:mod:`jaxfml.workers`).
@@ -33,7 +32,7 @@ from tqdm.auto import tqdm
 import jaxfml
 from jaxfml.cfd.config import CylinderConfig
 from jaxfml.cfd.developed import developed_states
-from jaxfml.cfd.solver import jitted_trajectory, make_interval, over_batch
+from jaxfml.cfd.solver import jitted_trajectory, make_interval
 from jaxfml.data import excitation
 from jaxfml.data.config import DataConfig
 from jaxfml.data.dataset import (
@@ -98,7 +97,7 @@ def jitted_law_trajectory(cfd: CylinderConfig, n_delay: int):
             body, (state, *carry), (seg[0], seg[1]))
         return state, (u_prev, hist), samples, u
 
-    return jax.jit(over_batch(run))
+    return jax.jit(jax.vmap(run))
 
 
 def _shard(tree, batch: int):
