@@ -431,16 +431,21 @@ def refine(base: Dataset, fml_dir, ppo_dir, cfg: RefineConfig, setup: Setup, out
                       mpc_cfg=setup.mpc, init_policy=init)
         dirs.append((nxt / "fml", nxt / "ppo"))
     chosen, scores = select_policy(dirs[-1][0], [p for _, p in dirs], setup.histories)
-    # The final collection ran the last round's policy; each round's own noise-free runs
-    # are the CFD's figure for that round's policy (the chosen one's included).
-    cfd = [{f"{row['re']:g}": row["cfd_reduction_pct"] for row in rows
-            if row["round"] == k and row["controller"] == "ppo"} for k in range(len(dirs))]
+    cfd = [ppo_cfd_pct(rows, k) for k in range(len(dirs))]
     atomic_write_json(out / "final.json", {
         "format": FORMAT, "fml_dir": str(dirs[-1][0]), "ppo_dir": str(dirs[chosen][1]),
         "rounds": cfg.rounds, "ppo_round": chosen,
         "ppo_selection": {"t": SELECT_T, "score_t": score_window(SELECT_T),
                           "reduction_pct": scores, "cfd_reduction_pct": cfd}})
     return report
+
+
+def ppo_cfd_pct(rows: list[dict], r: int) -> dict:
+    """{Re: CFD drag reduction in percent} of round ``r``'s PPO policy from that round's
+    noise-free runs in the report ``rows``: the CFD's figure for each round's policy, the
+    chosen one's included (the final collection runs the last round's)."""
+    return {f"{row['re']:g}": row["cfd_reduction_pct"] for row in rows
+            if row["round"] == r and row["controller"] == "ppo"}
 
 
 def select_policy(fml_dir, policy_dirs: list, histories: np.ndarray) -> tuple[int, list]:
@@ -464,9 +469,9 @@ def select_policy(fml_dir, policy_dirs: list, histories: np.ndarray) -> tuple[in
     starts = episode_starts(histories, n_m)
     length = int(round(SELECT_T / QOI_DT))
     scored = int(round(score_window(SELECT_T) / QOI_DT))
-    zero = batched_episode(env, zero_controller()[0], length)
-    cd0 = float(np.asarray(zero(env_params, starts, None, zero_controller()[1])[0])[:, -scored:]
-                .mean())
+    zero, zplan = zero_controller()
+    cd0 = float(np.asarray(batched_episode(env, zero, length)(env_params, starts, None, zplan)[0])
+                [:, -scored:].mean())
     episodes, scores = {}, []
     for d in policy_dirs:
         fn, pparams, info = load_policy(d, n_m=n_m)

@@ -78,6 +78,7 @@ def _policies(root: Path, preset: str, tmp: Path) -> dict:
 
 def _refined(root: Path, preset: str, tmp: Path) -> dict:
     from jaxfml import presets
+    from jaxfml.refine import ppo_cfd_pct
 
     out = {}
     for m in presets.MODELS:
@@ -109,12 +110,7 @@ def _refined(root: Path, preset: str, tmp: Path) -> dict:
                   "base_data_key": report["data_key"],
                   "final_round": [{k: r[k] for k in _FINAL_KEYS} for r in report["rows"]
                                   if r["round"] == rounds],
-                  # The final round ran the last round's policy: the shipped one's CFD
-                  # figure is from the round it was chosen from.
-                  "ppo_cfd_reduction_pct": {f"{r['re']:g}": r["cfd_reduction_pct"]
-                                            for r in report["rows"]
-                                            if r["round"] == chosen
-                                            and r["controller"] == "ppo"}}
+                  "ppo_cfd_reduction_pct": ppo_cfd_pct(report["rows"], chosen)}
     return out
 
 
