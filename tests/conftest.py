@@ -1,4 +1,7 @@
+import atexit
 import os
+import shutil
+import tempfile
 
 import jax
 import jax.numpy as jnp
@@ -12,6 +15,18 @@ from jaxfml.fml.model import FMLConfig, Normalizer, make_model
 
 jax.config.update("jax_numpy_rank_promotion", "raise")
 os.environ["JAX_NUMPY_RANK_PROMOTION"] = "raise"  # and in the worker processes they spawn
+
+# One persistent XLA cache for the session, fresh each time: the tests build the same
+# programs from fresh closures (every factory call), in worker processes and notebook
+# kernels too, and on CPU compiling them is most of the suite's time. A cached executable
+# is the one XLA would compile, so results do not change; jit's in-memory cache, which the
+# no-recompile tests count, is not affected.
+_XLA_CACHE = tempfile.mkdtemp(prefix="jaxfml-tests-xla-")
+atexit.register(shutil.rmtree, _XLA_CACHE, ignore_errors=True)
+jax.config.update("jax_compilation_cache_dir", _XLA_CACHE)
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+os.environ["JAX_COMPILATION_CACHE_DIR"] = _XLA_CACHE
+os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
 
 
 @pytest.fixture(scope="session")
