@@ -1142,7 +1142,30 @@ def main(argv=None) -> None:
         args.excitation = _excitation(args)
     if getattr(args, "out", None):
         Path(args.out).mkdir(parents=True, exist_ok=True)
+    if getattr(args, "cache", None):
+        _compilation_cache(args.cache)
     args.func(args)
+
+
+def _compilation_cache(cache: str) -> None:
+    """Keeps XLA's compiled programs in ``<cache>/xla`` between commands and worker processes.
+
+    Every factory call builds fresh closures, so each command, pipeline stage and pinned
+    worker would otherwise compile the same solver and model programs again; on a CPU that
+    is a large share of a short command. JAX keys each entry by the program, the compile
+    options and the JAX version, so a stale entry is never used. A directory set by the
+    user (``JAX_COMPILATION_CACHE_DIR``) is left as it is, and
+    ``JAX_ENABLE_COMPILATION_CACHE=false`` turns the cache off.
+    """
+    import os
+
+    import jax
+
+    if os.environ.get("JAX_COMPILATION_CACHE_DIR") or jax.config.jax_compilation_cache_dir:
+        return
+    path = str(Path(cache).resolve() / "xla")
+    jax.config.update("jax_compilation_cache_dir", path)
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = path  # the worker processes inherit it
 
 
 def run(argv=None) -> None:

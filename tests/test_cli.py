@@ -1,4 +1,5 @@
 import json
+import os
 import re
 
 import numpy as np
@@ -216,3 +217,23 @@ def test_baseline_settings_can_come_from_another_sweep(tmp_path):
     (tmp_path / "bad.json").write_text("{}")
     with pytest.raises(ConfigError, match="baseline-from"):
         _read_baseline_settings(tmp_path / "bad.json")
+
+
+def test_commands_keep_compiled_programs_under_their_cache_unless_told_otherwise(
+        tmp_path, monkeypatch):
+    import jax
+
+    from jaxfml.cli import _compilation_cache
+
+    session = jax.config.jax_compilation_cache_dir
+    try:
+        _compilation_cache(str(tmp_path))  # the suite's own cache is set: left as it is
+        assert jax.config.jax_compilation_cache_dir == session
+        monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR")
+        jax.config.update("jax_compilation_cache_dir", None)
+        _compilation_cache(str(tmp_path / "c"))
+        want = str((tmp_path / "c" / "xla").resolve())
+        assert jax.config.jax_compilation_cache_dir == want
+        assert os.environ["JAX_COMPILATION_CACHE_DIR"] == want  # for the worker processes
+    finally:
+        jax.config.update("jax_compilation_cache_dir", session)
