@@ -56,8 +56,8 @@ def main() -> None:
         xla = {"JAX_COMPILATION_CACHE_DIR": str(Path(tmp) / "xla")}
         demo(preset, t_end, controllers, args.cache, str(Path(tmp) / "spin"), off)
         for case, env in (("cache off", off), ("empty cache", xla), ("filled cache", xla)):
-            s = demo(preset, t_end, controllers, args.cache, str(Path(tmp) / "out"), env)
-            rows.append({"case": case, "seconds": s})
+            rows.append({"case": case, "seconds": demo(preset, t_end, controllers, args.cache,
+                                                       str(Path(tmp) / "out"), env)})
     print(f"jaxfml demo --preset {preset} --t-end {t_end:g}"
           f"{' --controllers ' + controllers if controllers else ''}, a fresh process each:")
     print("| case | seconds |\n|---|---|")
