@@ -133,3 +133,22 @@ def test_marker_forcing_imposes_the_target_velocity():
         passes = passes + spread(target - interp(passes))
     assert np.abs(target - interp(passes)).max() > 0.05 * slip0
     assert np.linalg.eigvals(marker_system(mk.idx, mk.weight, mk.volume)).real.max() < 0.52
+
+
+def test_interior_forcing_stays_clear_of_the_marker_stencils():
+    """The default interior forcing starts more than one cell below the deepest face any
+    marker stencil reads, on the default mesh and a uniform one; the earlier depth of two
+    cells reached into the stencils (docs/design.md, section 14)."""
+    from jaxfml import presets
+
+    for cfg in (presets.DEFAULT_GRID, CylinderConfig(cells_per_d=40, re_max=300.0)):
+        b = make_body(cfg)
+        (xu, yu), (xv, yv), _ = face_coordinates(cfg)
+        for mk, mask, x, y in ((b.markers_u, b.mask_u, xu, yu),
+                               (b.markers_v, b.mask_v, xv, yv)):
+            depth = (RADIUS - np.hypot(x, y)) / cfg.h
+            reach = depth.ravel()[mk.idx[mk.weight > 0]].max()
+            # reach > 2: a forcing two cells deep would overlap the stencils.
+            assert 2.0 < reach < cfg.ib_interior_depth - 1.0, reach
+            assert depth[mask > 0].min() > reach + 1.0
+            assert not np.any(mask.ravel()[mk.idx[mk.weight > 0]])

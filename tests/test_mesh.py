@@ -50,6 +50,25 @@ def test_uniform_config_keeps_its_key_and_record():
                                           x_range=(-6.0, 12.0)).key()
 
 
+def test_interior_depth_keeps_old_marker_records_and_is_checked():
+    """Marker configs written before the interior depth was a field were run two cells
+    deep: their records read back as that solver and keep their keys; the new default is
+    part of the key; a depth inside the stencils' reach or past the centre is refused."""
+    new = CylinderConfig(cells_per_d=20, re_max=300.0)
+    old = dataclasses.replace(new, ib_interior_depth=2.0)
+    assert new.ib_interior_depth > 2.0 and new.to_dict()["ib_interior_depth"] == 3.5
+    record = old.to_dict()
+    assert "ib_interior_depth" not in record and new.key() != old.key()
+    assert CylinderConfig.from_dict(record) == old
+    assert CylinderConfig.from_dict(new.to_dict()) == new
+    assert "ib_interior_depth" not in dataclasses.replace(new, ib="mask").to_dict()
+    for bad in (1.5, 10.5, float("nan")):
+        with pytest.raises(ConfigError, match="ib_interior_depth"):
+            dataclasses.replace(new, ib_interior_depth=bad)
+    dataclasses.replace(new, ib_interior_depth=10.0)  # the radius: nothing forced
+    assert presets.cfd_config("quick").ib_interior_depth == presets.QUICK_INTERIOR_DEPTH
+
+
 def test_stretched_config_is_checked():
     with pytest.raises(ConfigError, match="stretch"):
         CylinderConfig(**{**STRETCHED, "stretch": 1.3})

@@ -46,6 +46,23 @@ def test_dfg_2d1_markers_converge_to_the_benchmark(tmp_path):
 
 
 @pytest.mark.slow
+def test_dfg_2d2_markers_are_grid_converged_near_the_benchmark(tmp_path):
+    """Periodic confined cylinder at Re = 100 on 20 and 40 cells/D (about four minutes):
+    St inside its bounds, C_D max within 0.5% and C_L max within 3% of theirs on both
+    meshes, and refining moves them by less than 0.01. With the interior forced from two
+    cells deep (inside the marker stencils) both fell by about 0.04 from 20 to 40 cells/D,
+    away from the bounds."""
+    coarse, fine = run_dfg(tmp_path, (20, 40), ("markers",), ("2D-2",), t_end=100.0)["rows"]
+    b = DFG_BOUNDS["2D-2"]
+    for row in (coarse, fine):
+        assert b["st"][0] <= row["st"] <= b["st"][1], row
+        assert b["cd_max"][0] * 0.995 <= row["cd_max"] <= b["cd_max"][1] * 1.005, row
+        assert b["cl_max"][0] * 0.97 <= row["cl_max"] <= b["cl_max"][1] * 1.03, row
+    for key in ("cd_max", "cl_max"):
+        assert abs(fine[key] - coarse[key]) < 0.01, (key, coarse, fine)
+
+
+@pytest.mark.slow
 def test_dfg_checks_outflow_time_step_and_force_balance_agree(tmp_path):
     """The 2D-2 sensitivity checks on the 20 cells/D channel (T = 40): moving the outflow
     10 D further and halving the time step leave the periodic extremes where they were,

@@ -150,12 +150,6 @@ def _no_markers() -> Markers:
                    np.zeros((0, 0), np.float32))
 
 
-INTERIOR_DEPTH = 2.0
-"""With markers, faces deeper than this many fine cells below the surface (beyond the
-kernels' reach) are forced to the interior jet field, which keeps the fluid inside the
-body at rest apart from the jet supply."""
-
-
 def face_coordinates(cfg: CylinderConfig):
     """Coordinates relative to the cylinder centre.
 
@@ -227,7 +221,11 @@ def make_body(cfg: CylinderConfig) -> Body:
     inside_u = (np.hypot(xu, yu) < RADIUS).astype(np.float32)
     inside_v = (np.hypot(xv, yv) < RADIUS).astype(np.float32)
     if cfg.ib == "markers":
-        deep = RADIUS - INTERIOR_DEPTH * cfg.h
+        # The interior forcing keeps the fluid inside the body at rest apart from the jet
+        # supply. The marker stencils reach 2.1-2.3 cells below the surface; a forced
+        # staircase closer than about one more cell to them pulls the confined cylinder's
+        # lift amplitude down by 5-7%, more on finer meshes (docs/design.md, section 14).
+        deep = RADIUS - cfg.ib_interior_depth * cfg.h
         mask_u = (np.hypot(xu, yu) < deep).astype(np.float32)
         mask_v = (np.hypot(xv, yv) < deep).astype(np.float32)
         markers_u, markers_v = make_markers(xu, yu, 0, cfg), make_markers(xv, yv, 1, cfg)

@@ -54,6 +54,9 @@ class CylinderConfig:
         imposed exactly, docs/design.md, section 14) or ``"mask"`` (the first release's
         staircase of forced faces).
       ib_retraction: inward shift of the markers from the surface, in fine cells.
+      ib_interior_depth: with markers, faces more than this many fine cells below the
+        surface are forced to the interior jet field (docs/design.md, section 14); from
+        ``cells_per_d / 2`` on (the radius), nothing inside is forced.
     """
 
     cells_per_d: int = 20
@@ -75,6 +78,7 @@ class CylinderConfig:
     h_max: float = 0.25
     ib: str = "markers"
     ib_retraction: float = 0.3
+    ib_interior_depth: float = 3.5
 
     def __post_init__(self):
         validate_config(self)
@@ -132,6 +136,7 @@ class CylinderConfig:
                 d.pop(k, None)
         if self.ib == "mask":
             d.pop("ib_retraction", None)
+            d.pop("ib_interior_depth", None)
         return d
 
     @classmethod
@@ -145,9 +150,11 @@ class CylinderConfig:
         return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in full.items()})
 
 
-LEGACY = {"stretch": 1.0, "ib": "mask"}
-"""Values of the later fields that reproduce the solver of the first release (a uniform
-mesh, the staircase boundary); :meth:`CylinderConfig.to_dict` leaves them out."""
+LEGACY = {"stretch": 1.0, "ib": "mask", "ib_interior_depth": 2.0}
+"""Values of the later fields that reproduce the solver that wrote the records without
+them (the first release's uniform mesh and staircase boundary; the markers' interior
+forcing two cells deep, the depth before it was a field); :meth:`CylinderConfig.to_dict`
+leaves them out."""
 
 
 @functools.lru_cache(maxsize=64)
@@ -177,6 +184,10 @@ def validate_config(cfg: CylinderConfig) -> None:
         raise ConfigError(f"stretch must be in [1, 1.1] (growth per cell), got {cfg.stretch}")
     if not isinstance(cfg.cells_per_d, int) or cfg.cells_per_d < 4:
         raise ConfigError(f"cells_per_d must be an integer >= 4, got {cfg.cells_per_d!r}")
+    if cfg.ib == "markers" and not (math.isfinite(cfg.ib_interior_depth) and 2.0
+                                    <= cfg.ib_interior_depth <= 0.5 * cfg.cells_per_d):
+        raise ConfigError(f"ib_interior_depth must be in [2, cells_per_d / 2 = "
+                          f"{0.5 * cfg.cells_per_d:g}] cells, got {cfg.ib_interior_depth}")
     (x0, x1), (y0, y1) = cfg.x_range, cfg.y_range
     if not (x0 < cfg.center[0] - 1 and x1 > cfg.center[0] + 1 and
             y0 < cfg.center[1] - 1 and y1 > cfg.center[1] + 1):

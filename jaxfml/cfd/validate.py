@@ -239,9 +239,11 @@ def run_dfg_checks(out_dir, cells_per_d: int = 20, ib: str = "mask",
                    t_end: float = 100.0) -> dict:
     """Sensitivity of the 2D-2 result to what is not resolution: the outflow 30 D instead of
     20 D downstream, half the time step, (markers) the markers on the surface instead of
-    retracted, and the force read from an independent control-volume balance instead of the
-    momentum exchange, over the last shedding period: its mean, and its extremes step by
-    step (the unsteady part, which a mean over a period cannot check). Writes
+    retracted, the interior forced from two cells below the surface (inside the reach of
+    the marker stencils) or not at all, and the force read from an independent
+    control-volume balance instead of the momentum exchange, over the last shedding
+    period: its mean, and its extremes step by step (the unsteady part, which a mean over
+    a period cannot check). Writes
     ``dfg_checks.{json,md}``."""
     base = dataclasses.replace(presets.case_config("channel", cells_per_d=cells_per_d), ib=ib)
     variants = {"base": base, "outflow at 30 D": dataclasses.replace(base, x_range=(-2.0, 30.0)),
@@ -249,6 +251,10 @@ def run_dfg_checks(out_dir, cells_per_d: int = 20, ib: str = "mask",
     if ib == "markers":
         variants["markers on the surface (retraction 0)"] = dataclasses.replace(
             base, ib_retraction=0.0)
+        variants["interior forced from 2 cells deep (the earlier default)"] = (
+            dataclasses.replace(base, ib_interior_depth=2.0))
+        variants["interior not forced"] = dataclasses.replace(
+            base, ib_interior_depth=0.5 * base.cells_per_d)
     rows = []
     for name, cfg in variants.items():
         end, cd, cl = _dfg_run(cfg, "2D-2", t_end)
