@@ -44,11 +44,11 @@ def test_jet_profile_carries_flux_and_matches_formula():
     top = theta < np.pi
     np.testing.assert_allclose(np.sum(v[top]) * RADIUS * dtheta, cfg.q_max, rtol=1e-4)
     np.testing.assert_allclose(np.sum(v[~top]) * RADIUS * dtheta, -cfg.q_max, rtol=1e-4)
-    # The body field on faces just inside the surface equals V(theta) R / r e_r.
+    # The body field on the shallowest forced faces equals V(theta) R / r e_r.
     b = make_body(cfg)
     (xu, yu), _, _ = face_coordinates(cfg)
     r = np.hypot(xu, yu)
-    near = (b.mask_u > 0) & (r > RADIUS - 3 * cfg.h)
+    near = (b.mask_u > 0) & (r > RADIUS - (cfg.ib_interior_depth + 1) * cfg.h)
     th = np.arctan2(yu[near], xu[near])
     expect = jet_profile(th, cfg.q_max, cfg) * RADIUS / r[near] * np.cos(th)
     peak = math.pi * cfg.q_max / (2 * math.radians(cfg.jet_width_deg) * RADIUS)

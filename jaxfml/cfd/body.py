@@ -223,8 +223,8 @@ def make_body(cfg: CylinderConfig) -> Body:
     if cfg.ib == "markers":
         # The interior forcing keeps the fluid inside the body at rest apart from the jet
         # supply. The marker stencils reach 2.1-2.3 cells below the surface; a forced
-        # staircase closer than about one more cell to them pulls the confined cylinder's
-        # lift amplitude down by 5-7%, more on finer meshes (docs/design.md, section 14).
+        # staircase closer than about one more cell to them pulled the confined
+        # cylinder's lift maximum down by 5-7% on 40-60 cells/D (docs/design.md, 14).
         deep = RADIUS - cfg.ib_interior_depth * cfg.h
         mask_u = (np.hypot(xu, yu) < deep).astype(np.float32)
         mask_v = (np.hypot(xv, yv) < deep).astype(np.float32)

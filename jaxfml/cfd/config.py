@@ -141,12 +141,15 @@ class CylinderConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "CylinderConfig":
-        """Inverse of :meth:`to_dict`: a field that is absent takes its :data:`LEGACY` value."""
+        """Inverse of :meth:`to_dict`: a field that is absent takes its :data:`LEGACY` value
+        (a staircase config, which has no interior depth, keeps the default one)."""
         fields = {f.name for f in dataclasses.fields(cls)}
         unknown = set(d) - fields
         if unknown:
             raise ConfigError(f"unknown CylinderConfig fields: {sorted(unknown)}")
         full = {**LEGACY, **d}
+        if full["ib"] == "mask" and "ib_interior_depth" not in d:
+            del full["ib_interior_depth"]
         return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in full.items()})
 
 
