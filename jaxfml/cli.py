@@ -921,8 +921,9 @@ def main(argv=None) -> None:
     p.add_argument("--boundaries", default="markers,mask", help="immersed boundaries for --dfg")
     p.add_argument("--tests", default="2D-2,2D-1", help="benchmark cases for --dfg")
     p.add_argument("--dfg-checks", action="store_true",
-                   help="instead: 2D-2 with the outflow moved, half the time step and the "
-                        "control-volume force, at --cells-per-d with --ib")
+                   help="instead: 2D-2 with the outflow moved, half the time step, (markers) "
+                        "the markers on the surface and the interior forced 2 cells deep or "
+                        "not at all, and the control-volume force, at --cells-per-d with --ib")
     p.add_argument("--ib", choices=("markers", "mask"), default="markers",
                    help="immersed boundary of the validation and --stability runs")
     p.add_argument("--stretched", action="store_true",
