@@ -135,21 +135,23 @@ class CylinderConfig:
             for k in ("fine_x", "fine_y", "h_max"):
                 d.pop(k, None)
         if self.ib == "mask":
-            d.pop("ib_retraction", None)
-            d.pop("ib_interior_depth", None)
+            for k in MARKER_FIELDS:
+                d.pop(k, None)
         return d
 
     @classmethod
     def from_dict(cls, d: dict) -> "CylinderConfig":
-        """Inverse of :meth:`to_dict`: a field that is absent takes its :data:`LEGACY` value
-        (a staircase config, which has no interior depth, keeps the default one)."""
+        """Inverse of :meth:`to_dict`: a field that is absent takes its :data:`LEGACY` value,
+        except the :data:`MARKER_FIELDS` of a staircase config (which does not use them and
+        whose records leave them out): those keep their defaults."""
         fields = {f.name for f in dataclasses.fields(cls)}
         unknown = set(d) - fields
         if unknown:
             raise ConfigError(f"unknown CylinderConfig fields: {sorted(unknown)}")
         full = {**LEGACY, **d}
-        if full["ib"] == "mask" and "ib_interior_depth" not in d:
-            del full["ib_interior_depth"]
+        if full["ib"] == "mask":
+            for k in set(MARKER_FIELDS) - set(d):
+                full.pop(k, None)
         return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in full.items()})
 
 
@@ -158,6 +160,10 @@ LEGACY = {"stretch": 1.0, "ib": "mask", "ib_interior_depth": 2.0}
 them (the first release's uniform mesh and staircase boundary; the markers' interior
 forcing two cells deep, the depth before it was a field); :meth:`CylinderConfig.to_dict`
 leaves them out."""
+
+
+MARKER_FIELDS = ("ib_retraction", "ib_interior_depth")
+"""Fields only the marker boundary uses: a staircase config's record leaves them out."""
 
 
 @functools.lru_cache(maxsize=64)
