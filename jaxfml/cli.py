@@ -195,7 +195,8 @@ def _grid_study(args) -> None:
     if not args.stretched and not args.uniform:
         raise ConfigError("give at least one mesh (--stretched or --uniform)")
     for re in args.reynolds:
-        configs = [presets.study_cfd(n, re) for n in args.stretched]
+        depth = {} if args.interior_depth is None else {"ib_interior_depth": args.interior_depth}
+        configs = [presets.study_cfd(n, re, **depth) for n in args.stretched]
         configs += [CylinderConfig(cells_per_d=n, re_min=re, re_max=max(re, 500.0),
                                    ib=args.uniform_ib) for n in args.uniform]
         run_grid_study(args.out, configs, [re], args.t_end, cache_dir=args.cache)
@@ -940,6 +941,11 @@ def main(argv=None) -> None:
                    help="cells/D of uniform meshes (default: the first release's quick grid)")
     p.add_argument("--uniform-ib", choices=("mask", "markers"), default="mask",
                    help="boundary of the uniform meshes (mask: the first release's staircase)")
+    p.add_argument("--interior-depth", type=float, default=None,
+                   help="fine cells below the surface from which the stretched meshes force "
+                        "the body's interior (CylinderConfig.ib_interior_depth; default: the "
+                        "config's). A row is replaced by one of another depth, so give each "
+                        "depth its own --out")
     p.add_argument("--reynolds", type=_re_list, default=(100.0, 300.0))
     p.add_argument("--t-end", type=_closed_loop_time, default=100.0)
     p.add_argument("--out", default="runs/grid_study")
