@@ -181,7 +181,7 @@ def _validate_cfd(args) -> None:
     res = tuple(int(x) for x in args.resolutions.split(","))
     reyn = tuple(float(x) for x in args.reynolds.split(","))
     report = run_validation(args.out, res, reyn, cache_dir=args.cache, ib=args.ib,
-                            stretched=args.stretched)
+                            stretched=args.stretched, width=args.width)
     print((Path(args.out) / "report.md").read_text())
     print(json.dumps({"cases": len(report["rows"])}))
 
@@ -913,6 +913,9 @@ def main(argv=None) -> None:
     p = sub.add_parser("validate-cfd", help="uncontrolled validation and grid convergence")
     p.add_argument("--resolutions", default="10,20,30")
     p.add_argument("--reynolds", default="100,200")
+    p.add_argument("--width", type=float, default=None,
+                   help="lateral extent of the domain in D (default: the paper's 20), to "
+                        "measure the blockage of the reference cases")
     p.add_argument("--stability", default=None, metavar="RE,RE,...",
                    help="instead: run these Re from a sudden start to --t-end")
     p.add_argument("--cells-per-d", type=_count, default=20, help="resolution for --stability")

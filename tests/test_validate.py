@@ -1,7 +1,8 @@
 import pytest
 
 from jaxfml.cfd import CylinderConfig
-from jaxfml.cfd.validate import DFG_BOUNDS, REFERENCE, case_stats, run_dfg
+from jaxfml.cfd.validate import DFG_BOUNDS, REFERENCE, case_stats, run_dfg, run_validation
+from jaxfml.errors import ConfigError
 
 COARSE_ALLOWANCE = {"cd": 0.0, "st": 0.002, "cl_amp": 0.03}
 """How far outside the shared Re = 100 reference band a 10 cells/D run may fall (the grid
@@ -18,6 +19,13 @@ def test_re100_coarse_grid_in_reference_ranges(tmp_path):
         lo, hi = REFERENCE[100][key]
         tol = COARSE_ALLOWANCE[key]
         assert lo - tol <= row[stat] <= hi + tol, (key, row[stat])
+
+
+def test_validation_width_is_checked_before_any_run(tmp_path):
+    for bad in (5.0, float("nan")):
+        with pytest.raises(ConfigError, match="width"):
+            run_validation(tmp_path, (10,), (100.0,), cache_dir=tmp_path, width=bad)
+    assert not any(tmp_path.iterdir())
 
 
 def test_dfg_rows_are_written_and_resumed(tmp_path):
