@@ -46,18 +46,11 @@ family (4.1 cells across each jet, 25,088 cells), cheaper per time unit than the
 14 cells/D staircase it replaced and a third of its controlled-flow grid error (README,
 "Meshes and the controlled-flow grid study")."""
 
-QUICK_INTERIOR_DEPTH = 2.0
-"""The ``quick`` mesh keeps the markers' interior forcing two cells deep, the solver its
-shipped data, models and README results were made with (``jaxfml/assets/quick``), until
-they are regenerated; every other config takes the :class:`CylinderConfig` default, which
-keeps that forcing clear of the marker stencils (docs/design.md, section 14)."""
-
 # tiny keeps the uniform staircase mesh: the test suite runs it in seconds.
 _CFD = {
     "tiny": dict(cells_per_d=8, x_range=(-3.0, 6.0), y_range=(-3.0, 3.0), re_min=100.0,
                  re_max=150.0, ib="mask"),
-    "quick": dict(_family(QUICK_CELLS_PER_D), re_min=100.0, re_max=500.0,
-                  ib_interior_depth=QUICK_INTERIOR_DEPTH),
+    "quick": dict(_family(QUICK_CELLS_PER_D), re_min=100.0, re_max=500.0),
     "paper": dict(STRETCHED, re_min=100.0, re_max=1000.0),
 }
 _RE = {"fml1": {"tiny": (120.0, 120.0), "quick": (300.0, 300.0), "paper": (300.0, 300.0)},

@@ -66,7 +66,7 @@ def test_interior_depth_keeps_old_marker_records_and_is_checked():
         with pytest.raises(ConfigError, match="ib_interior_depth"):
             dataclasses.replace(new, ib_interior_depth=bad)
     dataclasses.replace(new, ib_interior_depth=10.0)  # the radius: nothing forced
-    assert presets.cfd_config("quick").ib_interior_depth == presets.QUICK_INTERIOR_DEPTH
+    assert presets.cfd_config("quick").ib_interior_depth == new.ib_interior_depth
 
 
 def test_stretched_config_is_checked():

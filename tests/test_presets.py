@@ -23,7 +23,7 @@ def test_closed_loop_grid_of_re_1000():
         presets.cfd_config("quick"), re_max=1000.0)
     assert presets.closed_loop_cfd("quick", 1000.0).stretch > 1.0
     assert presets.closed_loop_cfd("quick", 1000.0, cells_per_d=36) == presets.stretched_cfd(
-        36, re_max=1000.0, ib_interior_depth=presets.QUICK_INTERIOR_DEPTH)
+        36, re_max=1000.0)
     assert presets.closed_loop_cfd("paper", 300.0) == presets.cfd_config("paper")
     assert presets.closed_loop_cfd("paper", 1000.0) == presets.DEFAULT_GRID
     with pytest.raises(ConfigError, match="tiny"):
