@@ -6,9 +6,11 @@ finished reproduce run into ``jaxfml/assets/<preset>`` and writes its ``manifest
 * ``data/<model>_<preset>``: the base data set of each model (FML-1, FML-2);
 * ``fml/<model>_<preset>``, ``ppo/<model>_<preset>``: the flow maps trained on them and the
   PPO policies trained on those;
-* ``refined/<model>/{fml,ppo,measured,refine.json,refine.md}``: the last round of the
-  closed-loop refinement and the CFD runs it was measured on (the final round's noise-free
-  runs from the developed state, which that model was not trained on);
+* ``refined/<model>/{fml,ppo,measured,refine.json,refine.md}``: the last round's model of
+  the closed-loop refinement, the PPO policy it chose among the rounds' and the CFD runs
+  it was measured on (the final round's noise-free runs from the developed state, which
+  that model was not trained on); ``ppo_fml`` beside them when the chosen policy was
+  trained on a model of a round in between;
 
 The manifest records the configs, the PPO policy's surrogate score beside the best
 classical baseline, and the final round's per-controller errors, so that ``tests/
@@ -94,6 +96,12 @@ def _refined(root: Path, preset: str, tmp: Path) -> dict:
                 src / f"round_{chosen:02d}" / "ppo" if chosen else root / "ppo" / m)
         shutil.copytree(pair[0], dst / "fml", ignore=_SKIP)
         shutil.copytree(pair[1], dst / "ppo", ignore=_SKIP)
+        # The surrogate the chosen policy was trained on, so that its score can be
+        # recomputed from the assets: the base model, the refined one, or a round between.
+        if 0 < chosen < rounds:
+            shutil.copytree(src / f"round_{chosen:02d}" / "fml", dst / "ppo_fml", ignore=_SKIP)
+        ppo_fml = (f"fml/{presets.run_name(preset, m)}" if chosen == 0 else
+                   f"refined/{m}/fml" if chosen == rounds else f"refined/{m}/ppo_fml")
         (dst / "measured").mkdir(parents=True)
         for runs in sorted(last.glob("runs_*.npz")):
             shutil.copy2(runs, dst / "measured" / runs.name)
@@ -102,6 +110,7 @@ def _refined(root: Path, preset: str, tmp: Path) -> dict:
         name = presets.run_name(preset, m)
         ppo_pct, best, best_pct = _score(pair[1])
         out[m] = {"fml_dir": f"refined/{m}/fml", "ppo_dir": f"refined/{m}/ppo",
+                  "ppo_fml_dir": ppo_fml,
                   "ppo_surrogate_reduction_pct": ppo_pct, "baseline_best": best,
                   "baseline_best_pct": best_pct,
                   "report": f"refined/{m}/refine.json", "measured": f"refined/{m}/measured",

@@ -31,10 +31,15 @@ def test_committed_models_predict_their_data(name):
     for j in info["summary"]["val_index"]:  # held-out trajectories
         i = int(np.nonzero(data.index == j)[0][0])
         v, u = data.V[i], data.u[i]
-        pred = np.asarray(roll(params, norm, jnp.asarray(v[:n_m + 1]), jnp.asarray(u[:n_m]),
-                               jnp.asarray(u[n_m:n_m + 20])))
-        errs.append(np.abs(pred[:, 0] - v[n_m + 1:n_m + 21, 0]).max() / v[:, 0].mean())
-    assert max(errs) < 0.05  # 20 steps ahead, max C_D error under 5%
+        for s in range(0, v.shape[0] - n_m - 21, 40):  # 20 steps ahead, every 4 time units
+            pred = np.asarray(roll(params, norm, jnp.asarray(v[s:s + n_m + 1]),
+                                   jnp.asarray(u[s:s + n_m]),
+                                   jnp.asarray(u[s + n_m:s + n_m + 20])))
+            errs.append(np.abs(pred[:, 0] - v[s + n_m + 1:s + n_m + 21, 0]).max()
+                        / v[:, 0].mean())
+    # The max C_D error of a window is 1-6% for these models (their open-loop report);
+    # a model that does not belong to the data is off by far more on average.
+    assert np.mean(errs) < 0.04 and max(errs) < 0.1
 
 
 def _surrogate_reduction(fml_dir, policy_dir) -> float:
@@ -60,8 +65,8 @@ def _surrogate_reduction(fml_dir, policy_dir) -> float:
 def test_committed_policies_score_what_the_manifest_records():
     """The shipped PPO policies, run again on the surrogates they were trained on, give the
     reductions the manifest records. The refined entry's policy is the one `refine` chose
-    (``ppo_round``), so its surrogate is the base model (round 0) or the refined one (the
-    last round); no other round's model is shipped."""
+    (``ppo_round``), and ``ppo_fml_dir`` is the model it was trained on: the base one
+    (round 0), the refined one (the last round) or the one of the round between."""
     manifest = json.loads((ASSETS / "manifest.json").read_text())
     entry = manifest["policies"]["ppo_fml1"]
     _, _, info = load_policy(ASSETS / entry["policy_dir"], n_m=presets.fml_config(
@@ -71,10 +76,7 @@ def test_committed_policies_score_what_the_manifest_records():
                                 ASSETS / entry["policy_dir"])
     assert base == pytest.approx(entry["surrogate_reduction_pct"], abs=0.05)
     ref = manifest["refined"]["fml1"]
-    assert ref["ppo_round"] in (0, ref["rounds"])
-    trained_on = (manifest["models"]["fml1"]["fml_dir"] if ref["ppo_round"] == 0
-                  else ref["fml_dir"])
-    refined = _surrogate_reduction(ASSETS / trained_on, ASSETS / ref["ppo_dir"])
+    refined = _surrogate_reduction(ASSETS / ref["ppo_fml_dir"], ASSETS / ref["ppo_dir"])
     assert refined == pytest.approx(ref["ppo_surrogate_reduction_pct"], abs=0.05)
 
 
@@ -117,6 +119,8 @@ def test_refined_models_give_the_errors_their_report_records(name):
         assert pinfo["fml_digest"] == digest(bp, bn, model.config.to_dict())
     else:
         assert pinfo["fml_dir"].endswith(f"round_{chosen:02d}/fml")
+        _, bp, bn, _ = load_fml(ASSETS / entry["ppo_fml_dir"])
+        assert pinfo["fml_digest"] == digest(bp, bn, model.config.to_dict())
     rows = {(r["controller"], r["re"]): r for r in entry["final_round"]}
     n_m, h = model.config.n_m, int(round(HORIZON / 0.1))
     for ctrl in ("lift_p", "ppo", "mpc"):
