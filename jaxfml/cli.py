@@ -194,8 +194,8 @@ def _grid_study(args) -> None:
 
     if not args.stretched and not args.uniform:
         raise ConfigError("give at least one mesh (--stretched or --uniform)")
+    depth = {} if args.interior_depth is None else {"ib_interior_depth": args.interior_depth}
     for re in args.reynolds:
-        depth = {} if args.interior_depth is None else {"ib_interior_depth": args.interior_depth}
         configs = [presets.study_cfd(n, re, **depth) for n in args.stretched]
         configs += [CylinderConfig(cells_per_d=n, re_min=re, re_max=max(re, 500.0),
                                    ib=args.uniform_ib) for n in args.uniform]

@@ -100,14 +100,14 @@ def _refined(root: Path, preset: str, tmp: Path) -> dict:
         # recomputed from the assets: the base model, the refined one, or a round between.
         if 0 < chosen < rounds:
             shutil.copytree(src / f"round_{chosen:02d}" / "fml", dst / "ppo_fml", ignore=_SKIP)
-        ppo_fml = (f"fml/{presets.run_name(preset, m)}" if chosen == 0 else
+        name = presets.run_name(preset, m)
+        ppo_fml = (f"fml/{name}" if chosen == 0 else
                    f"refined/{m}/fml" if chosen == rounds else f"refined/{m}/ppo_fml")
         (dst / "measured").mkdir(parents=True)
         for runs in sorted(last.glob("runs_*.npz")):
             shutil.copy2(runs, dst / "measured" / runs.name)
         for file in ("refine.json", "refine.md"):
             shutil.copy2(src / file, dst / file)
-        name = presets.run_name(preset, m)
         ppo_pct, best, best_pct = _score(pair[1])
         out[m] = {"fml_dir": f"refined/{m}/fml", "ppo_dir": f"refined/{m}/ppo",
                   "ppo_fml_dir": ppo_fml,
