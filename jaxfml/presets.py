@@ -43,8 +43,9 @@ def stretched_cfd(cells_per_d: int, re_min: float = 100.0, re_max: float = 1000.
 QUICK_CELLS_PER_D = 26
 """Fine cells per D of the ``quick`` mesh: the coarsest member of the grid study's stretched
 family (4.1 cells across each jet, 25,088 cells), cheaper per time unit than the uniform
-14 cells/D staircase it replaced and a third of its controlled-flow grid error (README,
-"Meshes and the controlled-flow grid study")."""
+14 cells/D staircase it replaced and about half its controlled-flow grid error (3.9
+against 7.7 points for the lift law at Re 300; README, "Meshes and the controlled-flow grid
+study")."""
 
 # tiny keeps the uniform staircase mesh: the test suite runs it in seconds.
 _CFD = {
