@@ -70,6 +70,25 @@ def _whole(text: str) -> int:
     return n
 
 
+def _input_noise(text: str) -> float:
+    x = _number(text)
+    if not 0 <= x <= 1:
+        raise argparse.ArgumentTypeError(f"need 0 <= noise <= 1 (units of s_V), got {text!r}")
+    return x
+
+
+def _train_config(args):
+    """The preset's training config of ``args.model``, with ``--input-noise`` applied."""
+    import dataclasses
+
+    from jaxfml import presets
+
+    train = presets.train_config(args.preset, args.model)
+    if args.input_noise is not None:
+        train = dataclasses.replace(train, input_noise=args.input_noise)
+    return train
+
+
 def _seed(text: str) -> int:
     n = _number(text, int)
     if n < 0:
@@ -240,7 +259,7 @@ def _train_fml(args) -> None:
                                                    excitation=args.excitation))
     import dataclasses
 
-    train = presets.train_config(args.preset, args.model)
+    train = _train_config(args)
     if args.steps is not None:
         train = dataclasses.replace(train, steps=args.steps)
     out = args.out or _dir("fml", args)
@@ -631,7 +650,7 @@ def _refine(args) -> None:
     fml_dir, ppo_dir = args.fml_dir or _dir("fml", args), args.ppo_dir or _dir("ppo", args)
     eval_re = ((presets.type1_reynolds(args.preset),) if args.model == "fml1"
                else presets.control_reynolds(args.preset, args.model))
-    setup = Setup(train=presets.train_config(args.preset, args.model),
+    setup = Setup(train=_train_config(args),
                   ppo=_override(presets.ppo_config(args.preset), args.ppo),
                   mpc=_mpc_config(args),
                   eval_re=eval_re, histories=_control_histories(args),
@@ -1060,6 +1079,12 @@ def main(argv=None) -> None:
             p.add_argument("--optimal-from", action="append", metavar="PATH",
                            help="an optimal.json (or its folder) from `jaxfml optimal` whose "
                                 "forcing the 'optimal' item replays (repeatable)")
+        if name in ("train-fml", "refine"):
+            p.add_argument("--input-noise", type=_input_noise, default=None, metavar="SIGMA",
+                           help="Gaussian noise, in units of the data's standard deviation, "
+                                "on G's input values in training (default: the preset's)"
+                                + ("; used by each round's continuation of G"
+                                   if name == "refine" else ""))
         if name == "train-fml":
             p.add_argument("--data", default=None, help="data set folder")
             p.add_argument("--steps", type=_count, default=None, help="override the preset")

@@ -69,6 +69,27 @@ def test_multistep_loss_hand_worked():
     np.testing.assert_allclose(float(loss), 1.25, rtol=1e-6)
 
 
+def test_input_noise_perturbs_inputs_only():
+    """Persistence (a zero residual network) predicts V_2 = V_1 + noise for n_M = n_R = 1,
+    so with noise of sigma s_V on the inputs the mean loss is the clean one plus 2 sigma^2
+    (one sigma^2 per component; targets clean, else 4 sigma^2). Without a key, or with
+    sigma = 0, the loss is the clean one exactly."""
+    model = make_model(FMLConfig(n_m=1, hidden=(4,), residual=True))
+    params = jax.tree_util.tree_map(jnp.zeros_like, model.init(jax.random.PRNGKey(0)))
+    one = jnp.asarray([[1.0, 0.0], [1.2, 0.4], [1.45, 0.0]])
+    seg = Segments(jnp.tile(one[None], (40_000, 1, 1)), jnp.zeros((40_000, 2)))
+    clean = float(multistep_loss(model, n_r=1)(params, _norm(), seg))
+    np.testing.assert_allclose(clean, 0.25 + 0.04, rtol=1e-6)  # (0.25/0.5)^2 + (0.4/2)^2
+    key = jax.random.PRNGKey(5)
+    noisy = multistep_loss(model, n_r=1, input_noise=0.1)
+    assert float(noisy(params, _norm(), seg)) == clean
+    assert float(multistep_loss(model, n_r=1, input_noise=0.0)(params, _norm(), seg, key)) \
+        == clean
+    np.testing.assert_allclose(float(noisy(params, _norm(), seg, key)), clean + 0.02, atol=4e-3)
+    with pytest.raises(ValueError, match="input_noise"):
+        TrainConfig(input_noise=-0.1)
+
+
 def test_rollout_equals_stepwise_application():
     cfg = FMLConfig(n_m=3, hidden=(8, 8))
     model = make_model(cfg)

@@ -6,6 +6,13 @@ G n_R times from the segment's first n_M + 1 values (the true controls throughou
 minimises (1/n_R) sum_k ||(V_{n0+n_M+k} - V~_{n_M+k}) / s_V||^2, the squared error in
 units of the data's standard deviation s_V. Adam with lr 5e-4 decaying by 0.9999 per step.
 ``steps_per_call`` steps run as one jitted ``lax.scan``; no host round trip per step.
+
+Beyond the paper, ``input_noise`` > 0 adds Gaussian noise of that many s_V to the n_M + 1
+input values V of every training segment (fresh each step; the targets and the validation
+loss stay clean), so G learns to pull a perturbed history back towards the data rather
+than to carry its error on: the noise-injection remedy for the drift of long
+autoregressive rollouts (Sanchez-Gonzalez et al., "Learning to simulate complex physics
+with graph networks", ICML 2020, section 3).
 """
 
 from __future__ import annotations
@@ -36,6 +43,8 @@ class TrainConfig:
       val_fraction: trajectories held out for validation.
       steps_per_call: steps fused into one jitted call.
       seed: initialisation, pool and batch sampling seed.
+      input_noise: standard deviation, in units of s_V, of the Gaussian noise on the
+        input values of a training segment (0: the paper's clean inputs).
     """
 
     steps: int = 100_000
@@ -47,12 +56,16 @@ class TrainConfig:
     val_fraction: float = 0.1
     steps_per_call: int = 500
     seed: int = 0
+    input_noise: float = 0.0
 
     def __post_init__(self):
         if min(self.steps, self.batch, self.n_r, self.n_b, self.steps_per_call) < 1:
             raise ConfigError("steps, batch, n_r, n_b and steps_per_call must be >= 1")
         if not (0 < self.lr) or not (0 < self.decay <= 1):
             raise ConfigError("need lr > 0 and 0 < decay <= 1")
+        if not (np.isfinite(self.input_noise) and 0 <= self.input_noise <= 1):
+            raise ConfigError(f"input_noise must be in [0, 1] (units of s_V), got "
+                              f"{self.input_noise}")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -95,18 +108,27 @@ def make_segments(V, u, starts, n_l: int) -> Segments:
     return Segments(v_seg.reshape(-1, n_l, 2), u_seg.reshape(-1, n_l - 1))
 
 
-def multistep_loss(model: Model, n_r: int) -> Callable:
-    """Returns ``loss(params, norm, seg) -> scalar`` (eq. 4.7 in units of s_V)."""
+def multistep_loss(model: Model, n_r: int, input_noise: float = 0.0) -> Callable:
+    """Returns ``loss(params, norm, seg, key=None) -> scalar`` (eq. 4.7 in units of s_V);
+    with ``input_noise`` > 0 and a ``key``, the segments' n_M + 1 input values carry
+    N(0, (input_noise s_V)^2) noise drawn from ``key`` (module docstring)."""
     rollout = make_rollout(model)
     n_m = model.config.n_m
 
-    def one(params, norm, v, u):
-        pred = rollout(params, norm, v[:n_m + 1], u[:n_m], u[n_m:n_m + n_r])
+    def one(params, norm, v, u, dv):
+        pred = rollout(params, norm, v[:n_m + 1] + dv, u[:n_m], u[n_m:n_m + n_r])
         err = (pred - v[n_m + 1:n_m + 1 + n_r]) / norm.v_std[None, :]
         return jnp.mean(jnp.sum(err**2, axis=-1))
 
-    def loss(params, norm, seg: Segments):
-        return jnp.mean(jax.vmap(one, in_axes=(None, None, 0, 0))(params, norm, seg.v, seg.u))
+    def loss(params, norm, seg: Segments, key=None):
+        shape = (seg.v.shape[0], n_m + 1, 2)
+        if input_noise > 0 and key is not None:
+            dv = input_noise * norm.v_std[None, None, :] * jax.random.normal(key, shape,
+                                                                          seg.v.dtype)
+        else:
+            dv = jnp.zeros(shape, seg.v.dtype)
+        return jnp.mean(jax.vmap(one, in_axes=(None, None, 0, 0, 0))(params, norm, seg.v,
+                                                                      seg.u, dv))
 
     return loss
 
@@ -120,16 +142,20 @@ def make_trainer(model: Model, cfg: TrainConfig):
     """Returns ``(init(key, params) -> TrainState, run(state, norm, pool) -> (state,
     losses[steps_per_call]), evaluate(params, norm, segs) -> loss)``; ``run`` is jitted."""
     opt = make_optimizer(cfg)
-    loss_fn = multistep_loss(model, cfg.n_r)
+    loss_fn = multistep_loss(model, cfg.n_r, cfg.input_noise)
 
     def init(key, params) -> TrainState:
         return TrainState(params, opt.init(params), jnp.int32(0), key)
 
     def one_step(state: TrainState, norm, pool: Segments):
-        key, batch_key = jax.random.split(state.key)
+        # Without noise the key is split as it always was, so such runs stay reproducible.
+        if cfg.input_noise > 0:
+            key, batch_key, noise_key = jax.random.split(state.key, 3)
+        else:
+            (key, batch_key), noise_key = jax.random.split(state.key), None
         idx = jax.random.randint(batch_key, (cfg.batch,), 0, pool.v.shape[0])
         loss, grads = jax.value_and_grad(loss_fn)(state.params, norm,
-                                                  Segments(pool.v[idx], pool.u[idx]))
+                                                  Segments(pool.v[idx], pool.u[idx]), noise_key)
         updates, opt_state = opt.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
         return TrainState(params, opt_state, state.step + 1, key), loss
