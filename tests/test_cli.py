@@ -161,6 +161,8 @@ BAD_ARGUMENTS = [
     (["control", "--cells-per-d", "0"], "argument --cells-per-d"),
     (["simulate", "--time", "-1"], "argument --time"),
     (["train-fml", "--steps", "0"], "argument --steps"),
+    (["train-fml", "--input-noise", "2"], "argument --input-noise"),
+    (["refine", "--input-noise", "-0.1"], "argument --input-noise"),
     (["demo", "--re", "0"], "argument --re"),
 ]
 

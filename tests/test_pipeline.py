@@ -78,6 +78,9 @@ def test_checkpoint_refuses_mismatch_and_resumes(tiny_run, tmp_path):
     fit(ds, cfg, tc, run, progress=False)
     with pytest.raises(CheckpointError, match="another"):
         fit(ds, cfg, TrainConfig(**{**tc.to_dict(), "lr": 1e-3}), run, progress=False)
+    with pytest.raises(CheckpointError, match="another"):
+        fit(ds, cfg, TrainConfig(**{**tc.to_dict(), "input_noise": 0.03}), run,
+            progress=False)
     # A run stopped at tc.steps and resumed to 2 tc.steps equals one uninterrupted run.
     resumed = fit(ds, cfg, tc, tmp_path / "run2", progress=False)
     resumed = fit(ds, cfg, TrainConfig(**{**tc.to_dict(), "steps": 2 * tc.steps}),
@@ -87,6 +90,18 @@ def test_checkpoint_refuses_mismatch_and_resumes(tiny_run, tmp_path):
     assert resumed["steps"] == 2 * tc.steps
     np.testing.assert_allclose(resumed["final_val_loss"], straight["final_val_loss"],
                                rtol=1e-5)
+    # So does a run with noise on its inputs: the noise is drawn from the saved key.
+    noisy = {**tc.to_dict(), "input_noise": 0.05}
+    fit(ds, cfg, TrainConfig(**noisy), tmp_path / "run4", progress=False)
+    resumed = fit(ds, cfg, TrainConfig(**{**noisy, "steps": 2 * tc.steps}), tmp_path / "run4",
+                  progress=False)
+    straight = fit(ds, cfg, TrainConfig(**{**noisy, "steps": 2 * tc.steps}),
+                   tmp_path / "run5", progress=False)
+    np.testing.assert_allclose(resumed["final_val_loss"], straight["final_val_loss"],
+                               rtol=1e-5)
+    assert resumed["final_val_loss"] != pytest.approx(
+        fit(ds, cfg, TrainConfig(**{**tc.to_dict(), "steps": 2 * tc.steps}),
+            tmp_path / "run3", progress=False)["final_val_loss"], rel=1e-6)
     (tmp_path / "broken").mkdir()
     (tmp_path / "broken" / "model.json").write_text("{not json")
     with pytest.raises(CheckpointError, match="cannot read"):
