@@ -71,9 +71,15 @@ def _whole(text: str) -> int:
 
 
 def _input_noise(text: str) -> float:
+    """Checks a noise level against :class:`jaxfml.fml.train.TrainConfig`'s own bounds."""
+    from jaxfml.errors import ConfigError
+    from jaxfml.fml.train import TrainConfig
+
     x = _number(text)
-    if not 0 <= x <= 1:
-        raise argparse.ArgumentTypeError(f"need 0 <= noise <= 1 (units of s_V), got {text!r}")
+    try:
+        TrainConfig(input_noise=x)
+    except ConfigError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from exc
     return x
 
 

@@ -90,6 +90,7 @@ def test_checkpoint_refuses_mismatch_and_resumes(tiny_run, tmp_path):
     assert resumed["steps"] == 2 * tc.steps
     np.testing.assert_allclose(resumed["final_val_loss"], straight["final_val_loss"],
                                rtol=1e-5)
+    clean = straight
     # So does a run with noise on its inputs: the noise is drawn from the saved key.
     noisy = {**tc.to_dict(), "input_noise": 0.05}
     fit(ds, cfg, TrainConfig(**noisy), tmp_path / "run4", progress=False)
@@ -99,9 +100,7 @@ def test_checkpoint_refuses_mismatch_and_resumes(tiny_run, tmp_path):
                    tmp_path / "run5", progress=False)
     np.testing.assert_allclose(resumed["final_val_loss"], straight["final_val_loss"],
                                rtol=1e-5)
-    assert resumed["final_val_loss"] != pytest.approx(
-        fit(ds, cfg, TrainConfig(**{**tc.to_dict(), "steps": 2 * tc.steps}),
-            tmp_path / "run3", progress=False)["final_val_loss"], rel=1e-6)
+    assert resumed["final_val_loss"] != pytest.approx(clean["final_val_loss"], rel=1e-6)
     (tmp_path / "broken").mkdir()
     (tmp_path / "broken" / "model.json").write_text("{not json")
     with pytest.raises(CheckpointError, match="cannot read"):
