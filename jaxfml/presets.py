@@ -64,7 +64,7 @@ _DATA = {
 }
 _TRAIN = {
     "tiny": dict(steps=40, batch=64, n_b=8, steps_per_call=20, val_fraction=0.25),
-    "quick": dict(steps=20_000, batch=4096, n_b=400, steps_per_call=500),
+    "quick": dict(steps=20_000, batch=4096, n_b=400, steps_per_call=500, input_noise=0.03),
     "paper": dict(steps=100_000, batch=4096, n_b=1000, steps_per_call=1000),
 }
 
@@ -271,12 +271,13 @@ def ppo_config(preset: str):
 
 
 def mpc_config(preset: str):
-    """MPC settings: the measured default (``jaxfml.control.mpc.DEFAULT``) for ``quick``,
-    the paper's formulation for ``paper``, five iterations for ``tiny``."""
-    from jaxfml.control.mpc import DEFAULT, PAPER
+    """MPC settings: the summed cost measured on the input-noise-trained FML-1
+    (``jaxfml.control.mpc.SUMMED``) for ``quick``, the paper's formulation for ``paper``,
+    five iterations of the default for ``tiny``."""
+    from jaxfml.control.mpc import DEFAULT, PAPER, SUMMED
 
     _check(preset, "fml1")
-    return {"tiny": dataclasses.replace(DEFAULT, iters=5), "quick": DEFAULT,
+    return {"tiny": dataclasses.replace(DEFAULT, iters=5), "quick": SUMMED,
             "paper": PAPER}[preset]
 
 

@@ -83,7 +83,7 @@ class RefineConfig:
     """
 
     rounds: int = 3
-    controllers: tuple[str, ...] = ("lift_p", "gain_mpc", "ppo", "mpc")
+    controllers: tuple[str, ...] = ("lift_pd", "gain_mpc", "ppo", "mpc")
     n_explore: int = 5
     noise: float = 0.3
     fml_steps: int = 5000

@@ -118,7 +118,12 @@ PAPER = MPCConfig(rate=0.0)
 """The paper's formulation: terminal cost J(t_n + 2.0), no control penalty."""
 DEFAULT = MPCConfig()
 """The best formulation measured by ``jaxfml mpc-study`` (README, "What limits MPC"): the
-paper's terminal cost with a control-rate penalty of 0.05."""
+paper's terminal cost with a control-rate penalty of 0.05, on a flow map trained without
+input noise."""
+SUMMED = MPCConfig(mode="summed", rate=0.1)
+"""The best formulation ``jaxfml mpc-study`` measured on an FML-1 trained with input noise
+0.03 and refined with the PD law (README, "Noise on the flow map's inputs"): the mean J
+over the horizon with a control-rate penalty of 0.1; the ``quick`` preset's MPC."""
 
 
 def horizon_cost(v_window, pred, mode: str, w_lift: float = W_LIFT):
