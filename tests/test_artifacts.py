@@ -123,7 +123,7 @@ def test_refined_models_give_the_errors_their_report_records(name):
         assert pinfo["fml_digest"] == digest(bp, bn, model.config.to_dict())
     rows = {(r["controller"], r["re"]): r for r in entry["final_round"]}
     n_m, h = model.config.n_m, int(round(HORIZON / 0.1))
-    for ctrl in ("lift_p", "ppo", "mpc"):
+    for ctrl in sorted({r["controller"] for r in entry["final_round"]}):
         with np.load(ASSETS / entry["measured"] / f"runs_{ctrl}.npz") as f:
             V, u, re, is_eval = f["V"], f["u"], f["re"], f["eval"]
         for i in np.nonzero(is_eval)[0]:
