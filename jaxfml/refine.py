@@ -18,9 +18,10 @@ controllers go (README, "Against the classical baselines"). Each round of
 
 Round r uses the models of round r (round 0: the ones given); after the last retraining a
 final collection measures the refined models. The refined model is the last round's; the
-policy is the one of the rounds' PPO policies that this model scores best over a T = 200
-run (:func:`select_policy`), since a warm-started retraining can end on a policy worse
-than an earlier round's. Every file is written atomically and every
+policy is the one of the rounds' PPO policies whose own round's noise-free CFD runs gave
+the most (:func:`choose_policy`), or, where PPO did not run on the CFD, the one this model
+scores best over a T = 200 run (:func:`select_policy`), since a warm-started retraining
+can end on a policy worse than an earlier round's. Every file is written atomically and every
 step resumes or is skipped when its output is there, so an interrupted refinement goes on
 where it stopped, and raising ``rounds`` extends a finished one.
 """
@@ -430,14 +431,35 @@ def refine(base: Dataset, fml_dir, ppo_dir, cfg: RefineConfig, setup: Setup, out
             train_ppo(nxt / "fml", setup.histories, ppo, nxt / "ppo", seed=cfg.seed + r + 1,
                       mpc_cfg=setup.mpc, init_policy=init)
         dirs.append((nxt / "fml", nxt / "ppo"))
-    chosen, scores = select_policy(dirs[-1][0], [p for _, p in dirs], setup.histories)
+    _, scores = select_policy(dirs[-1][0], [p for _, p in dirs], setup.histories)
     cfd = [ppo_cfd_pct(rows, k) for k in range(len(dirs))]
+    chosen, rule = choose_policy(scores, cfd)
     atomic_write_json(out / "final.json", {
         "format": FORMAT, "fml_dir": str(dirs[-1][0]), "ppo_dir": str(dirs[chosen][1]),
         "rounds": cfg.rounds, "ppo_round": chosen,
-        "ppo_selection": {"t": SELECT_T, "score_t": score_window(SELECT_T),
+        "ppo_selection": {"rule": rule, "t": SELECT_T, "score_t": score_window(SELECT_T),
                           "reduction_pct": scores, "cfd_reduction_pct": cfd}})
     return report
+
+
+def choose_policy(scores: list, cfd: list[dict]) -> tuple[int, str]:
+    """The round whose PPO policy the refinement keeps, and the rule that chose it.
+
+    A policy trained on a model is the one that model over-predicts most (its optimiser
+    found the model's errors), so the refined model cannot rank the last round's policy
+    against the earlier ones. Every round runs its policy on the CFD anyway, so the choice
+    is by those noise-free runs, the mean reduction over the evaluation Re (``"cfd"``):
+    the best iterate on held-out data, as DAgger returns (Ross, Gordon & Bagnell 2011,
+    algorithm 3.1). Where a round has no such run (PPO not among the refinement's
+    controllers), the refined model's T = 200 scores decide (``"surrogate"``).
+
+    Args:
+      scores: [R + 1] reduction in percent each policy gets on the refined model.
+      cfd: [R + 1] {Re: reduction in percent} of each policy's own round's CFD runs.
+    """
+    if cfd and all(cfd):
+        return int(np.argmax([np.mean(list(c.values())) for c in cfd])), "cfd"
+    return int(np.argmax(scores)), "surrogate"
 
 
 def ppo_cfd_pct(rows: list[dict], r: int) -> dict:

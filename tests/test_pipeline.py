@@ -243,10 +243,12 @@ def test_refine_rounds_measure_append_retrain_and_resume(tiny_run, monkeypatch):
         assert r["re"] == 120.0 and np.isfinite(r["cd_err"]) and r["cfd_wall_s"] > 0
     final = json.loads((root / "final.json").read_text())
     assert final["fml_dir"] == str(root / "round_01" / "fml")
-    # The policy is the one of the two rounds' that the refined model scores best over
-    # T = 200; each score is the "surrogate predicted" figure of a closed-loop run.
+    # Without PPO runs on the CFD, the policy is the one of the two rounds' that the
+    # refined model scores best over T = 200; each score is the "surrogate predicted"
+    # figure of a closed-loop run.
     scores = final["ppo_selection"]["reduction_pct"]
     assert len(scores) == 2 and np.all(np.isfinite(scores))
+    assert final["ppo_selection"]["rule"] == "surrogate"
     assert final["ppo_round"] == int(np.argmax(scores))
     assert final["ppo_dir"] == str((tiny_run / "ppo" / "fml1",
                                     root / "round_01" / "ppo")[final["ppo_round"]])

@@ -38,3 +38,17 @@ def test_members_are_reproducible_noise_free_first_and_at_the_data_sets_re():
     other_round = _members(cfg, data, setup, 2, 2, pool)[2]
     other_ctrl = _members(cfg, data, setup, 1, 0, pool)[2]
     assert not np.array_equal(eps, other_round) and not np.array_equal(eps, other_ctrl)
+
+
+def test_policy_choice_uses_the_rounds_cfd_runs_where_there_are_any():
+    """The CFD means decide where every round ran PPO on the CFD (the refined model's own
+    favourite loses); without CFD runs the surrogate scores do."""
+    from jaxfml.refine import choose_policy
+
+    scores = [31.0, 24.2, 24.4, 35.6]
+    cfd = [{"100": 4.0, "500": 30.0}, {"100": 2.0, "500": 31.0}, {"100": 3.0, "500": 25.0},
+           {"100": 9.0, "500": 23.0}]
+    # Means 17.0, 16.5, 14.0, 16.0: round 0, where the scores alone pick round 3.
+    assert choose_policy(scores, cfd) == (0, "cfd")
+    assert choose_policy(scores, [{}, {}, {}, {}]) == (3, "surrogate")
+    assert choose_policy(scores, [cfd[0], {}, cfd[2], cfd[3]]) == (3, "surrogate")
