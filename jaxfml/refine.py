@@ -20,7 +20,7 @@ Round r uses the models of round r (round 0: the ones given); after the last ret
 final collection measures the refined models. The refined model is the last round's; the
 policy is the one of the rounds' PPO policies whose own round's noise-free CFD runs gave
 the most (:func:`choose_policy`), or, where PPO did not run on the CFD, the one this model
-scores best over a T = 200 run (:func:`select_policy`), since a warm-started retraining
+scores best over a T = 200 run (:func:`score_policies`), since a warm-started retraining
 can end on a policy worse than an earlier round's. Every file is written atomically and every
 step resumes or is skipped when its output is there, so an interrupted refinement goes on
 where it stopped, and raising ``rounds`` extends a finished one.
@@ -431,7 +431,7 @@ def refine(base: Dataset, fml_dir, ppo_dir, cfg: RefineConfig, setup: Setup, out
             train_ppo(nxt / "fml", setup.histories, ppo, nxt / "ppo", seed=cfg.seed + r + 1,
                       mpc_cfg=setup.mpc, init_policy=init)
         dirs.append((nxt / "fml", nxt / "ppo"))
-    _, scores = select_policy(dirs[-1][0], [p for _, p in dirs], setup.histories)
+    scores = score_policies(dirs[-1][0], [p for _, p in dirs], setup.histories)
     cfd = [ppo_cfd_pct(rows, k) for k in range(len(dirs))]
     chosen, rule = choose_policy(scores, cfd)
     atomic_write_json(out / "final.json", {
@@ -470,19 +470,17 @@ def ppo_cfd_pct(rows: list[dict], r: int) -> dict:
             if row["round"] == r and row["controller"] == "ppo"}
 
 
-def select_policy(fml_dir, policy_dirs: list, histories: np.ndarray) -> tuple[int, list]:
-    """The policy of ``policy_dirs`` (one per round) that the model in ``fml_dir`` scores
-    best, and every policy's score.
+def score_policies(fml_dir, policy_dirs: list, histories: np.ndarray) -> list:
+    """The score the model in ``fml_dir`` gives each policy of ``policy_dirs`` (one per
+    round), which :func:`choose_policy` falls back on.
 
     Each policy runs on the surrogate for :data:`SELECT_T` from the episode starts in the
     developed ``histories`` [H, L, 2] and is scored by its mean predicted C_D over the last
     :func:`jaxfml.closed_loop.score_window` against zero control from the same starts
-    (the "surrogate predicted" figure of a closed-loop run). The refined model has been
-    trained on the CFD runs of every earlier round's policy, so it ranks them where it has
-    seen them; the CFD itself takes no part in the choice.
+    (the "surrogate predicted" figure of a closed-loop run).
 
     Returns:
-      (index of the chosen policy, [reduction in percent per policy]).
+      [reduction in percent per policy].
     """
     model, params, norm, _ = load_fml(fml_dir)
     n_m = model.config.n_m
@@ -505,7 +503,7 @@ def select_policy(fml_dir, policy_dirs: list, histories: np.ndarray) -> tuple[in
         episode = episodes.setdefault(form, batched_episode(env, ctrl, length))
         cd = np.asarray(episode(env_params, starts, pparams, plan0)[0], np.float64)
         scores.append(float(100.0 * (1.0 - cd[:, -scored:].mean() / cd0)))
-    return int(np.argmax(scores)), scores
+    return scores
 
 
 def _write_report(out: Path, cfg: RefineConfig, dirs, rows: list[dict], base: Dataset) -> dict:

@@ -108,7 +108,7 @@ def test_refined_models_give_the_errors_their_report_records(name):
     # Trained on the base data set plus the refinement's runs.
     assert entry["base_data_key"] == presets.data_config("quick", name).key()
     assert info["summary"]["data_key"] != entry["base_data_key"]
-    # The policy is the round's the refinement chose (refine.select_policy), trained on
+    # The policy is the round's the refinement chose (refine.choose_policy), trained on
     # that round's model: the refined one, the base one (round 0) or one in between.
     _, _, pinfo = load_policy(ASSETS / entry["ppo_dir"], n_m=model.config.n_m)
     chosen = entry.get("ppo_round", entry["rounds"])
