@@ -41,12 +41,18 @@ VARIANTS = {
     "residual0.3": dict(residual=0.3, rate=0.05),
     "residual0.3_h50": dict(residual=0.3, rate=0.05, horizon=50),
     "residual0.3_tail30": dict(residual=0.3, rate=0.05, tail=30),
+    "summed_rate0.1_residual0.3": dict(mode="summed", rate=0.1, residual=0.3),
+    "summed_rate0.1_residual0.3_tail27": dict(mode="summed", rate=0.1, residual=0.3, tail=27),
+    "residual0.3_tail30_rate0.1": dict(residual=0.3, rate=0.1, tail=30),
+    "residual0.15_tail30_rate0.1": dict(residual=0.15, rate=0.1, tail=30),
+    "summed_rate0.1_residual0.15_tail27": dict(mode="summed", rate=0.1, residual=0.15, tail=27),
 }
 """MPC variants of the study, as changes to the paper's formulation
 (:data:`jaxfml.control.mpc.PAPER`: terminal J(t_n + 2.0), 40 Adam iterations at lr 0.1, no
 penalty); h47 is one shedding period at Re 300 (St 0.215). The residual variants correct
 the lift_pd law of the study's own sweep by at most 0.3 (h50: the cost window wholly
-predicted; tail30: 20 corrections, then the law alone for 30 steps)."""
+predicted; tail30: 20 corrections, then the law alone for 30 steps; tail27: 20 + 27 = 47
+steps, one shedding period at Re 300)."""
 
 COLUMNS = ("run", "MPC settings", "surrogate reduction", "surrogate saturated",
            "CFD reduction", "vs best baseline (CFD)", "CFD mean abs u", "CFD saturated",
