@@ -265,6 +265,10 @@ def _train_fml(args) -> None:
                                                    excitation=args.excitation))
     import dataclasses
 
+    if args.with_runs:
+        from jaxfml.refine import aggregated_data
+
+        data = aggregated_data(data, args.with_runs)
     train = _train_config(args)
     if args.steps is not None:
         train = dataclasses.replace(train, steps=args.steps)
@@ -272,6 +276,10 @@ def _train_fml(args) -> None:
     model_cfg = presets.fml_config(args.preset, args.model)
     if args.no_residual:
         model_cfg = dataclasses.replace(model_cfg, residual=False)
+    if args.hidden:
+        model_cfg = dataclasses.replace(model_cfg, hidden=args.hidden)
+    if args.n_m is not None:
+        model_cfg = dataclasses.replace(model_cfg, n_m=args.n_m)
     summary = fit(data, model_cfg, train, out)
     print(json.dumps(summary, indent=1))
 
@@ -282,6 +290,12 @@ def _validate_fml(args) -> None:
 
     out = Path(args.out or "runs/validate_fml")
     out.mkdir(parents=True, exist_ok=True)
+    if args.along:
+        from jaxfml.fml.validate import along_runs
+
+        along_runs(args.model_dir or _dir("fml", args), args.along, args.model, out)
+        print((out / f"along_{args.model}.md").read_text())
+        return
     validate(args.model_dir or _dir("fml", args),
              presets.data_config(args.preset, args.model, q_max=args.q_max,
                                  cells_per_d=args.cells_per_d), args.model, out,
@@ -1003,6 +1017,9 @@ def main(argv=None) -> None:
             p.add_argument("--closed-loop", action="store_true",
                            help="also the error along CFD runs under lift feedback laws "
                                 "(T = 120 each, windows of T = 2 and 20)")
+            p.add_argument("--along", default=None, metavar="CONTROL_DIR",
+                           help="instead of the CFD checks: the error along the recorded "
+                                "closed-loop runs of a `jaxfml control` folder")
             p.add_argument("--drift", action="store_true",
                            help="also G alone with u = 0 for T = 200 from the developed "
                                 "histories of the control Re, against those histories")
@@ -1096,6 +1113,13 @@ def main(argv=None) -> None:
             p.add_argument("--steps", type=_count, default=None, help="override the preset")
             p.add_argument("--no-residual", action="store_true",
                            help="predict V_{n+1} directly instead of the increment")
+            p.add_argument("--hidden", type=_count_list, default=(), metavar="W,W,...",
+                           help="hidden layer widths (default: the preset's, the paper's)")
+            p.add_argument("--n-m", type=_whole, default=None, metavar="N",
+                           help="memory steps n_M (default: the preset's)")
+            p.add_argument("--with-runs", default=None, metavar="REFINE_DIR",
+                           help="append every round's CFD runs of a `jaxfml refine` folder "
+                                "made from --data (the data its next round would train on)")
         p.set_defaults(func=func)
     p = sub.add_parser("train-ppo-cfd", help="model-free PPO on the CFD itself (resumable)")
     p.add_argument("--preset", choices=("tiny", "quick", "paper"), default="quick")

@@ -388,6 +388,37 @@ def _aggregate(base: Dataset, rounds: list[dict]) -> Dataset:
     return data
 
 
+def aggregated_data(base: Dataset, refine_dir) -> Dataset:
+    """``base`` with the CFD runs of every round stored in ``refine_dir`` appended in the
+    order :func:`refine` appends them: the data a round after the last stored one would
+    continue G on (``jaxfml train-fml --with-runs``).
+
+    Raises:
+      DatasetError: no readable ``refine.json``, a refinement of another data set, or a
+        round's file missing or made for another data config.
+    """
+    refine_dir = Path(refine_dir)
+    try:
+        report = json.loads((refine_dir / "refine.json").read_text())
+        names, made_from = report["config"]["controllers"], report["data_key"]
+        rounds = sorted({int(row["round"]) for row in report["rows"]})
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise DatasetError(f"{refine_dir} holds no readable refine.json: {exc}") from exc
+    if made_from != base.config.key():
+        raise DatasetError(f"{refine_dir} refined a model of another data set (key "
+                           f"{made_from}, this one {base.config.key()})")
+    collected = []
+    for r in rounds:
+        recs = {}
+        for name in names:
+            path = refine_dir / f"round_{r:02d}" / f"runs_{name}.npz"
+            recs[name] = read_chunk(path, base.config)
+            with np.load(path) as f:
+                recs[name]["source"] = f["source"]
+        collected.append(recs)
+    return _aggregate(base, collected)
+
+
 def refine(base: Dataset, fml_dir, ppo_dir, cfg: RefineConfig, setup: Setup, out,
            cache_dir="runs/cache", progress: bool = True, workers: int = 1) -> dict:
     """Runs (or finishes, or extends) the refinement into ``out``; ``workers`` > 1 shares

@@ -379,3 +379,62 @@ def test_refine_retrains_a_residual_policy_from_scratch_and_keys_its_runs(tiny_r
     plain = np.load(tiny_run / "refine" / "fml1" / "round_00" / "runs_lift_p.npz")
     residual = np.load(out / "round_00" / "runs_lift_p.npz")
     assert str(plain["source"]) != str(residual["source"])
+
+
+def test_train_fml_with_runs_and_validate_along_score_another_model(tiny_run, tmp_path):
+    """`train-fml --with-runs` trains on the base data and every round's runs (round 1's own
+    model on round 0's alone), and `validate-fml --along` scores any model along recorded
+    closed-loop runs as the control report scores the run's own."""
+    import shutil
+
+    from jaxfml.data.dataset import DatasetError
+    from jaxfml.refine import aggregated_data
+
+    root = tiny_run / "refine" / "fml1"
+    base = load_dataset(tiny_run / "data" / "fml1")
+    n_runs = [sum(len(np.load(p)["re"]) for p in (root / f"round_{r:02d}").glob("runs_*.npz"))
+              for r in (0, 1)]
+    full = aggregated_data(base, root)
+    assert len(full.re) == len(base.re) + sum(n_runs)
+    np.testing.assert_array_equal(full.V[:len(base.re)], base.V)
+    # Round 0 alone: the data round 1's model was trained on.
+    part = tmp_path / "round0_only"
+    (part / "round_00").mkdir(parents=True)
+    for p in (root / "round_00").glob("runs_*.npz"):
+        shutil.copy(p, part / "round_00" / p.name)
+    report = json.loads((root / "refine.json").read_text())
+    report["rows"] = [r for r in report["rows"] if r["round"] == 0]
+    (part / "refine.json").write_text(json.dumps(report))
+    _, _, _, info1 = load_fml(root / "round_01" / "fml")
+    assert aggregated_data(base, part).key() == info1["summary"]["data_key"]
+    with pytest.raises(DatasetError, match="another data set"):
+        aggregated_data(load_dataset(tiny_run / "data" / "fml2"), root)
+    (part / "round_00" / "runs_mpc.npz").unlink()
+    with pytest.raises(DatasetError, match="runs_mpc"):
+        aggregated_data(base, part)
+
+    out = tmp_path / "wide"
+    main(["train-fml", "--preset", "tiny", "--model", "fml1", "--data",
+          str(tiny_run / "data" / "fml1"), "--with-runs", str(root), "--hidden", "12,12",
+          "--out", str(out)])
+    model, _, _, info = load_fml(out)
+    assert model.config.hidden == (12, 12)
+    assert info["summary"]["n_train"] + info["summary"]["n_val"] == len(full.re)
+    assert info["summary"]["data_key"] == full.key()
+
+    control = tiny_run / "control" / "type1"
+    summary = json.loads((control / "summary.json").read_text())["120"]
+    own = json.loads((control / "re120" / "results.json").read_text())["fml_dir"]
+    main(["validate-fml", "--preset", "tiny", "--model", "fml1", "--model-dir", own,
+          "--along", str(control), "--out", str(tmp_path / "along")])
+    rows = json.loads((tmp_path / "along" / "along_fml1.json").read_text())["rows"]
+    assert {r["run"] for r in rows} == set(summary) - {"margins", "start_phase"}
+    for r in rows:
+        assert r["phases"] == 1 and r["cd_rel_l2"] == r["cd_rel_l2_max"]
+        assert r["cd_rel_l2"] == pytest.approx(summary[r["run"]]["fml_error"]["cd_rel_l2"])
+    main(["validate-fml", "--preset", "tiny", "--model", "fml1", "--model-dir", str(out),
+          "--along", str(control), "--out", str(tmp_path / "along_wide")])
+    wide = json.loads((tmp_path / "along_wide" / "along_fml1.json").read_text())["rows"]
+    assert [r["run"] for r in wide] == [r["run"] for r in rows]
+    assert all(np.isfinite(r["cd_rel_l2"]) for r in wide)
+    assert any(w["cd_rel_l2"] != r["cd_rel_l2"] for w, r in zip(wide, rows))

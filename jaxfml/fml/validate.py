@@ -252,6 +252,43 @@ def closed_loop_validate(model_dir, cases, model_name: str, out_dir, cache_dir="
     return report
 
 
+def along_runs(model_dir, control_dir, model_name: str, out_dir) -> dict:
+    """Error of G along the recorded closed-loop runs of a ``jaxfml control`` folder, measured
+    as its report measures the run's own model (:func:`jaxfml.report.surrogate_errors`:
+    windows of T = 2 every 1.0 over the scored window, C_L over the uncontrolled amplitude
+    of the same start), so that another G can be scored on runs it never saw; writes
+    ``along_<model>.{json,md}``: per Re and run, the mean and the largest value over the
+    start phases.
+
+    Raises:
+      RunFileError: no readable closed-loop results under ``control_dir``.
+    """
+    from jaxfml.closed_loop import load_run
+    from jaxfml.report import load_cases, surrogate_errors
+
+    by_run = {}
+    for folder, res in load_cases(control_dir):
+        runs = {n: load_run(folder / f"{n}.npz") for n in res["runs"]}
+        for n, e in surrogate_errors({**res, "fml_dir": str(model_dir)}, runs).items():
+            by_run.setdefault((res["re"], n), []).append((e["cd_rel_l2"], e["cl_rms_over_amp"]))
+    rows = [{"re": float(re), "run": n, "phases": len(v),
+             "cd_rel_l2": float(np.mean([a for a, _ in v])), "cd_rel_l2_max": max(a for a, _ in v),
+             "cl_rms_over_amp": float(np.mean([b for _, b in v])),
+             "cl_rms_over_amp_max": max(b for _, b in v)} for (re, n), v in by_run.items()]
+    report = {"model": model_name, "model_dir": str(model_dir),
+              "control_dir": str(control_dir), "rows": rows}
+    out = Path(out_dir)
+    atomic_write_json(out / f"along_{model_name}.json", report)
+    lines = [f"G of {model_dir} along the closed-loop runs of {control_dir} (windows of "
+             "T = 2; mean (largest) over the start phases)", "",
+             "| Re | run | starts | C_D error | C_L error / amp |", "|---|---|---|---|---|"]
+    lines += [f"| {r['re']:g} | {r['run']} | {r['phases']} | {100 * r['cd_rel_l2']:.2f}% "
+              f"({100 * r['cd_rel_l2_max']:.2f}%) | {100 * r['cl_rms_over_amp']:.1f}% "
+              f"({100 * r['cl_rms_over_amp_max']:.1f}%) |" for r in rows]
+    atomic_write_text(out / f"along_{model_name}.md", "\n".join(lines) + "\n")
+    return report
+
+
 def _shedding_stats(v: np.ndarray) -> tuple[float, float]:
     """(mean C_D, C_L amplitude = half its peak-to-peak) of samples [N, 2]."""
     return float(v[:, 0].mean()), 0.5 * float(v[:, 1].max() - v[:, 1].min())
