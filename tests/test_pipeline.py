@@ -422,9 +422,11 @@ def test_train_fml_with_runs_and_validate_along_score_another_model(tiny_run, tm
     assert info["summary"]["n_train"] + info["summary"]["n_val"] == len(full.re)
     assert info["summary"]["data_key"] == full.key()
 
-    control = tiny_run / "control" / "type1"
+    # The reproduce's tiny runs (T = 0.5) are shorter than one window of T = 2.
+    control, own = tmp_path / "control", str(root / "round_01" / "fml")
+    main(["control", "--preset", "tiny", "--model", "fml1", "--fml-dir", own, "--controllers",
+          "lift_p", "--t-end", "6", "--out", str(control), "--cache", str(tiny_run / "cache")])
     summary = json.loads((control / "summary.json").read_text())["120"]
-    own = json.loads((control / "re120" / "results.json").read_text())["fml_dir"]
     main(["validate-fml", "--preset", "tiny", "--model", "fml1", "--model-dir", own,
           "--along", str(control), "--out", str(tmp_path / "along")])
     rows = json.loads((tmp_path / "along" / "along_fml1.json").read_text())["rows"]
@@ -437,4 +439,4 @@ def test_train_fml_with_runs_and_validate_along_score_another_model(tiny_run, tm
     wide = json.loads((tmp_path / "along_wide" / "along_fml1.json").read_text())["rows"]
     assert [r["run"] for r in wide] == [r["run"] for r in rows]
     assert all(np.isfinite(r["cd_rel_l2"]) for r in wide)
-    assert any(w["cd_rel_l2"] != r["cd_rel_l2"] for w, r in zip(wide, rows))
+    assert any(w["cd_rel_l2"] != r["cd_rel_l2"] for w, r in zip(wide, rows, strict=True))
