@@ -260,6 +260,20 @@ def _parallel_runs(cfg: RefineConfig, data_cfg, setup: Setup, dirs: tuple, todo:
                         "wall_s": sum(r["wall_s"] for r in runs) / workers})
 
 
+def read_runs(path, data_cfg) -> dict:
+    """A round's ``runs_<controller>.npz`` as :func:`collect` writes it: the data chunk's
+    arrays (checked by :func:`jaxfml.data.dataset.read_chunk`) with ``eval``, ``noise``,
+    ``wall_s`` and ``source``.
+
+    Raises:
+      DatasetError: a missing, corrupted or foreign file.
+    """
+    rec = read_chunk(path, data_cfg)
+    with np.load(path) as f:
+        rec.update({k: f[k] for k in ("eval", "noise", "wall_s", "source")})
+    return rec
+
+
 def collect(cfg: RefineConfig, data_cfg, setup: Setup, r: int, model, fml_digest: str,
             ctrls: dict, out, re_pool, cache_dir="runs/cache", progress: bool = True,
             workers: int = 1, dirs: tuple | None = None) -> dict:
@@ -288,9 +302,7 @@ def collect(cfg: RefineConfig, data_cfg, setup: Setup, r: int, model, fml_digest
         path = out / f"runs_{name}.npz"
         sources[name] = _source(cfg, r, name, fml_digest, setup.eval_re, re_pool, setup)
         if path.exists():
-            rec = read_chunk(path, data_cfg)
-            with np.load(path) as f:
-                rec.update({k: f[k] for k in ("eval", "noise", "wall_s", "source")})
+            rec = read_runs(path, data_cfg)
             if str(rec["source"]) != sources[name]:
                 raise DatasetError(f"{path} was collected with other models or settings; "
                                    "delete the round's folder to rerun it")
@@ -411,10 +423,8 @@ def aggregated_data(base: Dataset, refine_dir) -> Dataset:
     for r in rounds:
         recs = {}
         for name in names:
-            path = refine_dir / f"round_{r:02d}" / f"runs_{name}.npz"
-            recs[name] = read_chunk(path, base.config)
-            with np.load(path) as f:
-                recs[name]["source"] = f["source"]
+            recs[name] = read_runs(refine_dir / f"round_{r:02d}" / f"runs_{name}.npz",
+                                   base.config)
         collected.append(recs)
     return _aggregate(base, collected)
 
