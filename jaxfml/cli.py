@@ -498,7 +498,7 @@ def _residual_policy(path, n_m: int) -> tuple[tuple, dict]:
     fn, params, info = load_policy(path, n_m=n_m)
     if not PPOConfig.from_dict(info["ppo"]).residual:
         raise ConfigError(f"the policy in {path} is not a residual one (residual = 0)")
-    return (fn, params, n_m), {"ppo_residual_dir": str(path),
+    return (fn, params, info["n_m"]), {"ppo_residual_dir": str(path),
                                "ppo_residual_digest": _policy_digest(params, info)}
 
 
@@ -549,7 +549,7 @@ def _control_state(args, settings: dict | None = None) -> dict:
     policy = None
     if "ppo" in names:
         fn, pparams, pinfo = load_policy(info["ppo_dir"], n_m=n_m)
-        policy = (fn, pparams, n_m)
+        policy = (fn, pparams, pinfo["n_m"])
         info["ppo_digest"] = _policy_digest(pparams, pinfo)
     residual, run_info = None, {}
     if "ppo_residual" in names:

@@ -163,8 +163,8 @@ def _controllers(cfg: RefineConfig, fml_dir, ppo_dir, mpc_cfg):
     names = list(cfg.controllers)
     policy, settings = None, None
     if "ppo" in names:
-        fn, pparams, _ = load_policy(ppo_dir, n_m=model.config.n_m)
-        policy = (fn, pparams, model.config.n_m)
+        fn, pparams, pinfo = load_policy(ppo_dir, n_m=model.config.n_m)
+        policy = (fn, pparams, pinfo["n_m"])
     if any(n in baselines.FAMILIES for n in names) or ("mpc" in names and mpc_cfg.residual):
         settings = baselines.read_settings(Path(ppo_dir) / "surrogate_eval.json")
     return model, params, norm, make_set(names, model=model, fml=(params, norm),
@@ -536,7 +536,7 @@ def score_policies(fml_dir, policy_dirs: list, histories: np.ndarray) -> list:
     episodes, scores = {}, []
     for d in policy_dirs:
         fn, pparams, info = load_policy(d, n_m=n_m)
-        ctrl, plan0 = ppo_controller(fn, n_m)
+        ctrl, plan0 = ppo_controller(fn, info["n_m"])
         # A policy is its parameters and what its function closes over (networks,
         # observation scaling, residual form): policies alike in the latter, as the rounds'
         # are, share one compiled episode.

@@ -33,6 +33,23 @@ def test_smoothing_and_state_layout():
     # s_n = (V_n, V_{n-1}, V_{n-2}, V_{n-3}; u_{n-1}, u_{n-2}, u_{n-3}): 3 n_M + 2 numbers.
     np.testing.assert_array_equal(np.asarray(s), [118, 119, 116, 117, 114, 115, 112, 113,
                                                   12, 11, 10])
+    # A shorter memory is the newest part of the same state.
+    s1 = observe(EnvState(v, u, jnp.int32(0)), n_m=1)
+    np.testing.assert_array_equal(np.asarray(s1), [118, 119, 116, 117, 12])
+
+
+def test_a_controller_observes_at_most_the_models_memory(surrogate):
+    from jaxfml.control.env import with_memory
+
+    model, p = surrogate
+    env = make_surrogate_env(model)
+    short = with_memory(env, 1)
+    state = env.reset(p, jax.random.PRNGKey(0))
+    assert short.obs_size == 5 and short.observe(state).shape == (5,)
+    np.testing.assert_array_equal(np.asarray(short.observe(state)),
+                                  np.asarray(env.observe(state))[[0, 1, 2, 3, 8]])
+    with pytest.raises(ConfigError, match="0 to n_M = 3 steps"):
+        with_memory(env, 4)
 
 
 def test_surrogate_env_step_reward_and_episode(surrogate):

@@ -440,3 +440,36 @@ def test_train_fml_with_runs_and_validate_along_score_another_model(tiny_run, tm
     assert [r["run"] for r in wide] == [r["run"] for r in rows]
     assert all(np.isfinite(r["cd_rel_l2"]) for r in wide)
     assert any(w["cd_rel_l2"] != r["cd_rel_l2"] for w, r in zip(wide, rows, strict=True))
+
+
+def test_a_policy_of_shorter_memory_trains_loads_and_runs_on_the_longer_model(tiny_run,
+                                                                               tmp_path):
+    """train-ppo --ppo memory=2 on the n_M = 4 model: the policy observes the newest two
+    steps only (older history leaves its action unchanged), a model keeping fewer steps
+    than it observes is refused, and the closed loop runs it with the model's history."""
+    fml = tiny_run / "fml" / "fml1"
+    model, _, _, _ = load_fml(fml)
+    assert model.config.n_m == 4
+    out = tmp_path / "ppo_m2"
+    main(["train-ppo", "--preset", "tiny", "--model", "fml1", "--fml-dir", str(fml),
+          "--ppo", "memory=2", "--out", str(out), "--cache", str(tiny_run / "cache")])
+    fn, params, info = load_policy(out, n_m=4)
+    assert info["n_m"] == 2 and len(info["obs_shift"]) == 3 * 2 + 2
+    with pytest.raises(CheckpointError, match="observes n_M = 2 steps"):
+        load_policy(out, n_m=1)
+    ctrl, plan0 = ppo_controller(fn, info["n_m"])
+    starts = episode_starts(np.load(out / "histories.npz")["histories"], 4)
+    q = jax.tree_util.tree_map(lambda x: x[0], starts)._replace(
+        u_window=jnp.asarray([0.9, -0.7, 0.3, 0.5], jnp.float32))
+    u = float(ctrl(params, q, plan0)[0])
+    old = q._replace(u_window=q.u_window.at[:2].set(-0.2),
+                     v_window=q.v_window.at[:-3].add(0.5))
+    assert float(ctrl(params, old, plan0)[0]) == pytest.approx(u, abs=1e-6)
+    new = q._replace(v_window=q.v_window.at[-1, 1].add(0.5))
+    assert float(ctrl(params, new, plan0)[0]) != pytest.approx(u, abs=1e-6)
+    control = tmp_path / "control"
+    main(["control", "--preset", "tiny", "--model", "fml1", "--fml-dir", str(fml),
+          "--controllers", "ppo", "--ppo-dir", str(out), "--out", str(control),
+          "--cache", str(tiny_run / "cache")])
+    runs = json.loads((control / "re120" / "results.json").read_text())["runs"]
+    assert np.isfinite(runs["ppo"]["cd_mean"]) and runs["ppo"]["u_abs"] > 0

@@ -70,10 +70,25 @@ def window_length(n_m: int) -> int:
 
 
 def observe(state: EnvState, n_m: int) -> jnp.ndarray:
-    """s_n = (V_n..V_{n-n_M}; u_{n-1}..u_{n-n_M}) flattened newest first, [3 n_M + 2]."""
+    """s_n = (V_n..V_{n-n_M}; u_{n-1}..u_{n-n_M}) flattened newest first, [3 n_M + 2]: the
+    newest n_M steps of a history that may be longer (a controller that sees less than
+    the model it runs on)."""
     v = state.v_window[-(n_m + 1):][::-1]
-    u = state.u_window[::-1]
+    u = state.u_window[state.u_window.shape[0] - n_m:][::-1]
     return jnp.concatenate([v.reshape(-1), u])
+
+
+def with_memory(env: Env, memory: int) -> Env:
+    """``env`` observed over the newest ``memory`` steps of its history: a controller's
+    state s_n shorter than the model's n_M (the model still steps on all of it).
+
+    Raises:
+      ConfigError: ``memory`` outside [0, env.n_m].
+    """
+    if not 0 <= memory <= env.n_m:
+        raise ConfigError(f"a controller can observe 0 to n_M = {env.n_m} steps of the "
+                          f"history, not {memory}")
+    return env._replace(observe=lambda s: observe(s, memory), obs_size=3 * memory + 2)
 
 
 def smooth(u_prev, action):

@@ -66,6 +66,9 @@ class PPOConfig:
         sample budget does not depend on it.
       base_gains: [k_p, k_d] of a_PD; None until the caller resolves them (``train_ppo``
         takes the lift_pd law of its baseline sweep on the same surrogate).
+      memory: steps of history the policy sees, its state s_n of [3 memory + 2]; None is
+        the model's n_M (the paper's state). A shorter one keeps the policy's input
+        small on a model with a long memory.
     """
 
     n_envs: int = 50
@@ -88,8 +91,11 @@ class PPOConfig:
     base_gains: tuple[float, float] | None = None
     bootstrap: bool = False
     episode_steps: int = EPISODE
+    memory: int | None = None
 
     def __post_init__(self):
+        if self.memory is not None and self.memory < 0:
+            raise ConfigError(f"memory must be >= 0 or None, got {self.memory}")
         if self.seeds < 1:
             raise ConfigError(f"seeds must be >= 1, got {self.seeds}")
         if not (np.isfinite(self.residual) and 0.0 <= self.residual <= 2.0):

@@ -16,7 +16,7 @@ from jaxfml.control import baselines
 from jaxfml.control import mpc as mpc_lib
 from jaxfml.control.controllers import make_set, ppo_controller
 from jaxfml.control.cost import W_LIFT, WINDOW
-from jaxfml.control.env import EPISODE, SurrogateParams, make_surrogate_env
+from jaxfml.control.env import EPISODE, SurrogateParams, make_surrogate_env, with_memory
 from jaxfml.control.evaluate import (
     episode_starts,
     make_episode,
@@ -74,17 +74,18 @@ def train_ppo(fml_dir, histories: np.ndarray, cfg: PPOConfig, out_dir, seed: int
     out = Path(out_dir).absolute()
     model, params, norm, _ = load_fml(fml_dir)
     n_m = model.config.n_m
+    memory = n_m if cfg.memory is None else cfg.memory
     env = make_surrogate_env(model)
-    shift, scale = observation_scaling(norm, n_m)
+    shift, scale = observation_scaling(norm, memory)
     env_params = SurrogateParams(params, norm, jnp.asarray(histories))
     states = episode_starts(histories, n_m)
     sweep = pick_baselines(env, env_params, states)
     params0, init_info = None, {}
     if init_policy is not None:
-        params0, init_info, cfg = _warm_start(init_policy, cfg, n_m, shift, scale)
+        params0, init_info, cfg = _warm_start(init_policy, cfg, memory, shift, scale)
     if cfg.residual and cfg.base_gains is None:
         cfg = dataclasses.replace(cfg, base_gains=tuple(sweep["lift_pd"]["best"]))
-    train, net = make_train(env, cfg, shift, scale)
+    train, net = make_train(with_memory(env, memory), cfg, shift, scale)
     keys = jax.random.split(jax.random.PRNGKey(seed), cfg.seeds)
     t0 = time.perf_counter()
     result = jax.block_until_ready(
@@ -92,7 +93,7 @@ def train_ppo(fml_dir, histories: np.ndarray, cfg: PPOConfig, out_dir, seed: int
     wall = time.perf_counter() - t0
     policy = make_policy(net, shift, scale, cfg)
     zero = zero_cd(env, env_params, states)
-    ctrl, plan0 = ppo_controller(policy, n_m)
+    ctrl, plan0 = ppo_controller(policy, memory)
     # Each seed is scored by episodes of the length it was trained on, from the same starts.
     episode = make_episode(env, ctrl, cfg.episode_steps)
     per_seed = jax.jit(jax.vmap(jax.vmap(episode, in_axes=(None, 0, None, None)),
@@ -104,7 +105,7 @@ def train_ppo(fml_dir, histories: np.ndarray, cfg: PPOConfig, out_dir, seed: int
     ckptr = ocp.StandardCheckpointer()
     ckptr.save(out / "policy", best_params, force=True)
     ckptr.wait_until_finished()
-    info = {"format": FORMAT, "ppo": cfg.to_dict(), "n_m": n_m,
+    info = {"format": FORMAT, "ppo": cfg.to_dict(), "n_m": memory,
             "obs_shift": shift.tolist(), "obs_scale": scale.tolist(),
             "fml_dir": str(fml_dir), "fml_digest": digest(params, norm, model.config.to_dict()),
             "seed": seed, "kept_seed": best,
@@ -123,7 +124,7 @@ def train_ppo(fml_dir, histories: np.ndarray, cfg: PPOConfig, out_dir, seed: int
     settings = {f: sweep[f]["best"] for f in baselines.FAMILIES}
     names = [*baselines.FAMILIES, "ppo"] + (["mpc"] if mpc_cfg is not None else [])
     ctrls = make_set(names, model=model, fml=(params, norm), mpc_cfg=mpc_cfg,
-                     policy=(policy, best_params, n_m), baseline_settings=settings)
+                     policy=(policy, best_params, memory), baseline_settings=settings)
     comp = surrogate_comparison(env, env_params, states, ctrls)
     summary = {**margins(comp), "baseline_settings": settings, "ppo_seed_pct": seed_pct,
                "wall_s": wall}
@@ -150,11 +151,14 @@ def policy_matches(policy_dir, fml_dir, residual: float = 0.0) -> bool:
     return info.get("fml_digest") == digest(params, norm, model.config.to_dict())
 
 
-def _warm_start(policy_dir, cfg: PPOConfig, n_m: int, shift, scale):
+def _warm_start(policy_dir, cfg: PPOConfig, memory: int, shift, scale):
     """Parameters of the policy in ``policy_dir`` to start training from, the record of
     where they came from, and ``cfg`` with that policy's base gains when ``cfg`` is
     residual and has none (the network's correction is relative to them)."""
-    _, params, info = load_policy(policy_dir, n_m=n_m)
+    _, params, info = load_policy(policy_dir, n_m=memory)
+    if info["n_m"] != memory:
+        raise CheckpointError(f"policy {policy_dir} observes {info['n_m']} steps, cannot "
+                              f"warm-start a policy that observes {memory}")
     old = PPOConfig.from_dict(info["ppo"])
     if (old.hidden, old.log_std_init) != (cfg.hidden, cfg.log_std_init):
         raise CheckpointError(f"policy {policy_dir} has networks {old.hidden}, cannot "
@@ -175,17 +179,20 @@ def _warm_start(policy_dir, cfg: PPOConfig, n_m: int, shift, scale):
 
 
 def load_policy(policy_dir, n_m: int | None = None):
-    """Returns (policy(params, obs) -> a, params, info).
+    """Returns (policy(params, obs) -> a, params, info); ``info["n_m"]`` is the memory of
+    the state s_n the policy observes (:func:`jaxfml.control.controllers.ppo_controller`
+    builds it from any history at least that long).
 
     Raises:
-      CheckpointError: an unreadable policy, or one trained for another n_M.
+      CheckpointError: an unreadable policy, or one that observes more than the n_M given
+        (the memory of the model it is to run with).
     """
     d = Path(policy_dir).absolute()
     info, cfg = read_tagged_json(d / "policy.json", FORMAT,
                                  lambda i: PPOConfig.from_dict(i["ppo"]), CheckpointError)
-    if n_m is not None and info["n_m"] != n_m:
-        raise CheckpointError(f"policy {d} was trained for n_M = {info['n_m']}, the FML model "
-                          f"has n_M = {n_m}")
+    if n_m is not None and info["n_m"] > n_m:
+        raise CheckpointError(f"policy {d} observes n_M = {info['n_m']} steps, the FML model "
+                              f"keeps only n_M = {n_m}")
     net = ActorCritic(cfg.hidden, cfg.log_std_init)
     like = net.init(jax.random.PRNGKey(0), jnp.zeros(3 * info["n_m"] + 2))
     params = ocp.StandardCheckpointer().restore(
