@@ -473,14 +473,6 @@ def _print_comparison(where: str, table: dict) -> None:
                         for n in LEARNED if n + "_margin_pts" in marg))
 
 
-def _policy_digest(params, info: dict) -> str:
-    """What a loaded PPO policy is (parameters, observation scaling, config): the closed-loop
-    runs it makes are keyed by it."""
-    from jaxfml.io import digest
-
-    return digest(params, info["obs_shift"], info["obs_scale"], info["ppo"])
-
-
 def _residual_policy(path, n_m: int) -> tuple[tuple, dict]:
     """((policy, params, n_m), the setup entries of its runs) of the residual PPO policy in
     ``path``.
@@ -489,7 +481,7 @@ def _residual_policy(path, n_m: int) -> tuple[tuple, dict]:
       ConfigError: no folder given, or the policy there is not a residual one.
     """
     from jaxfml.control.ppo import PPOConfig
-    from jaxfml.control.train_ppo import load_policy
+    from jaxfml.control.train_ppo import load_policy, policy_digest
     from jaxfml.errors import ConfigError
 
     if path is None:
@@ -499,7 +491,7 @@ def _residual_policy(path, n_m: int) -> tuple[tuple, dict]:
     if not PPOConfig.from_dict(info["ppo"]).residual:
         raise ConfigError(f"the policy in {path} is not a residual one (residual = 0)")
     return (fn, params, info["n_m"]), {"ppo_residual_dir": str(path),
-                               "ppo_residual_digest": _policy_digest(params, info)}
+                               "ppo_residual_digest": policy_digest(params, info)}
 
 
 def _control_state(args, settings: dict | None = None) -> dict:
@@ -514,7 +506,7 @@ def _control_state(args, settings: dict | None = None) -> dict:
     from jaxfml.control.controllers import make_set
     from jaxfml.control.env import SurrogateParams, make_surrogate_env
     from jaxfml.control.evaluate import make_comparison
-    from jaxfml.control.train_ppo import load_policy
+    from jaxfml.control.train_ppo import load_policy, policy_digest
     from jaxfml.fml.checkpoint import load_fml
     from jaxfml.io import digest
 
@@ -550,7 +542,7 @@ def _control_state(args, settings: dict | None = None) -> dict:
     if "ppo" in names:
         fn, pparams, pinfo = load_policy(info["ppo_dir"], n_m=n_m)
         policy = (fn, pparams, pinfo["n_m"])
-        info["ppo_digest"] = _policy_digest(pparams, pinfo)
+        info["ppo_digest"] = policy_digest(pparams, pinfo)
     residual, run_info = None, {}
     if "ppo_residual" in names:
         residual, run_info["ppo_residual"] = _residual_policy(args.ppo_residual_dir, n_m)

@@ -49,7 +49,7 @@ from jaxfml.control.controllers import NAMES, make_set, ppo_controller
 from jaxfml.control.env import SurrogateParams, initial_state, make_surrogate_env, window_length
 from jaxfml.control.evaluate import batched_episode, episode_starts, make_episode
 from jaxfml.control.ppo import PPOConfig
-from jaxfml.control.train_ppo import load_policy, policy_matches, train_ppo
+from jaxfml.control.train_ppo import load_policy, policy_digest, policy_matches, train_ppo
 from jaxfml.data.dataset import Dataset, DatasetError, chunk_meta, read_chunk
 from jaxfml.errors import ConfigError
 from jaxfml.fml.checkpoint import load_fml
@@ -158,18 +158,19 @@ def _members(cfg: RefineConfig, data_cfg, setup: Setup, r: int, c: int, re_pool)
 
 
 def _controllers(cfg: RefineConfig, fml_dir, ppo_dir, mpc_cfg):
-    """The round's controller set from its model and policy folders."""
+    """The round's controller set from its model and policy folders, and the digest of
+    the PPO policy in it (None without PPO)."""
     model, params, norm, _ = load_fml(fml_dir)
     names = list(cfg.controllers)
-    policy, settings = None, None
+    policy, settings, pdigest = None, None, None
     if "ppo" in names:
         fn, pparams, pinfo = load_policy(ppo_dir, n_m=model.config.n_m)
-        policy = (fn, pparams, pinfo["n_m"])
+        policy, pdigest = (fn, pparams, pinfo["n_m"]), policy_digest(pparams, pinfo)
     if any(n in baselines.FAMILIES for n in names) or ("mpc" in names and mpc_cfg.residual):
         settings = baselines.read_settings(Path(ppo_dir) / "surrogate_eval.json")
     return model, params, norm, make_set(names, model=model, fml=(params, norm),
                                          mpc_cfg=mpc_cfg, policy=policy,
-                                         baseline_settings=settings)
+                                         baseline_settings=settings), pdigest
 
 
 def _controller_settings(setup: Setup) -> list:
@@ -194,7 +195,7 @@ def _source(cfg: RefineConfig, r: int, name: str, fml_digest: str, eval_re, re_p
 
 def _worker_state(cfg: RefineConfig, dirs: tuple, mpc_cfg, cfd, cache_dir, spin_up) -> dict:
     """A worker's copy of the round's controllers (built from their folders)."""
-    model, _, _, ctrls = _controllers(cfg, *dirs, mpc_cfg)
+    model, _, _, ctrls, _ = _controllers(cfg, *dirs, mpc_cfg)
     return {"ctrls": ctrls, "n_m": model.config.n_m, "cfd": cfd, "cache_dir": cache_dir,
             "spin_up": spin_up}
 
@@ -270,13 +271,14 @@ def read_runs(path, data_cfg) -> dict:
     """
     rec = read_chunk(path, data_cfg)
     with np.load(path) as f:
-        rec.update({k: f[k] for k in ("eval", "noise", "wall_s", "source")})
+        rec.update({k: f[k] for k in ("eval", "noise", "wall_s", "source", "policy")
+                    if k != "policy" or k in f.files})
     return rec
 
 
 def collect(cfg: RefineConfig, data_cfg, setup: Setup, r: int, model, fml_digest: str,
             ctrls: dict, out, re_pool, cache_dir="runs/cache", progress: bool = True,
-            workers: int = 1, dirs: tuple | None = None) -> dict:
+            workers: int = 1, dirs: tuple | None = None, policy: str | None = None) -> dict:
     """Round ``r``'s CFD runs of every controller in ``ctrls`` (:func:`make_set`), written
     to ``out/runs_<name>.npz`` in the data chunk format (plus ``eval``, ``noise``,
     ``wall_s`` and ``source``), or read back.
@@ -287,6 +289,10 @@ def collect(cfg: RefineConfig, data_cfg, setup: Setup, r: int, model, fml_digest
         controller's runs here as one vmapped batch.
       dirs: (FML folder, PPO folder) the controllers were built from, which the workers
         build them from again (needed when ``workers`` > 1).
+      policy: digest of the PPO policy (:func:`jaxfml.control.train_ppo.policy_digest`),
+        stored with the ``ppo`` runs and checked when they are read back (the runs' key
+        holds the model, not the policy; files written before it was stored are taken
+        on their key alone).
 
     Returns:
       {name: arrays of that file}.
@@ -306,6 +312,9 @@ def collect(cfg: RefineConfig, data_cfg, setup: Setup, r: int, model, fml_digest
             if str(rec["source"]) != sources[name]:
                 raise DatasetError(f"{path} was collected with other models or settings; "
                                    "delete the round's folder to rerun it")
+            if name == "ppo" and "policy" in rec and str(rec["policy"]) != policy:
+                raise DatasetError(f"{path} was collected with another PPO policy; delete "
+                                   "the round's folder to rerun it")
             recs[name] = rec
         else:
             todo[name] = _members(cfg, data_cfg, setup, r, c, re_pool)
@@ -317,7 +326,8 @@ def collect(cfg: RefineConfig, data_cfg, setup: Setup, r: int, model, fml_digest
         rec = {"V": got["V"], "u": got["u"], "re": res[keep], "index": index[keep],
                "failed": index[got["failed"]], "eval": (member < e)[keep],
                "noise": np.where(member < e, 0.0, cfg.noise)[keep],
-               "wall_s": np.float64(got["wall_s"]), "source": np.asarray(sources[name])}
+               "wall_s": np.float64(got["wall_s"]), "source": np.asarray(sources[name]),
+               **({"policy": np.asarray(policy)} if name == "ppo" and policy else {})}
         meta = {**chunk_meta(data_cfg), "refine": {"round": r, "controller": name,
                                                    "fml_digest": fml_digest,
                                                    "config": cfg.to_dict()}}
@@ -448,11 +458,11 @@ def refine(base: Dataset, fml_dir, ppo_dir, cfg: RefineConfig, setup: Setup, out
     for r in range(cfg.rounds + 1):
         rdir = out / f"round_{r:02d}"
         f_dir, p_dir = dirs[r]
-        model, params, norm, ctrls = _controllers(cfg, f_dir, p_dir, setup.mpc)
+        model, params, norm, ctrls, pdigest = _controllers(cfg, f_dir, p_dir, setup.mpc)
         recs = collect(cfg, data_cfg, setup, r, model,
                        digest(params, norm, model.config.to_dict()), ctrls, rdir,
                        base.re if setup.explore_re is None else setup.explore_re, cache_dir,
-                       progress, workers=workers, dirs=(f_dir, p_dir))
+                       progress, workers=workers, dirs=(f_dir, p_dir), policy=pdigest)
         refs = _references(setup.eval_re, model, params, norm, setup, data_cfg, cache_dir)
         for name, rec in recs.items():
             rows += [{"round": r, **row} for row in measure(rec, name, model, params, norm,

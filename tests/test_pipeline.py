@@ -309,6 +309,31 @@ def test_refine_refuses_runs_of_other_settings(tiny_run, tmp_path):
                cache_dir=tiny_run / "cache", progress=False)
 
 
+def test_refine_keeps_ppo_runs_with_the_policy_that_made_them(tiny_run, tmp_path):
+    """A round's PPO runs carry the digest of the policy that made them, and a rerun into
+    the same folder with another policy on the same model is refused, not served the
+    first policy's runs (their key holds the model, not the policy)."""
+    import dataclasses
+
+    from jaxfml.control.train_ppo import policy_digest
+    from jaxfml.refine import refine
+
+    fml, ppo = tiny_run / "fml" / "fml1", tiny_run / "ppo" / "fml1"
+    cfg = dataclasses.replace(presets.refine_config("tiny"), rounds=0, controllers=("ppo",))
+    root, base = tmp_path / "refine", load_dataset(tiny_run / "data" / "fml1")
+    refine(base, fml, ppo, cfg, _tiny_setup(tiny_run), root, cache_dir=tiny_run / "cache",
+           progress=False)
+    _, params, info = load_policy(ppo)
+    with np.load(root / "round_00" / "runs_ppo.npz") as f:
+        assert str(f["policy"]) == policy_digest(params, info)
+    other = tmp_path / "ppo_other"
+    main(["train-ppo", "--preset", "tiny", "--model", "fml1", "--fml-dir", str(fml),
+          "--seed", "1", "--out", str(other), "--cache", str(tiny_run / "cache")])
+    with pytest.raises(ValueError, match="another PPO policy"):
+        refine(base, fml, other, cfg, _tiny_setup(tiny_run), root,
+               cache_dir=tiny_run / "cache", progress=False)
+
+
 def test_worker_made_data_and_refine_runs_match_one_process(tiny_run, tmp_path):
     """The data chunks and each round's CFD runs shared among two pinned workers agree with
     those the tiny reproduce made in one process (chunks and runs as vmapped batches): the

@@ -178,6 +178,12 @@ def _warm_start(policy_dir, cfg: PPOConfig, memory: int, shift, scale):
                     "init_digest": digest(params, info["obs_shift"], info["obs_scale"])}, cfg
 
 
+def policy_digest(params, info: dict) -> str:
+    """What a loaded PPO policy is (parameters, observation scaling, config): the closed-loop
+    runs it makes are keyed by it."""
+    return digest(params, info["obs_shift"], info["obs_scale"], info["ppo"])
+
+
 def load_policy(policy_dir, n_m: int | None = None):
     """Returns (policy(params, obs) -> a, params, info); ``info["n_m"]`` is the memory of
     the state s_n the policy observes (:func:`jaxfml.control.controllers.ppo_controller`
