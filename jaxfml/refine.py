@@ -49,7 +49,13 @@ from jaxfml.control.controllers import NAMES, make_set, ppo_controller
 from jaxfml.control.env import SurrogateParams, initial_state, make_surrogate_env, window_length
 from jaxfml.control.evaluate import batched_episode, episode_starts, make_episode
 from jaxfml.control.ppo import PPOConfig
-from jaxfml.control.train_ppo import load_policy, policy_digest, policy_matches, train_ppo
+from jaxfml.control.train_ppo import (
+    WARM_START_FORM,
+    load_policy,
+    policy_digest,
+    policy_matches,
+    train_ppo,
+)
 from jaxfml.data.dataset import Dataset, DatasetError, chunk_meta, read_chunk
 from jaxfml.errors import ConfigError
 from jaxfml.fml.checkpoint import load_fml
@@ -475,10 +481,11 @@ def refine(base: Dataset, fml_dir, ppo_dir, cfg: RefineConfig, setup: Setup, out
         train = dataclasses.replace(setup.train, steps=cfg.fml_steps, lr=cfg.fml_lr)
         fit(_aggregate(base, collected), model.config, train, nxt / "fml", progress=progress,
             init=(params, norm))
-        if not policy_matches(nxt / "ppo", nxt / "fml", setup.ppo.residual):
-            ppo = dataclasses.replace(setup.ppo, episodes=cfg.ppo_episodes, seeds=cfg.ppo_seeds)
-            # A policy of another form (plain or residual) cannot seed this one.
-            init = p_dir if policy_matches(p_dir, f_dir, setup.ppo.residual) else None
+        ppo = dataclasses.replace(setup.ppo, episodes=cfg.ppo_episodes, seeds=cfg.ppo_seeds)
+        if not policy_matches(nxt / "ppo", nxt / "fml", ppo):
+            # A policy of another form (plain or residual, another state) cannot seed this one.
+            init = (p_dir if policy_matches(p_dir, f_dir, setup.ppo, WARM_START_FORM)
+                    else None)
             train_ppo(nxt / "fml", setup.histories, ppo, nxt / "ppo", seed=cfg.seed + r + 1,
                       mpc_cfg=setup.mpc, init_policy=init)
         dirs.append((nxt / "fml", nxt / "ppo"))

@@ -312,10 +312,11 @@ def test_refine_refuses_runs_of_other_settings(tiny_run, tmp_path):
 def test_refine_keeps_ppo_runs_with_the_policy_that_made_them(tiny_run, tmp_path):
     """A round's PPO runs carry the digest of the policy that made them, and a rerun into
     the same folder with another policy on the same model is refused, not served the
-    first policy's runs (their key holds the model, not the policy)."""
+    first policy's runs (their key holds the model, not the policy); a stored policy
+    counts as made only for the settings it was trained with."""
     import dataclasses
 
-    from jaxfml.control.train_ppo import policy_digest
+    from jaxfml.control.train_ppo import WARM_START_FORM, policy_digest, policy_matches
     from jaxfml.refine import refine
 
     fml, ppo = tiny_run / "fml" / "fml1", tiny_run / "ppo" / "fml1"
@@ -326,6 +327,13 @@ def test_refine_keeps_ppo_runs_with_the_policy_that_made_them(tiny_run, tmp_path
     _, params, info = load_policy(ppo)
     with np.load(root / "round_00" / "runs_ppo.npz") as f:
         assert str(f["policy"]) == policy_digest(params, info)
+    # A stored policy is reused only for the settings it was trained with.
+    asked = presets.ppo_config("tiny")
+    assert policy_matches(ppo, fml, asked)
+    assert not policy_matches(ppo, fml, dataclasses.replace(asked, memory=2))
+    assert not policy_matches(ppo, fml, dataclasses.replace(asked, lr=1e-4))
+    assert policy_matches(ppo, fml, dataclasses.replace(asked, lr=1e-4), WARM_START_FORM)
+    assert not policy_matches(ppo, tiny_run / "fml" / "fml2", asked)
     other = tmp_path / "ppo_other"
     main(["train-ppo", "--preset", "tiny", "--model", "fml1", "--fml-dir", str(fml),
           "--seed", "1", "--out", str(other), "--cache", str(tiny_run / "cache")])

@@ -135,17 +135,30 @@ def train_ppo(fml_dir, histories: np.ndarray, cfg: PPOConfig, out_dir, seed: int
                           for k, v in comp.items()}}
 
 
-def policy_matches(policy_dir, fml_dir, residual: float = 0.0) -> bool:
+WARM_START_FORM = ("hidden", "log_std_init", "residual", "memory")
+"""The PPOConfig fields a policy must share with another to warm-start it."""
+
+
+def policy_matches(policy_dir, fml_dir, cfg: PPOConfig | None = None,
+                   fields: tuple[str, ...] | None = None) -> bool:
     """A finished policy in ``policy_dir`` (its surrogate evaluation written) trained on
-    the model now in ``fml_dir``, with the residual scale ``residual``."""
-    policy_dir = Path(policy_dir)
+    the model now in ``fml_dir`` with the settings ``cfg`` asks for (default: the default
+    PPOConfig): every field in ``fields`` (default: all) equal, except those
+    :func:`train_ppo` resolves itself (``j_ref``, ``j_scale``, ``base_gains``) where
+    ``cfg`` leaves them to it."""
+    policy_dir, cfg = Path(policy_dir), cfg or PPOConfig()
     try:
         info = json.loads((policy_dir / "policy.json").read_text())
-    except (OSError, ValueError):
+        old = PPOConfig.from_dict(info["ppo"])
+    except (OSError, ValueError, KeyError, TypeError):
         return False
     if not (policy_dir / "surrogate_eval.json").exists():
         return False
-    if info.get("ppo", {}).get("residual", 0.0) != residual:
+    resolved = {"base_gains"} if cfg.base_gains is None else set()
+    if (cfg.j_ref, cfg.j_scale) == (0.0, 1.0):
+        resolved |= {"j_ref", "j_scale"}
+    names = fields or [f.name for f in dataclasses.fields(PPOConfig)]
+    if any(getattr(old, n) != getattr(cfg, n) for n in names if n not in resolved):
         return False
     model, params, norm, _ = load_fml(fml_dir)
     return info.get("fml_digest") == digest(params, norm, model.config.to_dict())
