@@ -491,7 +491,7 @@ def _residual_policy(path, n_m: int) -> tuple[tuple, dict]:
     if not PPOConfig.from_dict(info["ppo"]).residual:
         raise ConfigError(f"the policy in {path} is not a residual one (residual = 0)")
     return (fn, params, info["n_m"]), {"ppo_residual_dir": str(path),
-                               "ppo_residual_digest": policy_digest(params, info)}
+                                       "ppo_residual_digest": policy_digest(params, info)}
 
 
 def _control_state(args, settings: dict | None = None) -> dict:
