@@ -270,15 +270,16 @@ def _parallel_runs(cfg: RefineConfig, data_cfg, setup: Setup, dirs: tuple, todo:
 def read_runs(path, data_cfg) -> dict:
     """A round's ``runs_<controller>.npz`` as :func:`collect` writes it: the data chunk's
     arrays (checked by :func:`jaxfml.data.dataset.read_chunk`) with ``eval``, ``noise``,
-    ``wall_s`` and ``source``.
+    ``wall_s``, ``source`` and, where stored, ``policy``.
 
     Raises:
       DatasetError: a missing, corrupted or foreign file.
     """
     rec = read_chunk(path, data_cfg)
     with np.load(path) as f:
-        rec.update({k: f[k] for k in ("eval", "noise", "wall_s", "source", "policy")
-                    if k != "policy" or k in f.files})
+        rec.update({k: f[k] for k in ("eval", "noise", "wall_s", "source")})
+        if "policy" in f.files:  # PPO runs written since the policy digest is stored
+            rec["policy"] = f["policy"]
     return rec
 
 

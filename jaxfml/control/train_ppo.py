@@ -168,7 +168,7 @@ def _warm_start(policy_dir, cfg: PPOConfig, memory: int, shift, scale):
     """Parameters of the policy in ``policy_dir`` to start training from, the record of
     where they came from, and ``cfg`` with that policy's base gains when ``cfg`` is
     residual and has none (the network's correction is relative to them)."""
-    _, params, info = load_policy(policy_dir, n_m=memory)
+    _, params, info = load_policy(policy_dir)
     if info["n_m"] != memory:
         raise CheckpointError(f"policy {policy_dir} observes {info['n_m']} steps, cannot "
                               f"warm-start a policy that observes {memory}")
