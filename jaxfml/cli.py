@@ -411,7 +411,7 @@ def _train_ppo(args) -> None:
     from jaxfml import presets
     from jaxfml.control.train_ppo import train_ppo
 
-    cfg = presets.ppo_config(args.preset)
+    cfg = presets.ppo_config(args.preset, args.model)
     if args.episodes is not None:
         cfg = dataclasses.replace(cfg, episodes=args.episodes)
     cfg = _override(cfg, args.ppo)
@@ -671,7 +671,7 @@ def _refine(args) -> None:
     eval_re = ((presets.type1_reynolds(args.preset),) if args.model == "fml1"
                else presets.control_reynolds(args.preset, args.model))
     setup = Setup(train=_train_config(args),
-                  ppo=_override(presets.ppo_config(args.preset), args.ppo),
+                  ppo=_override(presets.ppo_config(args.preset, args.model), args.ppo),
                   mpc=_mpc_config(args),
                   eval_re=eval_re, histories=_control_histories(args),
                   spin_up=presets.spin_up_kwargs(args.preset), explore_re=args.explore_re)
@@ -830,7 +830,7 @@ def _reproduce(args) -> None:
         "data": {m: presets.data_config(args.preset, m).to_dict() for m in presets.MODELS},
         "fml": {m: presets.fml_config(args.preset, m).to_dict() for m in presets.MODELS},
         "train": presets.train_config(args.preset, "fml1").to_dict(),
-        "ppo": presets.ppo_config(args.preset).to_dict(),
+        "ppo": {m: presets.ppo_config(args.preset, m).to_dict() for m in presets.MODELS},
         "refine": presets.refine_config(args.preset).to_dict(),
         "mpc": presets.mpc_config(args.preset).to_dict(),
         "type1_re": presets.type1_reynolds(args.preset),

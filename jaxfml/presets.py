@@ -235,11 +235,21 @@ def assets(preset: str = "quick") -> Path:
     return path
 
 
+_QUICK_FML = {"fml1": FMLConfig(n_m=50, hidden=(100, 100, 100, 100)),
+              "fml2": FMLConfig(n_m=60, hidden=(80, 80, 80, 80))}
+"""The ``quick`` networks: a memory of about one shedding period (n_M = 50 at Re 300, 60
+at Re 100), and twice the paper's width for FML-1, which its long rollouts need (README,
+"The flow map's error along controlled runs"; docs/design.md, section 8)."""
+
+
 def fml_config(preset: str, model: str) -> FMLConfig:
-    """The paper's networks; ``tiny`` shrinks them for the test suite."""
+    """The paper's networks for ``paper``, the longer-memory ones of :data:`_QUICK_FML`
+    for ``quick``; ``tiny`` shrinks them for the test suite."""
     _check(preset, model)
     if preset == "tiny":
         return FMLConfig(n_m=4 if model == "fml1" else 6, hidden=(16, 16))
+    if preset == "quick":
+        return _QUICK_FML[model]
     return FML1 if model == "fml1" else FML2
 
 
@@ -259,14 +269,17 @@ def validation_cases(preset: str, model: str):
     return CASES[model]
 
 
-def ppo_config(preset: str):
+def ppo_config(preset: str, model: str = "fml1"):
     """PPO sizes: the paper's 5,000 episodes (10^6 samples) for ``quick`` and ``paper``,
-    four seeds trained at once (the best by surrogate score is kept)."""
+    four seeds trained at once (the best by surrogate score is kept). The state is the
+    paper's: ``quick``'s policies observe the paper's n_M of their model (20 for FML-1,
+    30 for FML-2) of the longer history its G keeps (docs/design.md, section 12)."""
     from jaxfml.control.ppo import PPOConfig
 
-    _check(preset, "fml1")
+    _check(preset, model)
+    paper_state = (FML1 if model == "fml1" else FML2).n_m
     return {"tiny": PPOConfig(n_envs=2, episodes=4, minibatches=2, hidden=(32, 32), seeds=2),
-            "quick": PPOConfig(n_envs=50, episodes=5000, seeds=4),
+            "quick": PPOConfig(n_envs=50, episodes=5000, seeds=4, memory=paper_state),
             "paper": PPOConfig(n_envs=50, episodes=5000, seeds=4)}[preset]
 
 

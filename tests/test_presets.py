@@ -64,3 +64,14 @@ def test_simulate_reads_the_pipeline_presets_and_named_cases():
         presets.case_config("box")
     with pytest.raises(SystemExit):
         main(["simulate", "--preset", "channel"])
+
+
+def test_quick_policies_observe_the_papers_state_of_a_longer_history():
+    from jaxfml.fml.model import FML1, FML2
+
+    for model, paper in (("fml1", FML1), ("fml2", FML2)):
+        kept = presets.fml_config("quick", model).n_m
+        memory = presets.ppo_config("quick", model).memory
+        assert memory == paper.n_m < kept
+        assert presets.fml_config("paper", model) == paper
+        assert presets.ppo_config("paper", model).memory is None
