@@ -842,7 +842,7 @@ def _reproduce(args) -> None:
                                              str(root / "validate_fml")])
     for m, kind in (("fml1", "type1"), ("fml2", "type2")):
         fml, ppo = str(root / "fml" / m), root / "ppo" / m
-        if not policy_matches(ppo, fml, presets.ppo_config(args.preset)):
+        if not policy_matches(ppo, fml, presets.ppo_config(args.preset, m)):
             timing.run(f"train-ppo {m}", ["train-ppo", *common, "--model", m, "--fml-dir", fml,
                                           "--out", str(ppo)])
         refined = root / "refine" / m

@@ -284,13 +284,14 @@ def ppo_config(preset: str, model: str = "fml1"):
 
 
 def mpc_config(preset: str):
-    """MPC settings: the summed cost measured on the input-noise-trained FML-1
-    (``jaxfml.control.mpc.SUMMED``) for ``quick``, the paper's formulation for ``paper``,
-    five iterations of the default for ``tiny``."""
-    from jaxfml.control.mpc import DEFAULT, PAPER, SUMMED
+    """MPC settings: the residual plan with a PD-law tail (``jaxfml.control.mpc.PD_TAIL``)
+    for ``quick``, the paper's formulation for ``paper``; for ``tiny`` the same residual
+    form with five iterations and a 10-step tail, so the test suite runs the path
+    ``quick`` takes."""
+    from jaxfml.control.mpc import PAPER, PD_TAIL
 
     _check(preset, "fml1")
-    return {"tiny": dataclasses.replace(DEFAULT, iters=5), "quick": SUMMED,
+    return {"tiny": dataclasses.replace(PD_TAIL, iters=5, tail=10), "quick": PD_TAIL,
             "paper": PAPER}[preset]
 
 
