@@ -1,8 +1,8 @@
 """Closed-loop data aggregation: the surrogate learns where its controllers take the flow.
 
 Trained on open-loop excitation only, G is accurate where the data are and off where the
-controllers go (README, "Against the classical baselines"). Each round of
-:func:`refine` therefore (in the spirit of DAgger, Ross, Gordon & Bagnell 2011):
+controllers go (docs/results_history.md, "Against the classical baselines"). Each
+round of :func:`refine` therefore (in the spirit of DAgger, Ross, Gordon & Bagnell 2011):
 
 1. runs every controller of the round on the CFD (:func:`jaxfml.closed_loop.controlled_runs`):
    one noise-free run per evaluation Re from the developed state (the round's measurement)

@@ -117,13 +117,13 @@ class MPCInfo(NamedTuple):
 PAPER = MPCConfig(rate=0.0)
 """The paper's formulation: terminal cost J(t_n + 2.0), no control penalty."""
 DEFAULT = MPCConfig()
-"""The best formulation measured by ``jaxfml mpc-study`` (README, "What limits MPC"): the
-paper's terminal cost with a control-rate penalty of 0.05, on a flow map trained without
-input noise."""
+"""The best formulation measured by ``jaxfml mpc-study`` (docs/results_history.md, "What
+limits MPC"): the paper's terminal cost with a control-rate penalty of 0.05, on a flow
+map trained without input noise."""
 SUMMED = MPCConfig(mode="summed", rate=0.1)
 """The best formulation ``jaxfml mpc-study`` measured on an FML-1 trained with input noise
-0.03 and refined with the PD law (README, "Noise on the flow map's inputs"): the mean J
-over the horizon with a control-rate penalty of 0.1."""
+0.03 and refined with the PD law (docs/results_history.md, "Noise on the flow map's
+inputs"): the mean J over the horizon with a control-rate penalty of 0.1."""
 PD_TAIL = MPCConfig(residual=0.3, tail=80, mode="terminal", rate=0.1, iters=10)
 """The ``quick`` preset's MPC: corrections of at most 0.3 to the PD lift law over the
 paper's horizon of 2.0, then the law alone for 8.0 more, J taken at the end, a rate
