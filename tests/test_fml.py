@@ -171,25 +171,29 @@ def test_closed_loop_validation_reports_every_law_and_reuses_its_runs(tmp_path, 
     law, the recorded controls follow each law, and a second call reads the cached runs."""
     from jaxfml import presets
     from jaxfml.fml import validate as val
+    from jaxfml.fml.checkpoint import load_fml
 
     spin = dict(t_min=2.0, t_max=3.0)
     model_dir = presets.assets("quick") / "fml" / "fml1_quick"
+    n_m = load_fml(model_dir)[0].config.n_m
+    t_run = round(0.1 * n_m + 2.0, 1)  # windows of T = 1 after the model's memory
+    n = int(round(t_run / 0.1))
     rep = val.closed_loop_validate(model_dir, [(120.0, small_cfg)], "fml1", tmp_path,
-                                   cache_dir=tmp_path, spin=spin, t_run=4.0, skip=0.5,
+                                   cache_dir=tmp_path, spin=spin, t_run=t_run, skip=0.5,
                                    horizons=(0.5, 1.0))
     assert [r["law"] for r in rep["rows"]] == list(val.FEEDBACK_LAWS)
     assert rep["rows"][0]["reduction_pct"] == 0.0
     for r in rep["rows"]:
         assert all(np.isfinite(r[k]) and r[k] >= 0 for k in r if k.startswith(("cd_", "cl_")))
-    runs = val.law_runs(small_cfg, 120.0, 4.0, tmp_path, spin)
+    runs = val.law_runs(small_cfg, 120.0, t_run, tmp_path, spin)
     for name, law in val.FEEDBACK_LAWS.items():
         v, u = runs[name]
-        assert v.shape == (41, 2) and u.shape == (40,)
+        assert v.shape == (n + 1, 2) and u.shape == (n,)
         expect = law.smooth * u[:-1] + (1 - law.smooth) * np.clip(-law.gain * v[1:-1, 1], -1, 1)
         np.testing.assert_allclose(u[1:], expect, atol=1e-6)
     monkeypatch.setattr(val, "developed_states", None)  # a rerun must not touch the CFD
     again = val.closed_loop_validate(model_dir, [(120.0, small_cfg)], "fml1", tmp_path,
-                                     cache_dir=tmp_path, spin=spin, t_run=4.0, skip=0.5,
+                                     cache_dir=tmp_path, spin=spin, t_run=t_run, skip=0.5,
                                      horizons=(0.5, 1.0))
     assert again["rows"] == rep["rows"]
     assert "lift law k=1" in (tmp_path / "closed_loop_fml1.md").read_text()
