@@ -58,7 +58,8 @@ def _surrogate_reduction(fml_dir, policy_dir) -> float:
     env = make_surrogate_env(model)
     p = SurrogateParams(fparams, norm, jnp.asarray(hist))
     states = episode_starts(hist, n_m)
-    cd = run_episodes(env, p, states, *ppo_controller(policy, n_m), params)[0]
+    # The policy observes the newest info["n_m"] steps of the model's n_m (PPOConfig.memory).
+    cd = run_episodes(env, p, states, *ppo_controller(policy, info["n_m"]), params)[0]
     return 100 * (1 - cd.mean() / zero_cd(env, p, states))
 
 
