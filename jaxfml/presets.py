@@ -238,8 +238,9 @@ def assets(preset: str = "quick") -> Path:
 _QUICK_FML = {"fml1": FMLConfig(n_m=50, hidden=(100, 100, 100, 100)),
               "fml2": FMLConfig(n_m=60, hidden=(80, 80, 80, 80))}
 """The ``quick`` networks: a memory of about one shedding period (n_M = 50 at Re 300, 60
-at Re 100), and twice the paper's width for FML-1, which its long rollouts need (README,
-"The flow map's error along controlled runs"; docs/design.md, section 8)."""
+at Re 100), and twice the paper's width for FML-1, which its long rollouts need
+(docs/results_history.md, "The flow map's error along controlled runs"; docs/design.md,
+section 8)."""
 
 
 def fml_config(preset: str, model: str) -> FMLConfig:
@@ -277,7 +278,7 @@ def ppo_config(preset: str, model: str = "fml1"):
     from jaxfml.control.ppo import PPOConfig
 
     _check(preset, model)
-    paper_state = (FML1 if model == "fml1" else FML2).n_m
+    paper_state = fml_config("paper", model).n_m
     return {"tiny": PPOConfig(n_envs=2, episodes=4, minibatches=2, hidden=(32, 32), seeds=2),
             "quick": PPOConfig(n_envs=50, episodes=5000, seeds=4, memory=paper_state),
             "paper": PPOConfig(n_envs=50, episodes=5000, seeds=4)}[preset]
