@@ -129,7 +129,8 @@ PD_TAIL = MPCConfig(residual=0.3, tail=80, mode="terminal", rate=0.1, iters=10)
 paper's horizon of 2.0, then the law alone for 8.0 more, J taken at the end, a rate
 penalty of 0.1 and 10 Adam iterations. Through the n_M = 50 FML-1 it gave 28.6% at Re
 300 over four starts where ``SUMMED`` gave 19.2% (docs/results_history.md, "The flow
-map's error along controlled runs"); 10 iterations did better than 40 (28.1%) at a quarter of the cost."""
+map's error along controlled runs"); 10 iterations did better than 40 (28.1%) at a
+quarter of the cost."""
 
 
 def horizon_cost(v_window, pred, mode: str, w_lift: float = W_LIFT):
