@@ -418,7 +418,8 @@ def _train_ppo(args) -> None:
     hist = _control_histories(args)
     out = args.out or _dir("ppo", args)
     summary = train_ppo(args.fml_dir or _dir("fml", args), hist, cfg,
-                        out, seed=args.seed, mpc_cfg=_mpc_config(args))
+                        out, seed=args.seed, mpc_cfg=_mpc_config(args),
+                        sweep_window=presets.sweep_window(args.preset, args.model))
     print(json.dumps(summary, indent=1))
 
 
@@ -435,13 +436,16 @@ def _sweep_baselines(args, env, fml, n_m: int, fml_dir, path: Path) -> dict:
     the sweep is kept at ``path``."""
     import jax.numpy as jnp
 
+    from jaxfml import presets
     from jaxfml.control.evaluate import episode_starts, pick_baselines
     from jaxfml.io import atomic_write_json
 
     hist = _control_histories(args)
+    window = presets.sweep_window(args.preset, args.model)
     sweep = pick_baselines(env, fml._replace(histories=jnp.asarray(hist)),
-                           episode_starts(hist, n_m))
-    atomic_write_json(path, {"fml_dir": str(fml_dir), "sweep": sweep})
+                           episode_starts(hist, n_m), *window)
+    atomic_write_json(path, {"fml_dir": str(fml_dir), "sweep": sweep,
+                             "sweep_window": list(window)})
     return {f: sweep[f]["best"] for f in sweep}
 
 
@@ -666,7 +670,8 @@ def _refine(args) -> None:
                   ppo=_override(presets.ppo_config(args.preset, args.model), args.ppo),
                   mpc=_mpc_config(args),
                   eval_re=eval_re, histories=_control_histories(args),
-                  spin_up=presets.spin_up_kwargs(args.preset), explore_re=args.explore_re)
+                  spin_up=presets.spin_up_kwargs(args.preset), explore_re=args.explore_re,
+                  sweep_window=presets.sweep_window(args.preset, args.model))
     out = Path(args.out or _dir("refine", args))
     refine(base, fml_dir, ppo_dir, cfg, setup, out, cache_dir=args.cache,
            workers=args.workers)

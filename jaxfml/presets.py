@@ -284,6 +284,21 @@ def ppo_config(preset: str, model: str = "fml1"):
             "paper": PPOConfig(n_envs=50, episodes=5000, seeds=4)}[preset]
 
 
+def sweep_window(preset: str, model: str) -> tuple[int, int | None]:
+    """(episode steps, scored last steps) of the baseline sweep on ``model``. FML-1: the
+    CFD's own score, T = 200 scored over its last 100 (``evaluate.SWEEP_LENGTH``,
+    ``SWEEP_LAST``). FML-2 keeps the 200-step episode scored whole: its rollouts lose the
+    hidden Re over T = 200, and the law it ranks first over that window, k_p = -0.5,
+    k_d = -0.625, raises the drag on the CFD at Re 300 and 500 (by 3.0% and 16.5%) where the
+    one its 200-step episodes pick lowers it by 28.5% and 34.1% (docs/design.md,
+    section 11)."""
+    from jaxfml.control.env import EPISODE
+    from jaxfml.control.evaluate import SWEEP_LAST, SWEEP_LENGTH
+
+    _check(preset, model)
+    return (SWEEP_LENGTH, SWEEP_LAST) if model == "fml1" else (EPISODE, None)
+
+
 def mpc_config(preset: str):
     """MPC settings: the residual plan with a PD-law tail (``jaxfml.control.mpc.PD_TAIL``)
     for ``quick``, the paper's formulation for ``paper``; for ``tiny`` the same residual

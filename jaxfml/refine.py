@@ -47,7 +47,13 @@ from jaxfml.control import mpc as mpc_lib
 from jaxfml.control.baselines import zero_controller
 from jaxfml.control.controllers import NAMES, make_set, ppo_controller
 from jaxfml.control.env import SurrogateParams, initial_state, make_surrogate_env, window_length
-from jaxfml.control.evaluate import batched_episode, episode_starts, make_episode
+from jaxfml.control.evaluate import (
+    SWEEP_LAST,
+    SWEEP_LENGTH,
+    batched_episode,
+    episode_starts,
+    make_episode,
+)
 from jaxfml.control.ppo import PPOConfig
 from jaxfml.control.train_ppo import (
     WARM_START_FORM,
@@ -134,6 +140,8 @@ class Setup:
       spin_up: spin-up keyword arguments of the developed states.
       explore_re: Re the exploration runs draw from; None: the data set's own (their
         developed states were cached when the data were made).
+      sweep_window: episode steps and scored last steps of the baseline sweep that
+        every PPO retraining makes (:func:`jaxfml.control.evaluate.pick_baselines`).
     """
 
     train: TrainConfig
@@ -143,6 +151,7 @@ class Setup:
     histories: np.ndarray
     spin_up: dict = dataclasses.field(default_factory=dict)
     explore_re: tuple[float, ...] | None = None
+    sweep_window: tuple[int, int | None] = (SWEEP_LENGTH, SWEEP_LAST)
 
 
 def _members(cfg: RefineConfig, data_cfg, setup: Setup, r: int, c: int, re_pool):
@@ -488,7 +497,7 @@ def refine(base: Dataset, fml_dir, ppo_dir, cfg: RefineConfig, setup: Setup, out
             init = (p_dir if policy_matches(p_dir, f_dir, setup.ppo, WARM_START_FORM)
                     else None)
             train_ppo(nxt / "fml", setup.histories, ppo, nxt / "ppo", seed=cfg.seed + r + 1,
-                      mpc_cfg=setup.mpc, init_policy=init)
+                      mpc_cfg=setup.mpc, init_policy=init, sweep_window=setup.sweep_window)
         dirs.append((nxt / "fml", nxt / "ppo"))
     scores = score_policies(dirs[-1][0], [p for _, p in dirs], setup.histories)
     cfd = [ppo_cfd_pct(rows, k) for k in range(len(dirs))]

@@ -6,7 +6,13 @@ from jaxfml.cfd import ConfigError
 from jaxfml.control import baselines
 from jaxfml.control.controllers import make_set
 from jaxfml.control.env import EnvState, make_surrogate_env
-from jaxfml.control.evaluate import episode_starts, make_episode, run_episodes, zero_cd
+from jaxfml.control.evaluate import (
+    episode_starts,
+    make_episode,
+    pick_baselines,
+    run_episodes,
+    zero_cd,
+)
 
 
 def _state(cl_prev, cl, u_prev):
@@ -57,6 +63,22 @@ def test_sweep_picks_the_setting_with_the_largest_predicted_reduction(surrogate)
         assert 100 * (1 - cd.mean() / zero) == pytest.approx(r["best_pct"], abs=1e-3)
     # PD includes every P setting (k_d = 0), so its best is at least P's.
     assert res["lift_pd"]["best_pct"] >= res["lift_p"]["best_pct"] - 1e-6
+
+
+def test_pick_baselines_scores_the_closing_window_of_a_long_episode(surrogate):
+    model, p = surrogate
+    env = make_surrogate_env(model)
+    states = episode_starts(p.histories, model.config.n_m)
+    res = pick_baselines(env, p, states, length=60, last=20)
+    zero = run_episodes(env, p, states, *baselines.zero_controller(), None, 60)[0][:, -20:]
+    assert zero_cd(env, p, states, 60, 20) == pytest.approx(zero.mean(), rel=1e-6)
+    for fam in ("constant", "lift_pd"):
+        ctrl, plan0 = baselines.make(fam)
+        best = jnp.asarray(res[fam]["best"], jnp.float32)
+        cd = run_episodes(env, p, states, ctrl, plan0, best, 60)[0]
+        # The pick is scored over its last 20 steps only, against zero control's same steps.
+        assert 100 * (1 - cd[:, -20:].mean() / zero.mean()) == pytest.approx(
+            res[fam]["best_pct"], abs=1e-3)
 
 
 def test_make_set_refuses_unknown_or_incomplete_controllers():

@@ -40,6 +40,20 @@ def test_plan_is_deterministic_and_in_range(tiny_cfg):
     assert len({tuple(r) for r in others}) == 4  # every trajectory has its own controls
 
 
+def test_tilted_re_density(tiny_cfg):
+    tilted = dataclasses.replace(tiny_cfg, re_tilt=2.0)
+    # Density 1 + 2 x on x = (Re - 100) / 50: F(1/2) = (1/2 + 1/4) / 2 = 3/8, so the
+    # draw u = 3/8 is the middle of the range; the ends map to the ends.
+    assert tilted.draw_re(0.375) == pytest.approx(125.0)
+    assert tilted.draw_re(0.0) == 100.0 and tilted.draw_re(1.0) == pytest.approx(150.0)
+    assert tiny_cfg.draw_re(0.375) == pytest.approx(118.75)
+    upper = np.mean([plan(tilted, j)[0] > 125.0 for j in range(400)])
+    assert upper == pytest.approx(5 / 8, abs=0.07)  # 1 - F(1/2), against 1/2 untilted
+    # The untilted draw and key are those of data sets made before the field existed.
+    assert "re_tilt" not in tiny_cfg.to_dict() and tilted.key() != tiny_cfg.key()
+    assert type(tiny_cfg).from_dict(tilted.to_dict()) == tilted
+
+
 def test_generated_layout(tiny_cfg, tiny_data):
     ds = load_dataset(tiny_data[0], expect=tiny_cfg)
     assert ds.V.shape == (4, tiny_cfg.n_step + 1, 2) and ds.u.shape == (4, tiny_cfg.n_step)
@@ -152,7 +166,7 @@ def test_raising_n_sim_extends_the_data_set(tiny_cfg, tiny_data, tmp_path, monke
 @pytest.mark.parametrize("field, value", [
     ("n_sim", 2.5), ("chunk", 2.5), ("n_sim", True), ("seed", -1), ("phase_window", float("nan")),
     ("phase_window", -1.0), ("spin_up_t_min", -5.0), ("spin_up_t_max", float("inf")),
-    ("re_quantum", -0.01), ("t_sim", float("nan")),
+    ("re_quantum", -0.01), ("t_sim", float("nan")), ("re_tilt", -0.5),
 ])
 def test_data_config_refuses_unusable_values(tiny_cfg, field, value):
     with pytest.raises(ConfigError, match=field):

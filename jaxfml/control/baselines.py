@@ -86,29 +86,33 @@ def grid(name: str) -> np.ndarray:
     return np.stack([kp.ravel(), kd.ravel()], -1).astype(np.float32)
 
 
-def sweep(episode_for: Callable, env_params, states, zero_cd: float) -> dict:
+def sweep(episode_for: Callable, env_params, states, zero_cd: float,
+          last: int | None = None) -> dict:
     """Scores every baseline setting on the surrogate and picks the best of each family.
 
     Args:
       episode_for: ``episode_for(controller) -> episode(env_params, state0, ctrl_params,
         plan0) -> (cd, cl, u)`` (:func:`jaxfml.control.evaluate.make_episode` bound to an
-        environment).
+        environment and an episode length).
       env_params: the surrogate's parameters.
       states: a batch of episode starts (leading axis).
-      zero_cd: mean C_D of the uncontrolled episodes from the same starts.
+      zero_cd: mean C_D of the uncontrolled episodes from the same starts, over the same
+        scored steps.
+      last: score the mean C_D of the last ``last`` steps of each episode (default: all).
 
     Returns:
       {family: {...}} for each of :data:`FAMILIES`, each with the grid of settings
       (``settings``), their predicted drag reduction in percent (``reduction_pct``) and the
       best one (``best``: c, or [k_p, k_d]; ``best_pct``).
     """
+    scored = slice(-last, None) if last else slice(None)
     out = {}
     for name in FAMILIES:
         ctrl, plan0 = make(name)
         settings = grid(name)
         ep = jax.vmap(episode_for(ctrl), in_axes=(None, 0, None, None))
-        over_grid = jax.jit(jax.vmap(lambda cp, ep=ep, plan0=plan0: ep(env_params, states, cp,
-                                                                        plan0)[0].mean()))
+        over_grid = jax.jit(jax.vmap(lambda cp, ep=ep, plan0=plan0: ep(
+            env_params, states, cp, plan0)[0][..., scored].mean()))
         cd = np.asarray(over_grid(jnp.asarray(settings)))
         red = 100.0 * (1.0 - cd / zero_cd)
         i = int(np.nanargmax(np.where(np.isfinite(red), red, -np.inf)))

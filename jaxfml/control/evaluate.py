@@ -23,6 +23,12 @@ LEARNED = ("ppo", "ppo_residual", "mpc", "gain_mpc")
 """Controllers made from the surrogate, each measured by its margin over the best baseline."""
 STARTS = 4
 """Episode starts of a surrogate score (spread evenly over the developed histories)."""
+SWEEP_LENGTH, SWEEP_LAST = 2000, 1000
+"""Episode of the baseline sweep and the steps it scores: the T = 200 of a closed-loop CFD
+run scored over its last 100, as the CFD evaluation is. A 200-step episode scored whole
+ranks laws by their transient: it ranked a PD law that falls into a saturated limit cycle
+on the CFD (10% reduction, 26% predicted over T = 200) above one that holds 28%
+(docs/design.md, section 11)."""
 
 
 def make_episode(env: Env, controller: Callable, length: int = EPISODE) -> Callable:
@@ -63,22 +69,28 @@ def batched_episode(env: Env, controller: Callable, length: int = EPISODE) -> Ca
 
 
 def run_episodes(env: Env, env_params, states: EnvState, controller: Callable, plan0,
-                 ctrl_params) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(cd, cl, u), each [starts, 200], of one controller from every start."""
-    ep = batched_episode(env, controller)
+                 ctrl_params, length: int = EPISODE) -> tuple[np.ndarray, np.ndarray,
+                                                           np.ndarray]:
+    """(cd, cl, u), each [starts, length], of one controller from every start."""
+    ep = batched_episode(env, controller, length)
     return tuple(np.asarray(x) for x in ep(env_params, states, ctrl_params, plan0))
 
 
-def zero_cd(env: Env, env_params, states: EnvState) -> float:
-    """Mean predicted C_D under zero control from ``states`` (the reference of a score)."""
+def zero_cd(env: Env, env_params, states: EnvState, length: int = EPISODE,
+            last: int | None = None) -> float:
+    """Mean predicted C_D under zero control from ``states`` over the ``last`` steps of
+    episodes of ``length`` (default: all of a 200-step episode), the reference of a score."""
     zero, plan0 = zero_controller()
-    return float(run_episodes(env, env_params, states, zero, plan0, None)[0].mean())
+    cd = run_episodes(env, env_params, states, zero, plan0, None, length)[0]
+    return float(cd[:, -(last or length):].mean())
 
 
-def pick_baselines(env: Env, env_params, states: EnvState) -> dict:
-    """The baseline sweep (:func:`jaxfml.control.baselines.sweep`) from ``states``."""
-    return baselines.sweep(lambda c: make_episode(env, c), env_params, states,
-                           zero_cd(env, env_params, states))
+def pick_baselines(env: Env, env_params, states: EnvState, length: int = SWEEP_LENGTH,
+                   last: int | None = SWEEP_LAST) -> dict:
+    """The baseline sweep (:func:`jaxfml.control.baselines.sweep`) from ``states``, each
+    setting scored by the mean C_D over the ``last`` steps of an episode of ``length``."""
+    return baselines.sweep(lambda c: make_episode(env, c, length), env_params, states,
+                           zero_cd(env, env_params, states, length, last), last)
 
 
 def make_comparison(env: Env, controllers: dict, length: int = EPISODE,

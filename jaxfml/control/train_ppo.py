@@ -18,6 +18,8 @@ from jaxfml.control.controllers import make_set, ppo_controller
 from jaxfml.control.cost import W_LIFT, WINDOW
 from jaxfml.control.env import EPISODE, SurrogateParams, make_surrogate_env, with_memory
 from jaxfml.control.evaluate import (
+    SWEEP_LAST,
+    SWEEP_LENGTH,
     episode_starts,
     make_episode,
     margins,
@@ -44,7 +46,8 @@ def reward_map(histories: np.ndarray) -> tuple[float, float]:
 
 
 def train_ppo(fml_dir, histories: np.ndarray, cfg: PPOConfig, out_dir, seed: int = 0,
-              mpc_cfg: MPCConfig | None = mpc_lib.DEFAULT, init_policy=None) -> dict:
+              mpc_cfg: MPCConfig | None = mpc_lib.DEFAULT, init_policy=None,
+              sweep_window: tuple[int, int | None] = (SWEEP_LENGTH, SWEEP_LAST)) -> dict:
     """Trains ``cfg.seeds`` policies at once (vmapped) on the surrogate in ``fml_dir``, keeps
     the one with the best surrogate score (the mean C_D of episodes of ``cfg.episode_steps``
     from the episode starts) and writes ``out_dir``.
@@ -55,6 +58,9 @@ def train_ppo(fml_dir, histories: np.ndarray, cfg: PPOConfig, out_dir, seed: int
     the comparison with zero control, the classical baselines (settings picked by their
     sweep on the same surrogate) and MPC, and a ``summary`` with ``baseline_best_pct``,
     ``ppo_pct``, ``mpc_pct`` and the margins.
+
+    ``sweep_window`` (steps, scored last steps) is the episode of the baseline sweep
+    (:func:`jaxfml.control.evaluate.pick_baselines`).
 
     ``init_policy`` (a policy folder) warm-starts every seed from that policy; its
     networks and observation scaling must be those this model gives (the closed-loop
@@ -79,7 +85,7 @@ def train_ppo(fml_dir, histories: np.ndarray, cfg: PPOConfig, out_dir, seed: int
     shift, scale = observation_scaling(norm, memory)
     env_params = SurrogateParams(params, norm, jnp.asarray(histories))
     states = episode_starts(histories, n_m)
-    sweep = pick_baselines(env, env_params, states)
+    sweep = pick_baselines(env, env_params, states, *sweep_window)
     params0, init_info = None, {}
     if init_policy is not None:
         params0, init_info, cfg = _warm_start(init_policy, cfg, memory, shift, scale)
@@ -126,8 +132,8 @@ def train_ppo(fml_dir, histories: np.ndarray, cfg: PPOConfig, out_dir, seed: int
     ctrls = make_set(names, model=model, fml=(params, norm), mpc_cfg=mpc_cfg,
                      policy=(policy, best_params, memory), baseline_settings=settings)
     comp = surrogate_comparison(env, env_params, states, ctrls)
-    summary = {**margins(comp), "baseline_settings": settings, "ppo_seed_pct": seed_pct,
-               "wall_s": wall}
+    summary = {**margins(comp), "baseline_settings": settings,
+               "sweep_window": list(sweep_window), "ppo_seed_pct": seed_pct, "wall_s": wall}
     atomic_write_json(out / "surrogate_eval.json", {"summary": summary, "runs": comp,
                                                     "sweep": sweep})
     _plot_comparison(comp, out / "surrogate_eval.png")

@@ -20,8 +20,11 @@ class DataConfig:
 
     Attributes:
       cfd: solver config.
-      re_range: (lo, hi); lo == hi is a fixed Re (FML-1), else Re ~ U(lo, hi) per
+      re_range: (lo, hi); lo == hi is a fixed Re (FML-1), else Re in [lo, hi] drawn per
         trajectory (FML-2), each from its own developed state.
+      re_tilt: the density of the drawn Re rises linearly from 1 at lo to 1 + re_tilt at
+        hi (0: Re ~ U(lo, hi), the paper's), so the faster, less regular shedding at the
+        top of the range gets more trajectories.
       n_sim: number of trajectories.
       t_sim: controlled duration of each trajectory (N_step = t_sim / 0.1).
       seed: root seed; trajectory j uses fold_in(seed, j), so any chunking gives the
@@ -40,6 +43,7 @@ class DataConfig:
 
     cfd: CylinderConfig
     re_range: tuple[float, float] = (300.0, 300.0)
+    re_tilt: float = 0.0
     n_sim: int = 16
     t_sim: float = 40.0
     seed: int = 0
@@ -61,7 +65,8 @@ class DataConfig:
                 raise ConfigError(f"{name} must be an integer, got {v!r}")
         if self.n_sim < 1 or self.chunk < 1 or self.seed < 0:
             raise ConfigError("n_sim and chunk must be >= 1, seed >= 0")
-        for name in ("t_sim", "phase_window", "re_quantum", "spin_up_t_min", "spin_up_t_max"):
+        for name in ("t_sim", "phase_window", "re_quantum", "spin_up_t_min", "spin_up_t_max",
+                     "re_tilt"):
             if not math.isfinite(getattr(self, name)) or getattr(self, name) < 0:
                 raise ConfigError(f"{name} must be finite and >= 0, got {getattr(self, name)}")
         if self.t_sim < 1.0 or abs(round(self.t_sim / QOI_DT) * QOI_DT - self.t_sim) > 1e-9:
@@ -73,6 +78,14 @@ class DataConfig:
         if self.spin_up_t_min > self.spin_up_t_max:
             raise ConfigError(f"spin_up_t_min {self.spin_up_t_min} > spin_up_t_max "
                               f"{self.spin_up_t_max}")
+
+    def draw_re(self, u: float) -> float:
+        """The Re of a uniform draw ``u`` in [0, 1] (inverse of the tilted CDF:
+        F(x) = (x + a x^2 / 2) / (1 + a / 2) on x = (Re - lo) / (hi - lo), a = re_tilt)."""
+        lo, hi = self.re_range
+        a = self.re_tilt
+        x = u if a == 0 else (math.sqrt(1.0 + 2.0 * a * u * (1.0 + 0.5 * a)) - 1.0) / a
+        return lo + (hi - lo) * x
 
     @property
     def n_step(self) -> int:
@@ -87,10 +100,12 @@ class DataConfig:
         return -(-self.n_sim // self.chunk)
 
     def to_dict(self) -> dict:
-        """Every field; the excitation only when it is not the paper's, so that data sets
-        made before mixtures existed keep their keys."""
+        """Every field; the excitation only when it is not the paper's and ``re_tilt`` only
+        when it is not 0, so that data sets made before either existed keep their keys."""
         d = dataclasses.asdict(self)
         d["cfd"] = self.cfd.to_dict()
+        if self.re_tilt == 0:
+            del d["re_tilt"]
         if self.excitation == PAPER:
             del d["excitation"]
         else:

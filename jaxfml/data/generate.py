@@ -52,6 +52,15 @@ SEGMENT = 100
 """Intervals per jitted call (health is checked between calls)."""
 
 
+def _draw_re(cfg: DataConfig, key) -> float:
+    """Trajectory Re from ``key``: U(lo, hi) drawn as it always was when ``re_tilt`` is 0
+    (data sets keep their trajectories), else the tilted density's inverse CDF."""
+    lo, hi = cfg.re_range
+    if cfg.re_tilt == 0:
+        return float(jax.random.uniform(key, (), minval=lo, maxval=hi))
+    return cfg.draw_re(float(jax.random.uniform(key, ())))
+
+
 def plan(cfg: DataConfig, j: int):
     """Re, phase offset and control signal of trajectory ``j``.
 
@@ -62,7 +71,7 @@ def plan(cfg: DataConfig, j: int):
     key = jax.random.fold_in(jax.random.PRNGKey(cfg.seed), j)
     re_key, phase_key, control_key = jax.random.split(key, 3)
     lo, hi = cfg.re_range
-    re = float(jax.random.uniform(re_key, (), minval=lo, maxval=hi)) if hi > lo else lo
+    re = _draw_re(cfg, re_key) if hi > lo else lo
     if cfg.re_quantum > 0 and hi > lo:
         re = float(np.clip(np.round(re / cfg.re_quantum) * cfg.re_quantum, lo, hi))
     k = int(jax.random.randint(phase_key, (), 0, cfg.n_phase + 1))
