@@ -777,7 +777,8 @@ def _mpc_study(args) -> None:
               {n: VARIANTS[n] for n in names},
               t_end=(presets.closed_loop_t_end(args.preset) if args.t_end is None
                      else args.t_end), cache_dir=args.cache,
-              spin_up=presets.spin_up_kwargs(args.preset), cfd_runs=not args.surrogate_only)
+              spin_up=presets.spin_up_kwargs(args.preset), cfd_runs=not args.surrogate_only,
+              sweep_window=presets.sweep_window(args.preset, args.model))
     print((out / "study.md").read_text())
 
 
@@ -830,6 +831,7 @@ def _reproduce(args) -> None:
         "ppo": {m: presets.ppo_config(args.preset, m).to_dict() for m in presets.MODELS},
         "refine": presets.refine_config(args.preset).to_dict(),
         "mpc": presets.mpc_config(args.preset).to_dict(),
+        "sweep_window": {m: list(presets.sweep_window(args.preset, m)) for m in presets.MODELS},
         "type1_re": presets.type1_reynolds(args.preset),
         "type2_re": list(presets.type2_reynolds(args.preset)),
         "t_end": presets.closed_loop_t_end(args.preset)})
@@ -847,7 +849,8 @@ def _reproduce(args) -> None:
                                              str(root / "validate_fml")])
     for m, kind in (("fml1", "type1"), ("fml2", "type2")):
         fml, ppo = str(root / "fml" / m), root / "ppo" / m
-        if not policy_matches(ppo, fml, presets.ppo_config(args.preset, m)):
+        if not policy_matches(ppo, fml, presets.ppo_config(args.preset, m),
+                              sweep_window=presets.sweep_window(args.preset, m)):
             timing.run(f"train-ppo {m}", ["train-ppo", *common, "--model", m, "--fml-dir", fml,
                                           "--out", str(ppo)])
         refined = root / "refine" / m

@@ -22,7 +22,13 @@ from jaxfml.closed_loop import run_comparison, score_window
 from jaxfml.control import baselines
 from jaxfml.control.controllers import make_set, mpc_controller
 from jaxfml.control.env import SurrogateParams, make_surrogate_env
-from jaxfml.control.evaluate import episode_starts, pick_baselines, surrogate_comparison
+from jaxfml.control.evaluate import (
+    SWEEP_LAST,
+    SWEEP_LENGTH,
+    episode_starts,
+    pick_baselines,
+    surrogate_comparison,
+)
 from jaxfml.control.mpc import PAPER, MPCConfig
 from jaxfml.io import atomic_write_json, atomic_write_text, digest
 
@@ -74,7 +80,8 @@ def _settings(kw: dict) -> str:
 
 def mpc_study(model, fml_params, norm, histories, cfd, re: float, out, variants=None,
               t_end: float = 200.0, cache_dir="runs/cache", spin_up=None, cfd_runs=True,
-              progress: bool = True) -> list[dict]:
+              progress: bool = True,
+              sweep_window: tuple[int, int | None] = (SWEEP_LENGTH, SWEEP_LAST)) -> list[dict]:
     """Scores MPC ``variants`` ({name: MPCConfig keywords}) and the classical baselines.
 
     Args:
@@ -85,6 +92,7 @@ def mpc_study(model, fml_params, norm, histories, cfd, re: float, out, variants=
         named by a hash of the variants, the baseline settings and the model's content, so
         another set of variants or another model never reuses them).
       cfd_runs: False scores the surrogate only.
+      sweep_window: (episode steps, scored last steps) of the baseline sweep.
 
     Returns:
       One row per run (baselines first), as in ``study.json``.
@@ -95,7 +103,7 @@ def mpc_study(model, fml_params, norm, histories, cfd, re: float, out, variants=
     env = make_surrogate_env(model)
     h = jnp.asarray(histories)
     env_params, states = SurrogateParams(fml_params, norm, h), episode_starts(h, n_m)
-    sweep = pick_baselines(env, env_params, states)
+    sweep = pick_baselines(env, env_params, states, *sweep_window)
     settings = {f: sweep[f]["best"] for f in baselines.FAMILIES}
     ctrls = make_set(baselines.FAMILIES, baseline_settings=settings)
     for name, kw in variants.items():
@@ -135,7 +143,7 @@ def mpc_study(model, fml_params, norm, histories, cfd, re: float, out, variants=
             "controller_p99_ms": c.get("controller_p99_ms")})
     atomic_write_json(out / "study.json", {"re": float(re), "cfd": cfd.to_dict(),
                                            "t_end": float(t_end), "sweep": sweep,
-                                           "rows": rows})
+                                           "sweep_window": list(sweep_window), "rows": rows})
     atomic_write_text(out / "study.md", _table(rows, re, cfd.cells_per_d, t_end))
     return rows
 

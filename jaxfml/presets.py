@@ -285,9 +285,10 @@ def ppo_config(preset: str, model: str = "fml1"):
 
 
 def sweep_window(preset: str, model: str) -> tuple[int, int | None]:
-    """(episode steps, scored last steps) of the baseline sweep on ``model``. FML-1: the
-    CFD's own score, T = 200 scored over its last 100 (``evaluate.SWEEP_LENGTH``,
-    ``SWEEP_LAST``). FML-2 keeps the 200-step episode scored whole: its rollouts lose the
+    """(episode steps, scored last steps) of the baseline sweep on ``model``. FML-1 of
+    ``quick`` and ``paper``: the CFD's own score, T = 200 scored over its last 100
+    (``evaluate.SWEEP_LENGTH``, ``SWEEP_LAST``). ``tiny`` (closed-loop runs of T = 0.5) and
+    FML-2 keep the 200-step episode scored whole. FML-2's rollouts lose the
     hidden Re over T = 200, and the law it ranks first over that window, k_p = -0.5,
     k_d = -0.625, raises the drag on the CFD at Re 300 and 500 (by 3.0% and 16.5%) where the
     one its 200-step episodes pick lowers it by 28.5% and 34.1% (docs/design.md,
@@ -296,7 +297,8 @@ def sweep_window(preset: str, model: str) -> tuple[int, int | None]:
     from jaxfml.control.evaluate import SWEEP_LAST, SWEEP_LENGTH
 
     _check(preset, model)
-    return (SWEEP_LENGTH, SWEEP_LAST) if model == "fml1" else (EPISODE, None)
+    long = model == "fml1" and preset != "tiny"
+    return (SWEEP_LENGTH, SWEEP_LAST) if long else (EPISODE, None)
 
 
 def mpc_config(preset: str):

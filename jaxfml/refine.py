@@ -492,7 +492,7 @@ def refine(base: Dataset, fml_dir, ppo_dir, cfg: RefineConfig, setup: Setup, out
         fit(_aggregate(base, collected), model.config, train, nxt / "fml", progress=progress,
             init=(params, norm))
         ppo = dataclasses.replace(setup.ppo, episodes=cfg.ppo_episodes, seeds=cfg.ppo_seeds)
-        if not policy_matches(nxt / "ppo", nxt / "fml", ppo):
+        if not policy_matches(nxt / "ppo", nxt / "fml", ppo, sweep_window=setup.sweep_window):
             # A policy of another form (plain or residual, another state) cannot seed this one.
             init = (p_dir if policy_matches(p_dir, f_dir, setup.ppo, WARM_START_FORM)
                     else None)

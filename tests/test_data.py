@@ -52,6 +52,8 @@ def test_tilted_re_density(tiny_cfg):
     # The untilted draw and key are those of data sets made before the field existed.
     assert "re_tilt" not in tiny_cfg.to_dict() and tilted.key() != tiny_cfg.key()
     assert type(tiny_cfg).from_dict(tilted.to_dict()) == tilted
+    with pytest.raises(ConfigError, match="re_tilt"):
+        dataclasses.replace(presets.data_config("tiny", "fml1"), re_tilt=1.0)
 
 
 def test_generated_layout(tiny_cfg, tiny_data):

@@ -334,6 +334,9 @@ def test_refine_keeps_ppo_runs_with_the_policy_that_made_them(tiny_run, tmp_path
     assert not policy_matches(ppo, fml, dataclasses.replace(asked, lr=1e-4))
     assert policy_matches(ppo, fml, dataclasses.replace(asked, lr=1e-4), WARM_START_FORM)
     assert not policy_matches(ppo, tiny_run / "fml" / "fml2", asked)
+    # ... and for the baseline sweep window its settings were picked over.
+    assert policy_matches(ppo, fml, asked, sweep_window=presets.sweep_window("tiny", "fml1"))
+    assert not policy_matches(ppo, fml, asked, sweep_window=(2000, 1000))
     other = tmp_path / "ppo_other"
     main(["train-ppo", "--preset", "tiny", "--model", "fml1", "--fml-dir", str(fml),
           "--seed", "1", "--out", str(other), "--cache", str(tiny_run / "cache")])

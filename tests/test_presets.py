@@ -75,3 +75,15 @@ def test_quick_policies_observe_the_papers_state_of_a_longer_history():
         assert memory == paper.n_m < kept
         assert presets.fml_config("paper", model) == paper
         assert presets.ppo_config("paper", model).memory is None
+
+
+def test_sweep_window_scores_fml1_like_the_cfd_and_keeps_fml2_at_200_steps():
+    from jaxfml.cfd.config import QOI_DT
+
+    length, last = presets.sweep_window("quick", "fml1")
+    t_end = presets.closed_loop_t_end("quick")
+    assert length * QOI_DT == pytest.approx(t_end) and last * QOI_DT == pytest.approx(t_end / 2)
+    assert presets.sweep_window("paper", "fml1") == (length, last)
+    for preset in presets.PRESETS:
+        assert presets.sweep_window(preset, "fml2") == (200, None)
+    assert presets.sweep_window("tiny", "fml1") == (200, None)

@@ -3,7 +3,8 @@
 Every controller is scored the same way: ``starts`` episodes of 200 steps (T_RL = 20,
 the horizon over which FML-1 is validated) from developed uncontrolled histories, applied
 as it answers (``step_control``), scored by the mean predicted C_D over the episodes and
-its reduction against zero control from the same starts.
+its reduction against zero control from the same starts. The baseline sweep on FML-1 runs
+longer episodes scored over their closing steps (:data:`SWEEP_LENGTH`).
 """
 
 from __future__ import annotations
@@ -88,9 +89,21 @@ def zero_cd(env: Env, env_params, states: EnvState, length: int = EPISODE,
 def pick_baselines(env: Env, env_params, states: EnvState, length: int = SWEEP_LENGTH,
                    last: int | None = SWEEP_LAST) -> dict:
     """The baseline sweep (:func:`jaxfml.control.baselines.sweep`) from ``states``, each
-    setting scored by the mean C_D over the ``last`` steps of an episode of ``length``."""
-    return baselines.sweep(lambda c: make_episode(env, c, length), env_params, states,
-                           zero_cd(env, env_params, states, length, last), last)
+    setting scored by the mean C_D over the ``last`` steps of an episode of ``length``
+    (default: FML-1's window; ``jaxfml.presets.sweep_window`` gives each model's).
+
+    Raises:
+      ConfigError: ``last`` outside 1..``length``; the surrogate's uncontrolled episodes
+        are not finite (no setting can be scored against them).
+    """
+    if last is not None and not 1 <= last <= length:
+        raise ConfigError(f"sweep window of {last} steps outside an episode of {length}")
+    zero = zero_cd(env, env_params, states, length, last)
+    if not np.isfinite(zero):
+        raise ConfigError(f"the surrogate's uncontrolled episodes of {length} steps are not "
+                          f"finite (mean C_D {zero}); no baseline can be scored against them")
+    return baselines.sweep(lambda c: make_episode(env, c, length), env_params, states, zero,
+                           last)
 
 
 def make_comparison(env: Env, controllers: dict, length: int = EPISODE,

@@ -98,7 +98,7 @@ def train_ppo(fml_dir, histories: np.ndarray, cfg: PPOConfig, out_dir, seed: int
         jax.jit(jax.vmap(train, in_axes=(0, None, None)))(keys, env_params, params0))
     wall = time.perf_counter() - t0
     policy = make_policy(net, shift, scale, cfg)
-    zero = zero_cd(env, env_params, states)
+    zero = zero_cd(env, env_params, states, cfg.episode_steps)
     ctrl, plan0 = ppo_controller(policy, memory)
     # Each seed is scored by episodes of the length it was trained on, from the same starts.
     episode = make_episode(env, ctrl, cfg.episode_steps)
@@ -116,7 +116,8 @@ def train_ppo(fml_dir, histories: np.ndarray, cfg: PPOConfig, out_dir, seed: int
             "fml_dir": str(fml_dir), "fml_digest": digest(params, norm, model.config.to_dict()),
             "seed": seed, "kept_seed": best,
             "seed_reduction_pct": seed_pct, "wall_s_including_compile": wall,
-            "samples": cfg.episodes * EPISODE, **init_info}
+            "samples": cfg.episodes * EPISODE, "sweep_window": list(sweep_window),
+            **init_info}
     atomic_write_json(out / "policy.json", info)
     atomic_save_npz(out / "histories.npz", histories=np.asarray(histories, np.float32))
     curves = np.asarray(result.returns)
@@ -146,12 +147,15 @@ WARM_START_FORM = ("hidden", "log_std_init", "residual", "memory")
 
 
 def policy_matches(policy_dir, fml_dir, cfg: PPOConfig | None = None,
-                   fields: tuple[str, ...] | None = None) -> bool:
+                   fields: tuple[str, ...] | None = None,
+                   sweep_window: tuple[int, int | None] | None = None) -> bool:
     """A finished policy in ``policy_dir`` (its surrogate evaluation written) trained on
     the model now in ``fml_dir`` with the settings ``cfg`` asks for (default: the default
     PPOConfig): every field in ``fields`` (default: all) equal, except those
     :func:`train_ppo` resolves itself (``j_ref``, ``j_scale``, ``base_gains``) where
-    ``cfg`` leaves them to it."""
+    ``cfg`` leaves them to it; and, given a ``sweep_window``, its baseline sweep (whose
+    settings the refinement and the closed loop take) made over that window (a folder
+    from before the window was recorded swept 200 steps scored whole)."""
     policy_dir, cfg = Path(policy_dir), cfg or PPOConfig()
     try:
         info = json.loads((policy_dir / "policy.json").read_text())
@@ -165,6 +169,9 @@ def policy_matches(policy_dir, fml_dir, cfg: PPOConfig | None = None,
         resolved |= {"j_ref", "j_scale"}
     names = fields or [f.name for f in dataclasses.fields(PPOConfig)]
     if any(getattr(old, n) != getattr(cfg, n) for n in names if n not in resolved):
+        return False
+    if sweep_window is not None and info.get("sweep_window", [EPISODE, None]) != list(
+            sweep_window):
         return False
     model, params, norm, _ = load_fml(fml_dir)
     return info.get("fml_digest") == digest(params, norm, model.config.to_dict())

@@ -75,6 +75,9 @@ class DataConfig:
                 and all(isinstance(e, Excitation) for e in self.excitation)):
             raise ConfigError("excitation must be a non-empty tuple of Excitation, got "
                               f"{self.excitation!r}")
+        if self.re_tilt > 0 and lo == hi:
+            raise ConfigError(f"re_tilt {self.re_tilt} needs a range of Re, got re_range "
+                              f"{self.re_range}")
         if self.spin_up_t_min > self.spin_up_t_max:
             raise ConfigError(f"spin_up_t_min {self.spin_up_t_min} > spin_up_t_max "
                               f"{self.spin_up_t_max}")

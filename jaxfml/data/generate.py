@@ -1,6 +1,6 @@
 """Training-data generation (paper section 3.2), resumable chunk by chunk.
 
-For trajectory j: Re_j (fixed or ~ U(lo, hi)), a phase offset k_j ~ U{0..n_phase} and
+For trajectory j: Re_j (fixed, ~ U(lo, hi), or tilted by ``re_tilt``), a phase offset k_j ~ U{0..n_phase} and
 its control signal (a family of the config's excitation mixture,
 :mod:`jaxfml.data.excitation`; the paper's u_j ~ U[-1, 1]^N by default) are drawn from
 jax.random keys derived from fold_in(seed, j). The flow starts from the developed
