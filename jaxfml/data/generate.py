@@ -1,7 +1,7 @@
 """Training-data generation (paper section 3.2), resumable chunk by chunk.
 
-For trajectory j: Re_j (fixed, ~ U(lo, hi), or tilted by ``re_tilt``), a phase offset k_j ~ U{0..n_phase} and
-its control signal (a family of the config's excitation mixture,
+For trajectory j: Re_j (fixed, ~ U(lo, hi), or tilted by ``re_tilt``), a phase offset
+k_j ~ U{0..n_phase} and its control signal (a family of the config's excitation mixture,
 :mod:`jaxfml.data.excitation`; the paper's u_j ~ U[-1, 1]^N by default) are drawn from
 jax.random keys derived from fold_in(seed, j). The flow starts from the developed
 uncontrolled state at Re_j, runs k_j uncontrolled intervals, then N controlled ones; we
