@@ -197,12 +197,24 @@ def _controller_settings(setup: Setup) -> list:
     return [setup.mpc.to_dict(), setup.ppo.residual]
 
 
+def _swept(name: str, ctrl_params, setup: Setup) -> list:
+    """The baseline setting a controller's runs depend on, as a key: a classical law's own
+    (c or [k_p, k_d]), the PD law a residual MPC corrects; none for the others."""
+    if name in baselines.FAMILIES:
+        return [np.asarray(ctrl_params, np.float64).tolist()]
+    if name == "mpc" and setup.mpc.residual:
+        return [np.asarray(ctrl_params[-1], np.float64).tolist()]
+    return []
+
+
 def _source(cfg: RefineConfig, r: int, name: str, fml_digest: str, eval_re, re_pool,
-            setup: Setup) -> str:
+            setup: Setup, swept: list) -> str:
     """Content key of one controller's runs in round ``r``: the settings, the model, the
-    Re they were drawn at and the controllers' own settings."""
+    Re they were drawn at, the controllers' own settings and ``swept`` (:func:`_swept`:
+    the setting the round's baseline sweep gave it)."""
     pool = np.unique(np.asarray(re_pool, np.float64)).tolist()
     own = [gain_mpc.DEFAULT.to_dict()] if name == "gain_mpc" else []
+    own += swept
     blob = json.dumps([FORMAT, cfg.key(), r, name, fml_digest, [float(x) for x in eval_re],
                        pool, *_controller_settings(setup), *own]).encode()
     return hashlib.sha256(blob).hexdigest()[:12]
@@ -322,7 +334,8 @@ def collect(cfg: RefineConfig, data_cfg, setup: Setup, r: int, model, fml_digest
     recs, todo, sources = {}, {}, {}
     for c, name in enumerate(ctrls):
         path = out / f"runs_{name}.npz"
-        sources[name] = _source(cfg, r, name, fml_digest, setup.eval_re, re_pool, setup)
+        sources[name] = _source(cfg, r, name, fml_digest, setup.eval_re, re_pool, setup,
+                                _swept(name, ctrls[name][2], setup))
         if path.exists():
             rec = read_runs(path, data_cfg)
             if str(rec["source"]) != sources[name]:

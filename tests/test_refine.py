@@ -5,7 +5,7 @@ import pytest
 
 from jaxfml import presets
 from jaxfml.errors import ConfigError
-from jaxfml.refine import RefineConfig, Setup, _members
+from jaxfml.refine import RefineConfig, Setup, _members, _source, _swept
 
 
 @pytest.mark.parametrize("field, value", [("controllers", ("ppo", "pid")), ("controllers", ()),
@@ -52,3 +52,22 @@ def test_policy_choice_uses_the_rounds_cfd_runs_where_there_are_any():
     assert choose_policy(scores, cfd) == (0, "cfd")
     assert choose_policy(scores, [{}, {}, {}, {}]) == (3, "surrogate")
     assert choose_policy(scores, [cfd[0], {}, cfd[2], cfd[3]]) == (3, "surrogate")
+
+
+def test_runs_are_keyed_by_the_setting_the_sweep_gave_them():
+    """A classical law's runs, and a residual MPC's, are not reused once the round's sweep
+    picks another setting for the same model; PPO's and gain_mpc's keys do not take it."""
+    setup = Setup(train=None, ppo=presets.ppo_config("tiny"), mpc=presets.mpc_config("tiny"),
+                  eval_re=(300.0,), histories=np.zeros((1, 60, 2)))
+    cfg = RefineConfig()
+
+    def key(name, cp):
+        return _source(cfg, 0, name, "digest", (300.0,), [300.0], setup, _swept(name, cp, setup))
+
+    pd, other = np.float32([-0.5, -0.375]), np.float32([-0.75, -0.5])
+    assert key("lift_pd", pd) == key("lift_pd", pd.copy())
+    assert key("lift_pd", pd) != key("lift_pd", other)
+    assert key("constant", np.float32(-0.7)) != key("constant", np.float32(-0.4))
+    assert setup.mpc.residual > 0
+    assert key("mpc", (None, None, pd)) != key("mpc", (None, None, other))
+    assert key("ppo", None) == key("ppo", {"w": 1}) and _swept("gain_mpc", (1, 2), setup) == []
