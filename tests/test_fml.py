@@ -197,3 +197,18 @@ def test_closed_loop_validation_reports_every_law_and_reuses_its_runs(tmp_path, 
                                      horizons=(0.5, 1.0))
     assert again["rows"] == rep["rows"]
     assert "lift law k=1" in (tmp_path / "closed_loop_fml1.md").read_text()
+
+
+def test_reference_runs_of_a_tilted_data_set_are_those_of_the_untilted_one():
+    """The open-loop reference runs sit at one Re, so a data set's Re density does not
+    enter their config: every model of a family is checked on the same cached runs."""
+    import dataclasses
+
+    from jaxfml import presets
+    from jaxfml.fml.validate import reference_config
+
+    flat = presets.data_config("quick", "fml2")
+    tilted = dataclasses.replace(flat, re_tilt=2.0)
+    a, b = (reference_config(c, 300.0, 60, 2.0, 4, 7) for c in (flat, tilted))
+    assert a == b and a.re_range == (300.0, 300.0) and a.re_tilt == 0.0
+    assert a.n_step == 80 and a.n_sim == 4 and a.seed == 7

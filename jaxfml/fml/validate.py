@@ -90,12 +90,21 @@ def windowed_errors(model, params, norm, v: np.ndarray, u: np.ndarray, horizon: 
     return {"cd_rel_l2": float(cd_err.mean()), "cl_rms_over_amp": float(cl_err.mean()) / cl_amp}
 
 
+def reference_config(data_cfg: DataConfig, re: float, n_m: int, horizon: float,
+                     n_traj: int, seed: int) -> DataConfig:
+    """The data config of :func:`reference_runs`: ``data_cfg`` at the one Re ``re`` (its
+    Re density, ``re_tilt``, dropped: it has no range to tilt), ``n_traj`` trajectories of
+    n_M + horizon/0.1 controlled steps from ``seed``."""
+    return dataclasses.replace(data_cfg, re_range=(re, re), re_tilt=0.0, n_sim=n_traj,
+                               chunk=n_traj, t_sim=round((n_m + round(horizon / 0.1)) * 0.1, 10),
+                               seed=seed)
+
+
 def reference_runs(data_cfg: DataConfig, re: float, n_m: int, horizon: float, n_traj: int,
                    seed: int, cache_dir):
     """Fresh CFD trajectories of n_M + horizon/0.1 controlled steps at ``re`` (cached in
     ``cache_dir`` by their data config, so several models are checked on the same runs)."""
-    cfg = dataclasses.replace(data_cfg, re_range=(re, re), n_sim=n_traj, chunk=n_traj,
-                              t_sim=round((n_m + round(horizon / 0.1)) * 0.1, 10), seed=seed)
+    cfg = reference_config(data_cfg, re, n_m, horizon, n_traj, seed)
     path = Path(cache_dir) / f"openloop_{cfg.key()}.npz"
     if path.exists():
         try:
