@@ -54,15 +54,23 @@ def test_sweep_picks_the_setting_with_the_largest_predicted_reduction(surrogate)
     res = baselines.sweep(lambda c: make_episode(env, c), p, states, zero)
     assert set(res) == set(baselines.FAMILIES)
     for fam, r in res.items():
-        red = np.asarray(r["reduction_pct"])
-        assert r["best"] == r["settings"][int(np.argmax(red))]
-        assert r["best_pct"] == pytest.approx(red.max())
+        red, sat = np.asarray(r["reduction_pct"]), np.asarray(r["saturated"])
+        ok = sat <= baselines.MAX_SATURATED
+        assert r["admissible"] == ok.any()
+        best = int(np.argmax(np.where(ok, red, -np.inf))) if ok.any() else int(np.argmax(red))
+        assert r["best"] == r["settings"][best]
+        assert r["best_pct"] == pytest.approx(red[best])
         # The vmapped sweep scores a setting exactly as a single run of it does.
         ctrl, plan0 = baselines.make(fam)
         cd = run_episodes(env, p, states, ctrl, plan0, jnp.asarray(r["best"], jnp.float32))[0]
         assert 100 * (1 - cd.mean() / zero) == pytest.approx(r["best_pct"], abs=1e-3)
     # PD includes every P setting (k_d = 0), so its best is at least P's.
     assert res["lift_pd"]["best_pct"] >= res["lift_p"]["best_pct"] - 1e-6
+    # Constant blowing at |c| = 1 is saturated on every step, so it is never picked while
+    # an unsaturated level is there.
+    c = np.asarray(res["constant"]["settings"])
+    assert np.all(np.asarray(res["constant"]["saturated"])[np.abs(c) == 1.0] == 1.0)
+    assert abs(res["constant"]["best"]) < 1.0
 
 
 def test_pick_baselines_scores_the_closing_window_of_a_long_episode(surrogate):
@@ -79,6 +87,20 @@ def test_pick_baselines_scores_the_closing_window_of_a_long_episode(surrogate):
         # The pick is scored over its last 20 steps only, against zero control's same steps.
         assert 100 * (1 - cd[:, -20:].mean() / zero.mean()) == pytest.approx(
             res[fam]["best_pct"], abs=1e-3)
+
+
+def test_sweep_skips_saturating_settings_unless_nothing_else_is_left(surrogate):
+    model, p = surrogate
+    env = make_surrogate_env(model)
+    states = episode_starts(p.histories, model.config.n_m)
+    zero = zero_cd(env, p, states)
+    free = baselines.sweep(lambda c: make_episode(env, c), p, states, zero, max_saturated=1.0)
+    # With every setting admissible the pick is the plain arg-max of the prediction.
+    for r in free.values():
+        assert r["best_pct"] == pytest.approx(max(r["reduction_pct"])) and r["admissible"]
+    none = baselines.sweep(lambda c: make_episode(env, c), p, states, zero, max_saturated=-1.0)
+    assert not none["constant"]["admissible"]
+    assert none["constant"]["best_pct"] == pytest.approx(max(none["constant"]["reduction_pct"]))
 
 
 def test_make_set_refuses_unknown_or_incomplete_controllers():

@@ -10,6 +10,7 @@ import pytest
 
 from jaxfml import presets
 from jaxfml.cli import main
+from jaxfml.control import baselines
 from jaxfml.control.controllers import ppo_controller
 from jaxfml.control.env import SurrogateParams, make_surrogate_env
 from jaxfml.control.evaluate import episode_starts, make_comparison
@@ -144,8 +145,9 @@ def test_ppo_mpc_and_baselines_on_the_tiny_surrogate(tiny_run):
     # The picked settings are the sweep's best, and the table scores them identically.
     for fam in ("constant", "lift_p", "lift_pd"):
         red = np.asarray(ev["sweep"][fam]["reduction_pct"])
-        assert ev["sweep"][fam]["best_pct"] == pytest.approx(red.max())
-        assert runs[fam]["reduction_pct"] == pytest.approx(red.max(), abs=1e-3)
+        ok = np.asarray(ev["sweep"][fam]["saturated"]) <= baselines.MAX_SATURATED
+        assert ev["sweep"][fam]["best_pct"] == pytest.approx(red[ok].max())
+        assert runs[fam]["reduction_pct"] == pytest.approx(red[ok].max(), abs=1e-3)
     best = max(runs[f]["reduction_pct"] for f in ("constant", "lift_p", "lift_pd"))
     assert summary["baseline_best_pct"] == pytest.approx(best)
     assert summary["mpc_margin_pts"] == pytest.approx(runs["mpc"]["reduction_pct"] - best)

@@ -12,8 +12,9 @@ Every learned controller is compared with these, on the surrogate and on the CFD
 
 Their settings (c; [k_p, k_d]) are controller parameters, not closure constants,
 so one jitted episode is vmapped over a whole grid of them. :func:`sweep` scores the grid on
-the surrogate and picks the setting with the largest predicted drag reduction; the CFD then
-runs the picked ones (never tuned on the CFD).
+the surrogate and picks the setting with the largest predicted drag reduction among those
+that do not hold the jets saturated (:data:`MAX_SATURATED`); the CFD then runs the picked
+ones (never tuned on the CFD).
 """
 
 from __future__ import annotations
@@ -39,6 +40,17 @@ GAINS_D = tuple(np.round(np.linspace(-1.5, 1.5, 25), 3))
 """Proportional (per unit C_L, steps of 0.25) and derivative (per unit dC_L/dt, steps of
 0.125) gains of the sweep; the C_L amplitude at Re 300 is about 0.85 and its rate about 1.1
 per time unit, so |a| reaches 1 well inside both ranges."""
+
+
+SATURATED_U = 0.95
+"""|u| above which the jets count as saturated."""
+MAX_SATURATED = 0.2
+"""Largest share of saturated steps a swept setting may have in its scored window and
+still be picked. A law that holds the jets at full strength drives the loop where the
+data are thin, and there the surrogate's drag means little: the refined FML-1 of the quick
+reproduce at ``477a4e8`` predicts 30.5% for k_p = -0.75, k_d = -0.5 (96% saturated on the
+surrogate; 10% on the CFD) and 28.8% for c = -1 (2% on the CFD), against 28.7% for
+k_p = -0.5, k_d = -0.375 (unsaturated; 28% on the CFD)."""
 
 
 def zero_controller() -> tuple[Callable, jnp.ndarray]:
@@ -87,7 +99,7 @@ def grid(name: str) -> np.ndarray:
 
 
 def sweep(episode_for: Callable, env_params, states, zero_cd: float,
-          last: int | None = None) -> dict:
+          last: int | None = None, max_saturated: float = MAX_SATURATED) -> dict:
     """Scores every baseline setting on the surrogate and picks the best of each family.
 
     Args:
@@ -99,11 +111,15 @@ def sweep(episode_for: Callable, env_params, states, zero_cd: float,
       zero_cd: mean C_D of the uncontrolled episodes from the same starts, over the same
         scored steps.
       last: score the mean C_D of the last ``last`` steps of each episode (default: all).
+      max_saturated: the largest share of scored steps with |u| > :data:`SATURATED_U` a
+        picked setting may have (:data:`MAX_SATURATED`); a family with no such setting
+        falls back to its best overall.
 
     Returns:
       {family: {...}} for each of :data:`FAMILIES`, each with the grid of settings
-      (``settings``), their predicted drag reduction in percent (``reduction_pct``) and the
-      best one (``best``: c, or [k_p, k_d]; ``best_pct``).
+      (``settings``), their predicted drag reduction in percent (``reduction_pct``), their
+      share of saturated steps (``saturated``) and the best admissible one (``best``: c,
+      or [k_p, k_d]; ``best_pct``; ``admissible``: False when it is the fallback).
     """
     scored = slice(-last, None) if last else slice(None)
     out = {}
@@ -111,13 +127,20 @@ def sweep(episode_for: Callable, env_params, states, zero_cd: float,
         ctrl, plan0 = make(name)
         settings = grid(name)
         ep = jax.vmap(episode_for(ctrl), in_axes=(None, 0, None, None))
-        over_grid = jax.jit(jax.vmap(lambda cp, ep=ep, plan0=plan0: ep(
-            env_params, states, cp, plan0)[0][..., scored].mean()))
-        cd = np.asarray(over_grid(jnp.asarray(settings)))
+
+        def score(cp, ep=ep, plan0=plan0):
+            cd, _, u = ep(env_params, states, cp, plan0)
+            return cd[..., scored].mean(), jnp.mean(jnp.abs(u[..., scored]) > SATURATED_U)
+
+        cd, sat = (np.asarray(x) for x in jax.jit(jax.vmap(score))(jnp.asarray(settings)))
         red = 100.0 * (1.0 - cd / zero_cd)
-        i = int(np.nanargmax(np.where(np.isfinite(red), red, -np.inf)))
+        finite = np.where(np.isfinite(red), red, -np.inf)
+        admissible = sat <= max_saturated
+        ok = bool(admissible.any())
+        i = int(np.argmax(np.where(admissible, finite, -np.inf) if ok else finite))
         out[name] = {"settings": settings.tolist(), "reduction_pct": red.tolist(),
-                     "best": settings[i].tolist(), "best_pct": float(red[i])}
+                     "saturated": sat.tolist(), "best": settings[i].tolist(),
+                     "best_pct": float(red[i]), "admissible": ok}
     return out
 
 

@@ -138,7 +138,7 @@ def make_comparison(env: Env, controllers: dict, length: int = EPISODE,
             cd, cl, u = (x[:, scored] for x in curves)
             out[name] = {"cd_mean": float(cd.mean()), "cl_rms": float(np.sqrt((cl**2).mean())),
                          "u_abs": float(np.abs(u).mean()),
-                         "u_saturated": float(np.mean(np.abs(u) > 0.95)),
+                         "u_saturated": float(np.mean(np.abs(u) > baselines.SATURATED_U)),
                          **{k: x[0].tolist() for k, x in zip(("cd", "cl", "u"), curves,
                                                               strict=True)}}
         for row in out.values():
