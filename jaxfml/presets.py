@@ -62,9 +62,15 @@ _DATA = {
     "quick": dict(n_sim=32, t_sim=40.0, chunk=8),
     "paper": dict(n_sim=64, t_sim=100.0, chunk=16),
 }
+_DATA_FML2 = {"quick": dict(n_sim=48, re_tilt=2.0)}
+"""``quick``'s FML-2 data: half as many trajectories again, drawn with a density three times
+higher at Re 500 than at 100 (17 of 48 above Re 400 in expectation, against 8 of 32), where
+its error along controlled runs was 3-4.5% against 0.2-1.2% at Re 100-300."""
 _TRAIN = {
     "tiny": dict(steps=40, batch=64, n_b=8, steps_per_call=20, val_fraction=0.25),
-    "quick": dict(steps=20_000, batch=4096, n_b=400, steps_per_call=500, input_noise=0.03),
+    # quick: the learning rate ends where 20,000 steps of decay 0.9999 took it (5e-4 e^-2).
+    "quick": dict(steps=14_000, decay=0.9999 ** (20_000 / 14_000), batch=4096, n_b=400,
+                  steps_per_call=500, input_noise=0.03),
     "paper": dict(steps=100_000, batch=4096, n_b=1000, steps_per_call=1000),
 }
 
@@ -152,8 +158,9 @@ def data_config(preset: str, model: str, seed: int = 0, q_max: float | None = No
     :class:`jaxfml.data.excitation.Excitation`) replaces the paper's i.i.d. signal."""
     _check(preset, model)
     extra = {} if excitation is None else {"excitation": tuple(excitation)}
+    sizes = {**_DATA[preset], **(_DATA_FML2.get(preset, {}) if model == "fml2" else {})}
     return DataConfig(cfd=cfd_config(preset, q_max, cells_per_d), re_range=_RE[model][preset],
-                      seed=seed, **_DATA[preset], **extra)
+                      seed=seed, **sizes, **extra)
 
 
 def closed_loop_cfd(preset: str, re: float, q_max: float | None = None,
@@ -272,7 +279,8 @@ def validation_cases(preset: str, model: str):
 
 def ppo_config(preset: str, model: str = "fml1"):
     """PPO sizes: the paper's 5,000 episodes (10^6 samples) for ``quick`` and ``paper``,
-    four seeds trained at once (the best by surrogate score is kept). The state is the
+    two seeds (``quick``) or four (``paper``) trained at once, the best by surrogate score
+    kept (``quick``'s policies are retrained in every refinement round). The state is the
     paper's: ``quick``'s policies observe the paper's n_M of their model (20 for FML-1,
     30 for FML-2) of the longer history its G keeps (docs/design.md, section 12)."""
     from jaxfml.control.ppo import PPOConfig
@@ -280,7 +288,7 @@ def ppo_config(preset: str, model: str = "fml1"):
     _check(preset, model)
     paper_state = fml_config("paper", model).n_m
     return {"tiny": PPOConfig(n_envs=2, episodes=4, minibatches=2, hidden=(32, 32), seeds=2),
-            "quick": PPOConfig(n_envs=50, episodes=5000, seeds=4, memory=paper_state),
+            "quick": PPOConfig(n_envs=50, episodes=5000, seeds=2, memory=paper_state),
             "paper": PPOConfig(n_envs=50, episodes=5000, seeds=4)}[preset]
 
 

@@ -99,9 +99,9 @@ class RefineConfig:
     controllers: tuple[str, ...] = ("lift_pd", "gain_mpc", "ppo", "mpc")
     n_explore: int = 5
     noise: float = 0.3
-    fml_steps: int = 5000
+    fml_steps: int = 3000
     fml_lr: float = 2e-4
-    ppo_episodes: int = 2000
+    ppo_episodes: int = 1500
     ppo_seeds: int = 2
     seed: int = 0
 
