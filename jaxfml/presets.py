@@ -69,7 +69,7 @@ its error along controlled runs was 3-4.5% against 0.2-1.2% at Re 100-300."""
 _TRAIN = {
     "tiny": dict(steps=40, batch=64, n_b=8, steps_per_call=20, val_fraction=0.25),
     # quick: the learning rate ends where 20,000 steps of decay 0.9999 took it (5e-4 e^-2).
-    "quick": dict(steps=14_000, decay=0.9999 ** (20_000 / 14_000), batch=4096, n_b=400,
+    "quick": dict(steps=12_000, decay=0.9999 ** (20_000 / 12_000), batch=4096, n_b=400,
                   steps_per_call=500, input_noise=0.03),
     "paper": dict(steps=100_000, batch=4096, n_b=1000, steps_per_call=1000),
 }
@@ -322,16 +322,17 @@ def mpc_config(preset: str):
 
 
 def refine_config(preset: str):
-    """Closed-loop data aggregation (:mod:`jaxfml.refine`): three rounds of five noisy
-    runs for each of the four controllers for ``quick`` (about a quarter of its data set
-    per round), 11 for ``paper``; one round of one for ``tiny``, without PPO on the CFD
-    (its policy is still retrained, warm-started)."""
+    """Closed-loop data aggregation (:mod:`jaxfml.refine`): two rounds of five noisy runs
+    for each of the four controllers for ``quick`` (about a quarter of its data set per
+    round; continuations of 3,000 steps, PPO retrained for 1,500 episodes), three of 11 for
+    ``paper``; one round of one for ``tiny``, without PPO on the CFD (its policy is still
+    retrained, warm-started)."""
     from jaxfml.refine import RefineConfig
 
     _check(preset, "fml1")
     return {"tiny": RefineConfig(rounds=1, controllers=("lift_p", "gain_mpc", "mpc"), n_explore=1,
                                  fml_steps=20, ppo_episodes=4, ppo_seeds=1),
-            "quick": RefineConfig(),
+            "quick": RefineConfig(rounds=2),
             "paper": RefineConfig(n_explore=11, fml_steps=20_000, ppo_episodes=5000,
                                   ppo_seeds=4)}[preset]
 
