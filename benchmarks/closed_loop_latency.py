@@ -1,8 +1,11 @@
 """Controller latency measured inside the closed loop, beside the CFD interval it answers.
 
-The shipped FML-1 model and PPO policy drive the CFD at Re = 300 (``run_closed_loop``):
-each controller call and each 0.1 CFD interval is timed where it happens in the loop,
-after both are compiled, from the cached developed state (spun up first if missing).
+The shipped refined FML-1 and its PPO policy drive the CFD at Re = 300
+(``run_closed_loop``) with the preset's controllers: PPO, MPC (the preset's form; the
+residual MPC corrects the PD law of the policy's own baseline sweep) and the
+gain-selecting MPC. Each controller call and each 0.1 CFD interval is timed where it
+happens in the loop, after both are compiled, from the cached developed state (spun up
+first if missing).
 Full: the ``quick`` preset's mesh (26 fine cells/D) and the default mesh (52 fine cells/D,
 the ``paper`` preset's); ``--quick``: the tiny test grid at Re = 120.
 
@@ -20,9 +23,13 @@ from _report import finish
 
 from jaxfml import presets
 from jaxfml.closed_loop import run_closed_loop
+from jaxfml.control.baselines import read_settings
 from jaxfml.control.controllers import make_set
 from jaxfml.control.train_ppo import load_policy
 from jaxfml.fml.checkpoint import load_fml
+from jaxfml.io import read_tagged_json
+
+CONTROLLERS = ("ppo", "mpc", "gain_mpc")
 
 
 def main(argv=None) -> dict:
@@ -34,9 +41,12 @@ def main(argv=None) -> dict:
     args = ap.parse_args(argv)
     n = args.intervals or (30 if args.quick else 300)
     assets = presets.assets("quick")
-    model, params, norm, _ = load_fml(assets / "fml" / "fml1_quick")
+    _, refined = read_tagged_json(assets / "manifest.json", "jaxfml.assets.v1",
+                                  lambda m: m["refined"]["fml1"], SystemExit)
+    model, params, norm, _ = load_fml(assets / refined["fml_dir"])
     n_m = model.config.n_m
-    policy, pparams, _ = load_policy(assets / "ppo" / "fml1_quick", n_m=n_m)
+    policy, pparams, pinfo = load_policy(assets / refined["ppo_dir"], n_m=n_m)
+    settings = read_settings(assets / refined["ppo_dir"] / "surrogate_eval.json")
     if args.quick:
         cases = [("tiny", presets.type1_reynolds("tiny"), presets.cfd_config("tiny"))]
     else:
@@ -44,8 +54,9 @@ def main(argv=None) -> dict:
                  ("quick", 300.0, presets.DEFAULT_GRID)]
     rows = []
     for preset, re, cfd in cases:
-        ctrls = make_set(("ppo", "mpc"), model=model, fml=(params, norm),
-                         mpc_cfg=presets.mpc_config(preset), policy=(policy, pparams, n_m))
+        ctrls = make_set(CONTROLLERS, model=model, fml=(params, norm),
+                         mpc_cfg=presets.mpc_config(preset),
+                         policy=(policy, pparams, pinfo["n_m"]), baseline_settings=settings)
         for name, (ctrl, plan0, cp) in ctrls.items():
             name = name.upper()
             tic = time.perf_counter()
@@ -62,10 +73,10 @@ def main(argv=None) -> dict:
                          "loop_ms_per_interval": 1e3 * float(np.mean(res.cfd_ms
                                                                      + res.controller_ms)),
                          "wall_s_with_setup": wall})
-    print(f"{'grid':24s} {'ctrl':>4s} {'p50 ms':>8s} {'p99 ms':>8s} {'CFD ms':>8s} "
+    print(f"{'grid':24s} {'ctrl':>8s} {'p50 ms':>8s} {'p99 ms':>8s} {'CFD ms':>8s} "
           f"{'ratio':>7s}")
     for r in rows:
-        print(f"{r['grid']:24s} {r['controller']:>4s} {r['controller_p50_ms']:8.3f} "
+        print(f"{r['grid']:24s} {r['controller']:>8s} {r['controller_p50_ms']:8.3f} "
               f"{r['controller_p99_ms']:8.3f} {r['cfd_interval_ms']:8.2f} "
               f"{100 * r['ratio']:6.2f}%")
     summary = {f"{r['controller'].lower()}_over_cfd_{r['grid'].split()[0]}cpd": r["ratio"]
