@@ -239,3 +239,22 @@ def test_commands_keep_compiled_programs_under_their_cache_unless_told_otherwise
         assert os.environ["JAX_COMPILATION_CACHE_DIR"] == want  # for the worker processes
     finally:
         jax.config.update("jax_compilation_cache_dir", session)
+
+
+def test_refine_refuses_a_policy_swept_over_another_window(tmp_path):
+    """Round 0 runs the laws of the base policy's baseline sweep, so a policy swept over
+    another window than the preset's (quick FML-1: T = 200, the last 100 scored) is refused
+    before the data set is read; a folder without a policy is named."""
+    import json
+
+    import pytest
+
+    from jaxfml.cli import main
+
+    argv = ["refine", "--preset", "quick", "--model", "fml1", "--data", str(tmp_path / "none"),
+            "--fml-dir", str(tmp_path), "--ppo-dir", str(tmp_path), "--out", str(tmp_path / "r")]
+    with pytest.raises(SystemExit, match="no readable policy.json"):
+        main(argv)
+    (tmp_path / "policy.json").write_text(json.dumps({"format": "jaxfml.ppo.v1"}))
+    with pytest.raises(SystemExit, match=r"swept over \[200, None\].*sweeps over \[2000, 1000\]"):
+        main(argv)

@@ -170,11 +170,24 @@ def policy_matches(policy_dir, fml_dir, cfg: PPOConfig | None = None,
     names = fields or [f.name for f in dataclasses.fields(PPOConfig)]
     if any(getattr(old, n) != getattr(cfg, n) for n in names if n not in resolved):
         return False
-    if sweep_window is not None and info.get("sweep_window", [EPISODE, None]) != list(
-            sweep_window):
+    if sweep_window is not None and swept_window(policy_dir) != list(sweep_window):
         return False
     model, params, norm, _ = load_fml(fml_dir)
     return info.get("fml_digest") == digest(params, norm, model.config.to_dict())
+
+
+def swept_window(policy_dir) -> list:
+    """[episode steps, scored last steps or None] of the baseline sweep stored with the
+    policy in ``policy_dir`` (a policy from before the window was recorded: [200, None]).
+
+    Raises:
+      ValueError: no readable ``policy.json``.
+    """
+    try:
+        info = json.loads((Path(policy_dir) / "policy.json").read_text())
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"{policy_dir} holds no readable policy.json: {exc}") from exc
+    return list(info.get("sweep_window", [EPISODE, None]))
 
 
 def _warm_start(policy_dir, cfg: PPOConfig, memory: int, shift, scale):
