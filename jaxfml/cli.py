@@ -664,17 +664,17 @@ def _refine(args) -> None:
     if args.controllers:
         cfg = dataclasses.replace(cfg, controllers=tuple(args.controllers.split(",")))
     fml_dir, ppo_dir = args.fml_dir or _dir("fml", args), args.ppo_dir or _dir("ppo", args)
-    window = list(presets.sweep_window(args.preset, args.model))
+    window = presets.sweep_window(args.preset, args.model)
     try:
         stored = swept_window(ppo_dir)
     except ValueError as exc:
         raise SystemExit(str(exc)) from None
-    if stored != window:
+    if stored != list(window):
         # Round 0 runs the classical laws the base policy's sweep chose: another window's
         # choice would be refined and reported as this preset's.
         raise SystemExit(f"the policy in {ppo_dir} was swept over {stored} (steps, scored "
                          f"last); --preset {args.preset} --model {args.model} sweeps over "
-                         f"{window}: train it again with jaxfml train-ppo")
+                         f"{list(window)}: train it again with jaxfml train-ppo")
     base = load_dataset(args.data or _dir("data", args))
     eval_re = ((presets.type1_reynolds(args.preset),) if args.model == "fml1"
                else presets.control_reynolds(args.preset, args.model))
@@ -683,7 +683,7 @@ def _refine(args) -> None:
                   mpc=_mpc_config(args),
                   eval_re=eval_re, histories=_control_histories(args),
                   spin_up=presets.spin_up_kwargs(args.preset), explore_re=args.explore_re,
-                  sweep_window=tuple(window))
+                  sweep_window=window)
     out = Path(args.out or _dir("refine", args))
     refine(base, fml_dir, ppo_dir, cfg, setup, out, cache_dir=args.cache,
            workers=args.workers)

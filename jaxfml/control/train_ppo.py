@@ -170,7 +170,7 @@ def policy_matches(policy_dir, fml_dir, cfg: PPOConfig | None = None,
     names = fields or [f.name for f in dataclasses.fields(PPOConfig)]
     if any(getattr(old, n) != getattr(cfg, n) for n in names if n not in resolved):
         return False
-    if sweep_window is not None and swept_window(policy_dir) != list(sweep_window):
+    if sweep_window is not None and _stored_window(info) != list(sweep_window):
         return False
     model, params, norm, _ = load_fml(fml_dir)
     return info.get("fml_digest") == digest(params, norm, model.config.to_dict())
@@ -187,6 +187,11 @@ def swept_window(policy_dir) -> list:
         info = json.loads((Path(policy_dir) / "policy.json").read_text())
     except (OSError, ValueError) as exc:
         raise ValueError(f"{policy_dir} holds no readable policy.json: {exc}") from exc
+    return _stored_window(info)
+
+
+def _stored_window(info: dict) -> list:
+    """The sweep window a ``policy.json`` record names ([200, None] when it names none)."""
     return list(info.get("sweep_window", [EPISODE, None]))
 
 
