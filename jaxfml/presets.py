@@ -210,14 +210,15 @@ def type2_reynolds(preset: str) -> tuple[float, ...]:
 
 
 _PHASES = {"tiny": {"fml1": (0.0,), "fml2": (0.0,)},
-           "quick": {"fml1": (0.0, 1.2, 2.4, 3.6), "fml2": (0.0,)},
+           "quick": {"fml1": (0.0, 1.2, 2.4, 3.6), "fml2": (0.0, 2.4)},
            "paper": {"fml1": (0.0, 1.2, 2.4, 3.6), "fml2": (0.0, 2.4)}}
 
 
 def closed_loop_phases(preset: str, model: str) -> tuple[float, ...]:
     """Start phases (time after the developed state) of the closed-loop runs ``reproduce``
     makes: four across a shedding period (about 4.7 at Re 300) for Type-I, whose headline
-    is their mean; one for the six Type-II Re of ``quick``, which its two hours allow."""
+    is their mean; two for each of the six Type-II Re (half a period apart at Re 300),
+    which the two hours of ``quick`` allow."""
     _check(preset, model)
     return _PHASES[preset][model]
 

@@ -124,13 +124,15 @@ SUMMED = MPCConfig(mode="summed", rate=0.1)
 """The best formulation ``jaxfml mpc-study`` measured on an FML-1 trained with input noise
 0.03 and refined with the PD law (docs/results_history.md, "Noise on the flow map's
 inputs"): the mean J over the horizon with a control-rate penalty of 0.1."""
-PD_TAIL = MPCConfig(residual=0.3, tail=80, mode="terminal", rate=0.1, iters=10)
-"""The ``quick`` preset's MPC: corrections of at most 0.3 to the PD lift law over the
+PD_TAIL = MPCConfig(residual=0.1, tail=80, mode="terminal", rate=0.1, iters=10)
+"""The ``quick`` preset's MPC: corrections of at most 0.1 to the PD lift law over the
 paper's horizon of 2.0, then the law alone for 8.0 more, J taken at the end, a rate
-penalty of 0.1 and 10 Adam iterations. Through the n_M = 50 FML-1 it gave 28.6% at Re
-300 over four starts where ``SUMMED`` gave 19.2% (docs/results_history.md, "The flow
-map's error along controlled runs"); 10 iterations did better than 40 (28.1%) at a
-quarter of the cost."""
+penalty of 0.1 and 10 Adam iterations. Through the n_M = 50 FML-1 the bound 0.3 gave
+28.6% at Re 300 over four starts where ``SUMMED`` gave 19.2% (docs/results_history.md,
+"The flow map's error along controlled runs"); 10 iterations did better than 40 (28.1%)
+at a quarter of the cost. On the models shipped from commit 3f256a9 the bound 0.1 gave
+28.5% against 26.8% for 0.3 over the same four starts, and kept the model's C_D error
+along the runs at 1.1-1.5% against 1.8-2.5% (docs/results_history.md)."""
 
 
 def horizon_cost(v_window, pred, mode: str, w_lift: float = W_LIFT):
