@@ -654,9 +654,8 @@ def _refine(args) -> None:
     import dataclasses
 
     from jaxfml import presets
-    from jaxfml.control.train_ppo import swept_window
     from jaxfml.data import load_dataset
-    from jaxfml.refine import Setup, refine
+    from jaxfml.refine import Setup, check_base_window, refine
 
     cfg = presets.refine_config(args.preset)
     if args.rounds is not None:
@@ -666,15 +665,9 @@ def _refine(args) -> None:
     fml_dir, ppo_dir = args.fml_dir or _dir("fml", args), args.ppo_dir or _dir("ppo", args)
     window = presets.sweep_window(args.preset, args.model)
     try:
-        stored = swept_window(ppo_dir)
+        check_base_window(ppo_dir, window)  # before the data set is read
     except ValueError as exc:
-        raise SystemExit(str(exc)) from None
-    if stored != list(window):
-        # Round 0 runs the classical laws the base policy's sweep chose: another window's
-        # choice would be refined and reported as this preset's.
-        raise SystemExit(f"the policy in {ppo_dir} was swept over {stored} (steps, scored "
-                         f"last); --preset {args.preset} --model {args.model} sweeps over "
-                         f"{list(window)}: train it again with jaxfml train-ppo")
+        raise SystemExit(f"{exc} (--preset {args.preset} --model {args.model})") from None
     base = load_dataset(args.data or _dir("data", args))
     eval_re = ((presets.type1_reynolds(args.preset),) if args.model == "fml1"
                else presets.control_reynolds(args.preset, args.model))

@@ -60,10 +60,11 @@ from jaxfml.control.train_ppo import (
     load_policy,
     policy_digest,
     policy_matches,
+    swept_window,
     train_ppo,
 )
 from jaxfml.data.dataset import Dataset, DatasetError, chunk_meta, read_chunk
-from jaxfml.errors import ConfigError
+from jaxfml.errors import CheckpointError, ConfigError
 from jaxfml.fml.checkpoint import load_fml
 from jaxfml.fml.fit import fit
 from jaxfml.fml.train import TrainConfig
@@ -468,6 +469,24 @@ def aggregated_data(base: Dataset, refine_dir) -> Dataset:
     return _aggregate(base, collected)
 
 
+def check_base_window(ppo_dir, window) -> None:
+    """Refuses a base policy whose baseline sweep was scored over another window than
+    ``window`` (episode steps, scored last steps): round 0 runs the classical laws that
+    sweep chose, so another window's choice would be refined and reported as this one's.
+
+    Raises:
+      CheckpointError: no readable ``policy.json`` in ``ppo_dir``, or another window.
+    """
+    try:
+        stored = swept_window(ppo_dir)
+    except ValueError as exc:
+        raise CheckpointError(str(exc)) from None
+    if stored != list(window):
+        raise CheckpointError(f"the policy in {ppo_dir} was swept over {stored} (steps, "
+                              f"scored last), this refinement sweeps over {list(window)}: "
+                              "train it again with jaxfml train-ppo")
+
+
 def refine(base: Dataset, fml_dir, ppo_dir, cfg: RefineConfig, setup: Setup, out,
            cache_dir="runs/cache", progress: bool = True, workers: int = 1) -> dict:
     """Runs (or finishes, or extends) the refinement into ``out``; ``workers`` > 1 shares
@@ -479,7 +498,11 @@ def refine(base: Dataset, fml_dir, ppo_dir, cfg: RefineConfig, setup: Setup, out
 
     Returns:
       the report (also in ``refine.json``).
+
+    Raises:
+      CheckpointError: a base policy swept over another window (:func:`check_base_window`).
     """
+    check_base_window(ppo_dir, setup.sweep_window)
     out = Path(out)
     data_cfg = base.config
     dirs = [(Path(fml_dir), Path(ppo_dir))]

@@ -345,6 +345,11 @@ def test_refine_keeps_ppo_runs_with_the_policy_that_made_them(tiny_run, tmp_path
     with pytest.raises(ValueError, match="another PPO policy"):
         refine(base, fml, other, cfg, _tiny_setup(tiny_run), root,
                cache_dir=tiny_run / "cache", progress=False)
+    # The library refuses, as the command does, a base policy swept over another window.
+    with pytest.raises(CheckpointError, match=r"swept over \[200, None\].*\[2000, 1000\]"):
+        refine(base, fml, ppo, cfg, dataclasses.replace(_tiny_setup(tiny_run),
+                                                        sweep_window=(2000, 1000)),
+               tmp_path / "refine_other_window", cache_dir=tiny_run / "cache", progress=False)
 
 
 def test_worker_made_data_and_refine_runs_match_one_process(tiny_run, tmp_path):
@@ -387,7 +392,8 @@ def _tiny_setup(tiny_run):
     return Setup(train=presets.train_config("tiny", "fml1"), ppo=presets.ppo_config("tiny"),
                  mpc=presets.mpc_config("tiny"), eval_re=(120.0,),
                  histories=np.load(tiny_run / "ppo" / "fml1" / "histories.npz")["histories"],
-                 spin_up=presets.spin_up_kwargs("tiny"))
+                 spin_up=presets.spin_up_kwargs("tiny"),
+                 sweep_window=presets.sweep_window("tiny", "fml1"))
 
 
 @pytest.mark.slow
