@@ -2,7 +2,7 @@
 
 The shipped refined FML-1 and its PPO policy drive the CFD at Re = 300
 (``run_closed_loop``) with the preset's controllers: PPO, MPC (the preset's form; the
-residual MPC corrects the PD law of the policy's own baseline sweep) and the
+residual MPC corrects the PD law of the shipped baseline sweep) and the
 gain-selecting MPC. Each controller call and each 0.1 CFD interval is timed where it
 happens in the loop, after both are compiled, from the cached developed state (spun up
 first if missing).
@@ -46,7 +46,8 @@ def main(argv=None) -> dict:
     model, params, norm, _ = load_fml(assets / refined["fml_dir"])
     n_m = model.config.n_m
     policy, pparams, pinfo = load_policy(assets / refined["ppo_dir"], n_m=n_m)
-    settings = read_settings(assets / refined["ppo_dir"] / "surrogate_eval.json")
+    settings = read_settings(assets / refined.get("baselines", f"{refined['ppo_dir']}/"
+                                                  "surrogate_eval.json"))
     if args.quick:
         cases = [("tiny", presets.type1_reynolds("tiny"), presets.cfd_config("tiny"))]
     else:

@@ -802,16 +802,20 @@ def _demo(args) -> None:
 
     assets = Path(args.assets) if args.assets else presets.assets("quick")
     if args.models == "refined":
+        # The classical laws of the sweep the refinement chose (refine.choose_baselines).
         pick = lambda m: (assets / m["refined"]["fml1"]["fml_dir"],
-                          assets / m["refined"]["fml1"]["ppo_dir"])
+                          assets / m["refined"]["fml1"]["ppo_dir"],
+                          m["refined"]["fml1"].get("baselines"))
     else:
         pick = lambda m: (assets / m["models"]["fml1"]["fml_dir"],
-                          assets / m["policies"]["ppo_fml1"]["policy_dir"])
-    _, (fml_dir, ppo_dir) = read_tagged_json(
+                          assets / m["policies"]["ppo_fml1"]["policy_dir"], None)
+    _, (fml_dir, ppo_dir, laws) = read_tagged_json(
         assets / "manifest.json", "jaxfml.assets.v1", pick, SystemExit)
     argv = ["control", "--preset", args.preset, "--model", "fml1", "--controllers",
             args.controllers or DEFAULT_CONTROLLERS["fml1"], "--fml-dir", str(fml_dir),
             "--ppo-dir", str(ppo_dir), "--out", args.out, "--cache", args.cache]
+    if laws is not None:
+        argv += ["--baseline-from", str(assets / laws)]
     if args.re is not None:
         argv += ["--re", str(args.re)]
     if args.t_end is not None:
@@ -863,8 +867,11 @@ def _reproduce(args) -> None:
                                    str(root / "data" / m), "--fml-dir", fml, "--ppo-dir",
                                    str(ppo), "--out", str(refined), "--workers", str(workers)])
         final = json.loads((refined / "final.json").read_text())
+        # The classical laws (and the PD law the residual MPC corrects) are those of the
+        # round whose law did best on the CFD (refine.choose_baselines).
+        laws = ["--baseline-from", final["baseline_from"]] if "baseline_from" in final else []
         timing.run(f"control {kind}", ["control", *common, "--model", m, "--fml-dir",
-                                       final["fml_dir"], "--ppo-dir", final["ppo_dir"],
+                                       final["fml_dir"], "--ppo-dir", final["ppo_dir"], *laws,
                                        "--controllers", DEFAULT_CONTROLLERS[m],
                                        "--out", str(root / "control" / kind),
                                        "--workers", str(workers),

@@ -21,7 +21,10 @@ final collection measures the refined models. The refined model is the last roun
 policy is the one of the rounds' PPO policies whose own round's noise-free CFD runs gave
 the most (:func:`choose_policy`), or, where PPO did not run on the CFD, the one this model
 scores best over a T = 200 run (:func:`score_policies`), since a warm-started retraining
-can end on a policy worse than an earlier round's. Every file is written atomically and every
+can end on a policy worse than an earlier round's. The classical laws' settings are, by the
+same rule, those of the round whose sweep's PD law gave the most in its own round's CFD
+runs (:func:`choose_baselines`): a model's sweep can pick a law that holds the jets
+saturated on the CFD though not on the model. Every file is written atomically and every
 step resumes or is skipped when its output is there, so an interrupted refinement goes on
 where it stopped, and raising ``rounds`` extends a finished one.
 """
@@ -536,14 +539,34 @@ def refine(base: Dataset, fml_dir, ppo_dir, cfg: RefineConfig, setup: Setup, out
                       mpc_cfg=setup.mpc, init_policy=init, sweep_window=setup.sweep_window)
         dirs.append((nxt / "fml", nxt / "ppo"))
     scores = score_policies(dirs[-1][0], [p for _, p in dirs], setup.histories)
-    cfd = [ppo_cfd_pct(rows, k) for k in range(len(dirs))]
+    cfd = [cfd_pct(rows, k) for k in range(len(dirs))]
     chosen, rule = choose_policy(scores, cfd)
+    law_cfd = [cfd_pct(rows, k, "lift_pd") for k in range(len(dirs))]
+    law_round, law_rule = choose_baselines(law_cfd)
     atomic_write_json(out / "final.json", {
         "format": FORMAT, "fml_dir": str(dirs[-1][0]), "ppo_dir": str(dirs[chosen][1]),
         "rounds": cfg.rounds, "ppo_round": chosen,
         "ppo_selection": {"rule": rule, "t": SELECT_T, "score_t": score_window(SELECT_T),
-                          "reduction_pct": scores, "cfd_reduction_pct": cfd}})
+                          "reduction_pct": scores, "cfd_reduction_pct": cfd},
+        "baseline_from": str(dirs[law_round][1] / "surrogate_eval.json"),
+        "baseline_round": law_round,
+        "baseline_selection": {"rule": law_rule, "cfd_reduction_pct": law_cfd}})
     return report
+
+
+def choose_baselines(cfd: list[dict]) -> tuple[int, str]:
+    """The round whose baseline sweep gives the classical laws' settings, and the rule
+    that chose it: the round whose PD law gave the most, as the mean over the evaluation Re
+    of that round's noise-free CFD runs (``"cfd"``), like :func:`choose_policy`; the last
+    round's sweep where a round has no such run (``"final sweep"``: the law was not among
+    the refinement's controllers).
+
+    Args:
+      cfd: [R + 1] {Re: reduction in percent} of each round's lift_pd runs.
+    """
+    if cfd and all(cfd):
+        return int(np.argmax([np.mean(list(c.values())) for c in cfd])), "cfd"
+    return len(cfd) - 1, "final sweep"
 
 
 def choose_policy(scores: list, cfd: list[dict]) -> tuple[int, str]:
@@ -566,12 +589,13 @@ def choose_policy(scores: list, cfd: list[dict]) -> tuple[int, str]:
     return int(np.argmax(scores)), "surrogate"
 
 
-def ppo_cfd_pct(rows: list[dict], r: int) -> dict:
-    """{Re: CFD drag reduction in percent} of round ``r``'s PPO policy from that round's
-    noise-free runs in the report ``rows``: the CFD's figure for each round's policy, the
-    chosen one's included (the final collection runs the last round's)."""
+def cfd_pct(rows: list[dict], r: int, controller: str = "ppo") -> dict:
+    """{Re: CFD drag reduction in percent} of ``controller`` in round ``r`` from that
+    round's noise-free runs in the report ``rows``: the CFD's figure for each round's
+    policy (or classical law), the chosen one's included (the final collection runs the
+    last round's)."""
     return {f"{row['re']:g}": row["cfd_reduction_pct"] for row in rows
-            if row["round"] == r and row["controller"] == "ppo"}
+            if row["round"] == r and row["controller"] == controller}
 
 
 def score_policies(fml_dir, policy_dirs: list, histories: np.ndarray) -> list:

@@ -6,11 +6,12 @@ finished reproduce run into ``jaxfml/assets/<preset>`` and writes its ``manifest
 * ``data/<model>_<preset>``: the base data set of each model (FML-1, FML-2);
 * ``fml/<model>_<preset>``, ``ppo/<model>_<preset>``: the flow maps trained on them and the
   PPO policies trained on those;
-* ``refined/<model>/{fml,ppo,measured,refine.json,refine.md}``: the last round's model of
-  the closed-loop refinement, the PPO policy it chose among the rounds' and the CFD runs
-  it was measured on (the final round's noise-free runs from the developed state, which
-  that model was not trained on); ``ppo_fml`` beside them when the chosen policy was
-  trained on a model of a round in between;
+* ``refined/<model>/{fml,ppo,measured,refine.json,refine.md,baselines.json}``: the last
+  round's model of the closed-loop refinement, the PPO policy it chose among the rounds',
+  the CFD runs it was measured on (the final round's noise-free runs from the developed
+  state, which that model was not trained on) and the baseline sweep whose settings the
+  classical laws take (the round it chose); ``ppo_fml`` beside them when the chosen policy
+  was trained on a model of a round in between;
 
 The manifest records the configs, the PPO policy's surrogate score beside the best
 classical baseline, and the final round's per-controller errors, so that ``tests/
@@ -80,7 +81,7 @@ def _policies(root: Path, preset: str, tmp: Path) -> dict:
 
 def _refined(root: Path, preset: str, tmp: Path) -> dict:
     from jaxfml import presets
-    from jaxfml.refine import ppo_cfd_pct
+    from jaxfml.refine import cfd_pct
 
     out = {}
     for m in presets.MODELS:
@@ -108,6 +109,11 @@ def _refined(root: Path, preset: str, tmp: Path) -> dict:
             shutil.copy2(runs, dst / "measured" / runs.name)
         for file in ("refine.json", "refine.md"):
             shutil.copy2(src / file, dst / file)
+        # The classical laws' settings: the sweep of the round whose PD law did best on the
+        # CFD (refine.choose_baselines; a refinement from before that rule: the last round's).
+        law = int(final.get("baseline_round", rounds))
+        shutil.copy2((src / f"round_{law:02d}" / "ppo" if law else root / "ppo" / m)
+                     / "surrogate_eval.json", dst / "baselines.json")
         ppo_pct, best, best_pct = _score(pair[1])
         out[m] = {"fml_dir": f"refined/{m}/fml", "ppo_dir": f"refined/{m}/ppo",
                   "ppo_fml_dir": ppo_fml,
@@ -116,10 +122,11 @@ def _refined(root: Path, preset: str, tmp: Path) -> dict:
                   "report": f"refined/{m}/refine.json", "measured": f"refined/{m}/measured",
                   "from": {"fml_dir": f"fml/{name}", "ppo_dir": f"ppo/{name}"},
                   "rounds": rounds, "ppo_round": chosen,
+                  "baselines": f"refined/{m}/baselines.json", "baseline_round": law,
                   "base_data_key": report["data_key"],
                   "final_round": [{k: r[k] for k in _FINAL_KEYS} for r in report["rows"]
                                   if r["round"] == rounds],
-                  "ppo_cfd_reduction_pct": ppo_cfd_pct(report["rows"], chosen)}
+                  "ppo_cfd_reduction_pct": cfd_pct(report["rows"], chosen)}
     return out
 
 

@@ -136,3 +136,19 @@ def test_refined_models_give_the_errors_their_report_records(name):
             # A guard against a broken model, not the issue's 1% target: the shipped
             # FML-2 misses that at Re 300-500 (2.1-3.4% along the four at Re 500; README).
             assert err["cd_rel_l2"] < 0.04
+
+
+@pytest.mark.parametrize("name", ["fml1", "fml2"])
+def test_shipped_baseline_sweep_is_the_round_whose_pd_law_did_best_on_the_cfd(name):
+    """The classical laws the demo runs come from the sweep of the refinement round whose
+    PD law gave the most on the CFD (refine.choose_baselines), recomputed here from the
+    shipped refinement report."""
+    from jaxfml.control.baselines import read_settings
+    from jaxfml.refine import cfd_pct, choose_baselines
+
+    entry = json.loads((ASSETS / "manifest.json").read_text())["refined"][name]
+    rows = json.loads((ASSETS / entry["report"]).read_text())["rows"]
+    law = [cfd_pct(rows, r, "lift_pd") for r in range(entry["rounds"] + 1)]
+    assert choose_baselines(law) == (entry["baseline_round"], "cfd")
+    settings = read_settings(ASSETS / entry["baselines"])
+    assert set(settings) == {"constant", "lift_p", "lift_pd"} and len(settings["lift_pd"]) == 2

@@ -54,6 +54,23 @@ def test_policy_choice_uses_the_rounds_cfd_runs_where_there_are_any():
     assert choose_policy(scores, [cfd[0], {}, cfd[2], cfd[3]]) == (3, "surrogate")
 
 
+def test_baseline_round_is_the_one_whose_pd_law_did_best_on_the_cfd():
+    """The measured case: the last sweep picked a PD law that saturates on the CFD (13.9%
+    over T = 40 where the round before's law gave 30.0%), so round 1's sweep is kept; a
+    refinement that did not run the law on the CFD keeps the last round's sweep."""
+    from jaxfml.refine import cfd_pct, choose_baselines
+
+    rows = [{"round": r, "controller": c, "re": 300.0, "cfd_reduction_pct": pct}
+            for r, c, pct in ((0, "lift_pd", 13.4), (0, "ppo", 21.1), (1, "lift_pd", 30.0),
+                              (1, "ppo", 23.6), (2, "lift_pd", 13.9), (2, "ppo", 23.7))]
+    law = [cfd_pct(rows, r, "lift_pd") for r in range(3)]
+    assert law == [{"300": 13.4}, {"300": 30.0}, {"300": 13.9}]
+    assert cfd_pct(rows, 2) == {"300": 23.7}
+    assert choose_baselines(law) == (1, "cfd")
+    assert choose_baselines([{"100": 5.0, "500": 30.0}, {"100": 9.0, "500": 27.0}]) == (1, "cfd")
+    assert choose_baselines([{}, {}, {}]) == (2, "final sweep")
+
+
 def test_runs_are_keyed_by_the_setting_the_sweep_gave_them():
     """A classical law's runs, and a residual MPC's, are not reused once the round's sweep
     picks another setting for the same model; PPO's and gain_mpc's keys do not take it."""
