@@ -41,8 +41,13 @@ def test_demo_runs_end_to_end_with_the_shipped_models(tmp_path, capsys):
     res = json.loads((out / "re120" / "results.json").read_text())
     assert set(res["runs"]) == {"baseline", "constant", "lift_p", "lift_pd", "ppo", "mpc",
                                 "gain_mpc"}
-    sweep = json.loads((out / "baselines.json").read_text())["sweep"]
-    assert res["baseline_settings"] == {f: sweep[f]["best"] for f in sweep}
+    # The classical laws are the shipped sweep the refinement chose, not a new sweep.
+    from jaxfml import presets
+    from jaxfml.control.baselines import read_settings
+
+    shipped = presets.assets("quick") / "refined" / "fml1" / "baselines.json"
+    assert res["baseline_settings"] == read_settings(shipped)
+    assert not (out / "baselines.json").exists()
     assert set(res["surrogate_reduction_pct"]) == {"zero", "constant", "lift_p", "lift_pd",
                                                    "ppo", "mpc", "gain_mpc"}
     assert res["fml_dir"].endswith("refined/fml1/fml") and res["cfd"]["cells_per_d"] == 8
