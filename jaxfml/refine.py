@@ -564,9 +564,8 @@ def choose_baselines(cfd: list[dict]) -> tuple[int, str]:
     Args:
       cfd: [R + 1] {Re: reduction in percent} of each round's lift_pd runs.
     """
-    if cfd and all(cfd):
-        return int(np.argmax([np.mean(list(c.values())) for c in cfd])), "cfd"
-    return len(cfd) - 1, "final sweep"
+    best = best_cfd_round(cfd)
+    return (best, "cfd") if best is not None else (len(cfd) - 1, "final sweep")
 
 
 def choose_policy(scores: list, cfd: list[dict]) -> tuple[int, str]:
@@ -584,9 +583,17 @@ def choose_policy(scores: list, cfd: list[dict]) -> tuple[int, str]:
       scores: [R + 1] reduction in percent each policy gets on the refined model.
       cfd: [R + 1] {Re: reduction in percent} of each policy's own round's CFD runs.
     """
+    best = best_cfd_round(cfd)
+    return (best, "cfd") if best is not None else (int(np.argmax(scores)), "surrogate")
+
+
+def best_cfd_round(cfd: list[dict]) -> int | None:
+    """The round with the largest mean over the evaluation Re of its noise-free CFD
+    reductions, or None where some round has no CFD run (``cfd`` [R + 1] {Re: percent}):
+    the rule :func:`choose_policy` and :func:`choose_baselines` share."""
     if cfd and all(cfd):
-        return int(np.argmax([np.mean(list(c.values())) for c in cfd])), "cfd"
-    return int(np.argmax(scores)), "surrogate"
+        return int(np.argmax([np.mean(list(c.values())) for c in cfd]))
+    return None
 
 
 def cfd_pct(rows: list[dict], r: int, controller: str = "ppo") -> dict:
