@@ -70,3 +70,14 @@ def tiny_run(tmp_path_factory):
     main(["reproduce", "--preset", "tiny", "--out", str(root), "--cache", str(root / "cache"),
           "--workers", "1"])
     return root
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_collection_modifyitems(config, items):
+    """Under ``-n N --dist loadgroup`` (README's test command) every test of the tiny
+    reproduce (``tiny_run``, about four minutes of one core) goes to one worker, which
+    takes that group first (xdist orders groups by size), while the other workers share
+    the rest of the suite."""
+    for item in items:
+        if "tiny_run" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.xdist_group("tiny_run"))

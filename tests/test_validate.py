@@ -1,3 +1,4 @@
+import numpy as np
 import pytest
 
 from jaxfml.cfd import CylinderConfig
@@ -41,8 +42,10 @@ def test_dfg_rows_are_written_and_resumed(tmp_path):
 @pytest.mark.slow
 def test_dfg_2d1_markers_converge_to_the_benchmark(tmp_path):
     """Steady confined cylinder at Re = 20 (about three minutes): the marker boundary's drag
-    at 40 cells/D within 0.5% of the Schaefer-Turek bounds and closer than at 20, and the
-    staircase at 20 cells/D further off than the markers."""
+    at 40 cells/D within 0.5% of the Schaefer-Turek bounds and closer than at 20, the
+    staircase at 20 cells/D further off than the markers, and the drag error against the
+    benchmark's reference value falling at first order or better from 20 to 40 cells/D
+    (the regularised boundary's order; the README's T = 100 runs measure 1.05)."""
     rows = run_dfg(tmp_path, (20, 40), ("markers",), ("2D-1",), t_end=40.0)["rows"]
     rows += run_dfg(tmp_path, (20,), ("mask",), ("2D-1",), t_end=40.0)["rows"][2:]
     lo, hi = DFG_BOUNDS["2D-1"]["cd"]
@@ -51,6 +54,9 @@ def test_dfg_2d1_markers_converge_to_the_benchmark(tmp_path):
     assert coarse["steady"] and fine["steady"], rows
     assert lo * 0.995 <= fine["cd"] <= hi * 1.005, fine
     assert abs(fine["cd"] - mid) < abs(coarse["cd"] - mid) < abs(mask["cd"] - mid), rows
+    # C_D = 5.57953523384, the reference of John & Matthies (2001), inside the bounds.
+    order = np.log2(abs(coarse["cd"] - 5.57953523384) / abs(fine["cd"] - 5.57953523384))
+    assert order >= 0.8, (order, rows)
 
 
 @pytest.mark.slow
