@@ -1,8 +1,15 @@
-import numpy as np
 import pytest
 
 from jaxfml.cfd import CylinderConfig
-from jaxfml.cfd.validate import DFG_BOUNDS, REFERENCE, case_stats, run_dfg, run_validation
+from jaxfml.cfd.validate import (
+    DFG_2D1_CD,
+    DFG_BOUNDS,
+    REFERENCE,
+    case_stats,
+    dfg_orders,
+    run_dfg,
+    run_validation,
+)
 from jaxfml.errors import ConfigError
 
 COARSE_ALLOWANCE = {"cd": 0.0, "st": 0.002, "cl_amp": 0.03}
@@ -29,12 +36,32 @@ def test_validation_width_is_checked_before_any_run(tmp_path):
     assert not any(tmp_path.iterdir())
 
 
+def test_dfg_orders_measure_the_2d1_drag_error_against_the_reference():
+    """Hand-made rows: errors of 0.04, 0.01 and 0.0025 at 10, 20 and 40 cells/D are order 2
+    between each pair, the groups (boundary, T) are kept apart, and 2D-2 or diverged rows
+    take no part."""
+    ref = DFG_2D1_CD
+    row = lambda n, cd, ib="markers", t=100.0, test="2D-1", finite=True: dict(
+        test=test, ib=ib, cells_per_d=n, cd=cd, t_end=t, finite=finite)
+    rows = [row(20, ref + 0.01), row(10, ref - 0.04), row(40, ref + 0.0025),
+            row(20, ref + 0.02, ib="mask"), row(40, ref, test="2D-2"),
+            row(80, float("nan"), finite=False)]
+    got = dfg_orders(rows)
+    markers = [o for o in got if o["ib"] == "markers"]
+    assert [o["cells_per_d"] for o in markers] == [10, 20, 40]
+    assert markers[0]["order"] is None and markers[0]["cd_error"] == pytest.approx(0.04)
+    assert [o["order"] for o in markers[1:]] == pytest.approx([2.0, 2.0])
+    assert [(o["ib"], o["order"]) for o in got if o["ib"] == "mask"] == [("mask", None)]
+
+
 def test_dfg_rows_are_written_and_resumed(tmp_path):
     """The benchmark driver on a short 2D-1 run: one row per case, the table names the
     bounds, and a rerun adds nothing."""
     out = run_dfg(tmp_path, (20,), ("markers",), ("2D-1",), t_end=0.5)
     assert len(out["rows"]) == 1 and out["rows"][0]["finite"]
-    assert "(5.57, 5.59)" in (tmp_path / "dfg.md").read_text()
+    table = (tmp_path / "dfg.md").read_text()
+    assert "(5.57, 5.59)" in table and f"reference C_D = {DFG_2D1_CD}" in table
+    assert out["orders"][0]["cd_error"] == pytest.approx(abs(out["rows"][0]["cd"] - DFG_2D1_CD))
     again = run_dfg(tmp_path, (20,), ("markers",), ("2D-1",), t_end=0.5)
     assert again["rows"] == out["rows"]
 
@@ -54,9 +81,8 @@ def test_dfg_2d1_markers_converge_to_the_benchmark(tmp_path):
     assert coarse["steady"] and fine["steady"], rows
     assert lo * 0.995 <= fine["cd"] <= hi * 1.005, fine
     assert abs(fine["cd"] - mid) < abs(coarse["cd"] - mid) < abs(mask["cd"] - mid), rows
-    # C_D = 5.57953523384, the reference of John & Matthies (2001), inside the bounds.
-    order = np.log2(abs(coarse["cd"] - 5.57953523384) / abs(fine["cd"] - 5.57953523384))
-    assert order >= 0.8, (order, rows)
+    orders = {o["cells_per_d"]: o for o in dfg_orders(rows) if o["ib"] == "markers"}
+    assert orders[40]["cd_error"] < orders[20]["cd_error"] and orders[40]["order"] >= 0.8, orders
 
 
 @pytest.mark.slow

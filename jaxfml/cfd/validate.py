@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from pathlib import Path
 
 import jax
@@ -137,6 +138,10 @@ DFG_BOUNDS = {"2D-2": {"cd_max": (3.22, 3.24), "cl_max": (0.99, 1.01), "st": (0.
 """Schaefer & Turek (1996) benchmark bounds for the confined cylinder (the ``channel``
 case): 2D-2 at Re = 100 (periodic shedding) and 2D-1 at Re = 20 (steady)."""
 DFG_RE = {"2D-2": 100.0, "2D-1": 20.0}
+DFG_2D1_CD = 5.57953523384
+"""The steady 2D-1 drag computed on fine finite-element meshes by John & Matthies
+(Int. J. Numer. Meth. Fluids 37, 2001), inside the bounds: the value the 2D-1 drag error,
+and the boundary's observed order of accuracy (:func:`dfg_orders`), are measured against."""
 
 
 def _dfg_run(cfg: CylinderConfig, test: str, t_end: float):
@@ -216,9 +221,30 @@ def run_dfg(out_dir, resolutions=(20, 40), boundaries=("markers", "mask"),
                                             r.get("stretch", 1.0) > 1)
                         != (test, n, ib, t_end, stretched)]
                 rows.append(dfg_case(cfg, test, t_end))
-                atomic_write_json(path, {"rows": rows, "bounds": DFG_BOUNDS})
+                atomic_write_json(path, {"rows": rows, "bounds": DFG_BOUNDS,
+                                         "orders": dfg_orders(rows)})
                 atomic_write_text(out / "dfg.md", _dfg_table(rows))
-    return {"rows": rows}
+    return {"rows": rows, "orders": dfg_orders(rows)}
+
+
+def dfg_orders(rows) -> list[dict]:
+    """The 2D-1 drag error against :data:`DFG_2D1_CD` per finite row, and the observed
+    order of accuracy log(e_coarse / e_fine) / log(n_fine / n_coarse) between each row and
+    the next coarser one of the same boundary, mesh family and T, in cells/D order."""
+    out, groups = [], {}
+    for r in rows:
+        if r["test"] == "2D-1" and r["finite"]:
+            groups.setdefault((r["ib"], r.get("stretch", 1.0) > 1, r["t_end"]), []).append(r)
+    for (ib, stretched, t_end), group in groups.items():
+        prev = None
+        for r in sorted(group, key=lambda r: r["cells_per_d"]):
+            err = abs(r["cd"] - DFG_2D1_CD)
+            order = (math.log(prev[1] / err) / math.log(r["cells_per_d"] / prev[0])
+                     if prev and err > 0 and prev[1] > 0 else None)
+            out.append({"ib": ib, "stretched": stretched, "t_end": t_end,
+                        "cells_per_d": r["cells_per_d"], "cd_error": err, "order": order})
+            prev = (r["cells_per_d"], err)
+    return out
 
 
 def _dfg_table(rows) -> str:
@@ -238,6 +264,15 @@ def _dfg_table(rows) -> str:
     b = DFG_BOUNDS
     lines.append(f"| bounds | | | | | {b['2D-2']['cd_max']} / {b['2D-1']['cd']} | "
                  f"{b['2D-2']['cl_max']} / {b['2D-1']['cl']} | {b['2D-2']['st']} | |")
+    orders = dfg_orders(rows)
+    if orders:
+        lines += ["", f"2D-1 drag error against the reference C_D = {DFG_2D1_CD} (John & "
+                  "Matthies 2001) and the observed order from the next coarser mesh:", "",
+                  "| boundary | mesh | T | cells/D | C_D error | order |",
+                  "|---|---|---|---|---|---|"]
+        lines += [f"| {o['ib']} | {'stretched' if o['stretched'] else 'uniform'} | "
+                  f"{o['t_end']:g} | {o['cells_per_d']} | {o['cd_error']:.4f} | "
+                  + ("-" if o["order"] is None else f"{o['order']:.2f}") + " |" for o in orders]
     return "\n".join(lines) + "\n"
 
 
