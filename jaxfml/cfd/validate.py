@@ -221,9 +221,9 @@ def run_dfg(out_dir, resolutions=(20, 40), boundaries=("markers", "mask"),
                                             r.get("stretch", 1.0) > 1)
                         != (test, n, ib, t_end, stretched)]
                 rows.append(dfg_case(cfg, test, t_end))
-                atomic_write_json(path, {"rows": rows, "bounds": DFG_BOUNDS,
-                                         "orders": dfg_orders(rows)})
-                atomic_write_text(out / "dfg.md", _dfg_table(rows))
+                orders = dfg_orders(rows)
+                atomic_write_json(path, {"rows": rows, "bounds": DFG_BOUNDS, "orders": orders})
+                atomic_write_text(out / "dfg.md", _dfg_table(rows, orders))
     return {"rows": rows, "orders": dfg_orders(rows)}
 
 
@@ -247,7 +247,7 @@ def dfg_orders(rows) -> list[dict]:
     return out
 
 
-def _dfg_table(rows) -> str:
+def _dfg_table(rows, orders: list[dict]) -> str:
     lines = ["| test | boundary | cells/D | mesh | grid | C_D (max) | C_L (max) | St | "
              "inside bounds |", "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
@@ -264,7 +264,6 @@ def _dfg_table(rows) -> str:
     b = DFG_BOUNDS
     lines.append(f"| bounds | | | | | {b['2D-2']['cd_max']} / {b['2D-1']['cd']} | "
                  f"{b['2D-2']['cl_max']} / {b['2D-1']['cl']} | {b['2D-2']['st']} | |")
-    orders = dfg_orders(rows)
     if orders:
         lines += ["", f"2D-1 drag error against the reference C_D = {DFG_2D1_CD} (John & "
                   "Matthies 2001) and the observed order from the next coarser mesh:", "",
