@@ -405,16 +405,34 @@ def _control_histories(args):
                                   cache_dir=args.cache)
 
 
-def _train_ppo(args) -> None:
+def _train_ppo_config(args):
+    """The PPOConfig ``train-ppo`` trains: the preset's (its residual form with
+    ``--residual``), ``--episodes`` and the ``--ppo`` overrides applied, and the PD law a
+    residual policy corrects read from ``--baseline-from`` (else left to the sweep on the
+    same surrogate)."""
     import dataclasses
 
     from jaxfml import presets
-    from jaxfml.control.train_ppo import train_ppo
 
-    cfg = presets.ppo_config(args.preset, args.model)
+    cfg = (presets.ppo_residual_config if args.residual else presets.ppo_config)(
+        args.preset, args.model)
     if args.episodes is not None:
         cfg = dataclasses.replace(cfg, episodes=args.episodes)
     cfg = _override(cfg, args.ppo)
+    if args.baseline_from is not None:
+        if not cfg.residual:
+            raise SystemExit("--baseline-from gives the PD law a residual policy corrects: "
+                             "add --residual (or --ppo residual=RHO)")
+        gains = _read_baseline_settings(args.baseline_from)["lift_pd"]
+        cfg = dataclasses.replace(cfg, base_gains=tuple(float(g) for g in gains))
+    return cfg
+
+
+def _train_ppo(args) -> None:
+    from jaxfml import presets
+    from jaxfml.control.train_ppo import train_ppo
+
+    cfg = _train_ppo_config(args)
     hist = _control_histories(args)
     out = args.out or _dir("ppo", args)
     summary = train_ppo(args.fml_dir or _dir("fml", args), hist, cfg,
@@ -826,7 +844,10 @@ def _demo(args) -> None:
 
 def _reproduce(args) -> None:
     """Every stage from nothing into one folder; each stage resumes or skips finished work."""
+    import dataclasses
+
     from jaxfml import presets
+    from jaxfml.control.baselines import read_settings
     from jaxfml.control.train_ppo import policy_matches
     from jaxfml.io import atomic_write_json
 
@@ -838,6 +859,8 @@ def _reproduce(args) -> None:
         "fml": {m: presets.fml_config(args.preset, m).to_dict() for m in presets.MODELS},
         "train": presets.train_config(args.preset, "fml1").to_dict(),
         "ppo": {m: presets.ppo_config(args.preset, m).to_dict() for m in presets.MODELS},
+        "ppo_residual": {m: presets.ppo_residual_config(args.preset, m).to_dict()
+                         for m in presets.RESIDUAL_PPO_MODELS},
         "refine": presets.refine_config(args.preset).to_dict(),
         "mpc": presets.mpc_config(args.preset).to_dict(),
         "sweep_window": {m: list(presets.sweep_window(args.preset, m)) for m in presets.MODELS},
@@ -870,9 +893,23 @@ def _reproduce(args) -> None:
         # The classical laws (and the PD law the residual MPC corrects) are those of the
         # round whose law did best on the CFD (refine.choose_baselines).
         laws = ["--baseline-from", final["baseline_from"]] if "baseline_from" in final else []
+        # Beyond the paper: a residual PPO policy trained on the final model around the
+        # PD law the closed loop runs (presets.RESIDUAL_PPO).
+        residual, controllers = root / "ppo_residual" / m, [DEFAULT_CONTROLLERS[m]]
+        if m in presets.RESIDUAL_PPO_MODELS:
+            cfg = presets.ppo_residual_config(args.preset, m)
+            if laws:
+                gains = read_settings(final["baseline_from"])["lift_pd"]
+                cfg = dataclasses.replace(cfg, base_gains=tuple(float(g) for g in gains))
+            if not policy_matches(residual, final["fml_dir"], cfg,
+                                  sweep_window=presets.sweep_window(args.preset, m)):
+                timing.run(f"train-ppo-residual {m}", [
+                    "train-ppo", *common, "--model", m, "--fml-dir", final["fml_dir"],
+                    "--residual", *laws, "--out", str(residual)])
+            controllers = [controllers[0] + ",ppo_residual", "--ppo-residual-dir", str(residual)]
         timing.run(f"control {kind}", ["control", *common, "--model", m, "--fml-dir",
                                        final["fml_dir"], "--ppo-dir", final["ppo_dir"], *laws,
-                                       "--controllers", DEFAULT_CONTROLLERS[m],
+                                       "--controllers", *controllers,
                                        "--out", str(root / "control" / kind),
                                        "--workers", str(workers),
                                        "--phases", ",".join(
@@ -1096,6 +1133,13 @@ def main(argv=None) -> None:
         if name == "train-ppo":
             p.add_argument("--fml-dir", default=None)
             p.add_argument("--episodes", type=_count, default=None, help="override the preset")
+            p.add_argument("--residual", action="store_true",
+                           help="the preset's residual policy (corrections of the PD lift "
+                                "law, presets.RESIDUAL_PPO) instead of the plain one")
+            p.add_argument("--baseline-from", default=None, metavar="JSON",
+                           help="the PD law a residual policy corrects, from this sweep (a "
+                                "baselines.json or surrogate_eval.json; default: the sweep "
+                                "on the same surrogate)")
         if name in ("train-ppo", "refine"):
             p.add_argument("--ppo", action="append", metavar="KEY=VALUE",
                            help="override a PPOConfig field (repeatable), e.g. seeds=2 or "

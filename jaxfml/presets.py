@@ -293,6 +293,28 @@ def ppo_config(preset: str, model: str = "fml1"):
             "paper": PPOConfig(n_envs=50, episodes=5000, seeds=4)}[preset]
 
 
+RESIDUAL_PPO = dict(residual=0.1, bootstrap=True, episode_steps=1000)
+"""The residual PPO policy ``reproduce`` trains on each refined model: corrections of at
+most 0.1 to the PD lift law the closed loop runs (MPC's bound, ``mpc.PD_TAIL``), learnt
+on episodes of 1,000 steps whose 200-step segments are bootstrapped, so that four fifths
+of its samples are of the controlled flow rather than the switch-on transient
+(docs/design.md, section 12)."""
+
+
+RESIDUAL_PPO_MODELS = ("fml1",)
+"""The models ``reproduce`` trains a residual PPO policy on. Not FML-2: on the refined
+FML-2 of the shipped pipeline the same policy (around the Type-II PD law) gave 22.1% at
+Re 300 and 6.6-7.1% at Re 500 on the CFD, against 28.5% and 34.2% for the law itself;
+its 1,000-step episodes run the Re-blind model long past the few time units over which
+its input window still carries the Re (docs/design.md, section 12)."""
+
+
+def ppo_residual_config(preset: str, model: str = "fml1"):
+    """:func:`ppo_config` with :data:`RESIDUAL_PPO`; its ``base_gains`` are left to the
+    caller (the law of the closed loop's sweep)."""
+    return dataclasses.replace(ppo_config(preset, model), **RESIDUAL_PPO)
+
+
 def sweep_window(preset: str, model: str) -> tuple[int, int | None]:
     """(episode steps, scored last steps) of the baseline sweep on ``model``. FML-1 of
     ``quick`` and ``paper``: the CFD's own score, T = 200 scored over its last 100

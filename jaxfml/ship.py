@@ -6,12 +6,13 @@ finished reproduce run into ``jaxfml/assets/<preset>`` and writes its ``manifest
 * ``data/<model>_<preset>``: the base data set of each model (FML-1, FML-2);
 * ``fml/<model>_<preset>``, ``ppo/<model>_<preset>``: the flow maps trained on them and the
   PPO policies trained on those;
-* ``refined/<model>/{fml,ppo,measured,refine.json,refine.md,baselines.json}``: the last
-  round's model of the closed-loop refinement, the PPO policy it chose among the rounds',
-  the CFD runs it was measured on (the final round's noise-free runs from the developed
-  state, which that model was not trained on) and the baseline sweep whose settings the
-  classical laws take (the round it chose); ``ppo_fml`` beside them when the chosen policy
-  was trained on a model of a round in between;
+* ``refined/<model>/{fml,ppo,ppo_residual,measured,refine.json,refine.md,baselines.json}``:
+  the last round's model of the closed-loop refinement, the PPO policy it chose among the
+  rounds', the residual PPO policy trained on that model around the closed loop's PD law
+  (``presets.RESIDUAL_PPO_MODELS``), the CFD runs it was measured on (the final round's
+  noise-free runs from the developed state, which that model was not trained on) and the
+  baseline sweep whose settings the classical laws take (the round it chose); ``ppo_fml``
+  beside them when the chosen policy was trained on a model of a round in between;
 
 The manifest records the configs, the PPO policy's surrogate score beside the best
 classical baseline, and the final round's per-controller errors, so that ``tests/
@@ -127,6 +128,12 @@ def _refined(root: Path, preset: str, tmp: Path) -> dict:
                   "final_round": [{k: r[k] for k in _FINAL_KEYS} for r in report["rows"]
                                   if r["round"] == rounds],
                   "ppo_cfd_reduction_pct": cfd_pct(report["rows"], chosen)}
+        if m in presets.RESIDUAL_PPO_MODELS:
+            # The residual PPO policy, trained on the final model around the closed loop's
+            # PD law.
+            shutil.copytree(root / "ppo_residual" / m, dst / "ppo_residual", ignore=_SKIP)
+            out[m]["ppo_residual_dir"] = f"refined/{m}/ppo_residual"
+            out[m]["ppo_residual_surrogate_reduction_pct"] = _score(dst / "ppo_residual")[0]
     return out
 
 

@@ -159,8 +159,8 @@ def test_ppo_mpc_and_baselines_on_the_tiny_surrogate(tiny_run):
 
 def test_reproduce_runs_type1_and_type2_and_resumes(tiny_run, capsys):
     type1 = json.loads((tiny_run / "control" / "type1" / "re120" / "results.json").read_text())
-    assert set(type1["runs"]) == {"baseline", "constant", "lift_p", "lift_pd", "ppo", "mpc",
-                                  "gain_mpc"}
+    assert set(type1["runs"]) == {"baseline", "constant", "lift_p", "lift_pd", "ppo",
+                                  "ppo_residual", "mpc", "gain_mpc"}  # residual: FML-1 only
     assert set(type1["surrogate_reduction_pct"]) == {"zero", *type1["runs"]} - {"baseline"}
     type2 = json.loads((tiny_run / "control" / "type2" / "summary.json").read_text())
     assert set(type2) == {"110", "140"} and all(
@@ -191,9 +191,21 @@ def test_reproduce_runs_type1_and_type2_and_resumes(tiny_run, capsys):
     assert len(calls) == 2 and set(calls[0]["stages"]) >= set(calls[1]["stages"]) >= {
         "generate fml1", "train-fml fml2", "refine fml2", "control type2"}
     assert {"train-ppo fml1", "validate-fml fml2", "train-ppo fml2"} <= set(calls[0]["stages"])
-    # The residual PPO policy is an option of train-ppo, not a stage of the pipeline.
-    assert not any("residual" in s for s in calls[0]["stages"])
-    assert not (tiny_run / "ppo_residual").exists()
+    # The residual PPO policy is trained on the final model around the PD law the closed
+    # loop runs (that of the round refine chose), for FML-1 alone; only the first call
+    # trains it.
+    assert "train-ppo-residual fml1" in calls[0]["stages"]
+    assert not any("residual" in s for s in calls[1]["stages"])
+    assert presets.RESIDUAL_PPO_MODELS == ("fml1",)
+    assert not (tiny_run / "ppo_residual" / "fml2").exists()
+    final = json.loads((tiny_run / "refine" / "fml1" / "final.json").read_text())
+    rinfo = json.loads((tiny_run / "ppo_residual" / "fml1" / "policy.json").read_text())
+    assert rinfo["fml_dir"] == final["fml_dir"]
+    assert rinfo["ppo"] == {**rinfo["ppo"], **presets.RESIDUAL_PPO}
+    case = json.loads((tiny_run / "control" / "type1" / "re120" / "results.json").read_text())
+    assert rinfo["ppo"]["base_gains"] == case["baseline_settings"]["lift_pd"]
+    assert case["run_info"]["ppo_residual"]["ppo_residual_dir"] == str(
+        tiny_run / "ppo_residual" / "fml1")
     first, second = (c["total_s"] for c in calls)
     assert first == pytest.approx(sum(calls[0]["stages"].values()), abs=0.5)
     assert second < 0.5 * first

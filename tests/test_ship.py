@@ -8,6 +8,7 @@ import pytest
 
 from jaxfml import presets
 from jaxfml.cli import main
+from jaxfml.control.baselines import read_settings
 from jaxfml.control.train_ppo import load_policy
 from jaxfml.data import load_dataset
 from jaxfml.errors import ConfigError
@@ -53,12 +54,24 @@ def test_ship_assembles_what_the_manifest_names(tiny_run, tmp_path):
         model, params, norm, _ = load_fml(trained_on)
         _, _, pinfo = load_policy(dest / ref["ppo_dir"], n_m=model.config.n_m)
         assert pinfo["fml_digest"] == digest(params, norm, model.config.to_dict())
-        assert "ppo_residual_dir" not in ref
-        assert not (dest / "refined" / m / "ppo_residual").exists()
         runs = sorted(p.name for p in (dest / ref["measured"]).glob("runs_*.npz"))
         assert runs == sorted(f"runs_{c}.npz" for c in {r["controller"] for r in last})
         with np.load(dest / ref["measured"] / runs[0]) as f:
             assert f["eval"].any()
+        # The residual policy (FML-1): trained on the final model around the closed loop's
+        # PD law.
+        if m not in presets.RESIDUAL_PPO_MODELS:
+            assert "ppo_residual_dir" not in ref
+            assert not (dest / "refined" / m / "ppo_residual").exists()
+            continue
+        _, _, rinfo = load_policy(dest / ref["ppo_residual_dir"], n_m=model.config.n_m)
+        model, params, norm, _ = load_fml(dest / ref["fml_dir"])
+        assert rinfo["fml_digest"] == digest(params, norm, model.config.to_dict())
+        assert rinfo["ppo"]["residual"] > 0
+        assert rinfo["ppo"]["base_gains"] == read_settings(
+            dest / ref["baselines"])["lift_pd"]
+        rsum = json.loads((dest / ref["ppo_residual_dir"] / "surrogate_eval.json").read_text())
+        assert ref["ppo_residual_surrogate_reduction_pct"] == rsum["summary"]["ppo_pct"]
 
 
 def test_ship_refuses_other_presets_and_unfinished_runs_and_keeps_the_old(tiny_run,
