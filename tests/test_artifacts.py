@@ -64,10 +64,11 @@ def _surrogate_reduction(fml_dir, policy_dir) -> float:
 
 
 def test_committed_policies_score_what_the_manifest_records():
-    """The shipped PPO policies, run again on the surrogates they were trained on, give the
-    reductions the manifest records. The refined entry's policy is the one `refine` chose
-    (``ppo_round``), and ``ppo_fml_dir`` is the model it was trained on: the base one
-    (round 0), the refined one (the last round) or the one of the round between."""
+    """The shipped PPO policies (and FML-1's residual one), run again on the surrogates they
+    were trained on, give the reductions the manifest records. The refined entry's policy
+    is the one `refine` chose (``ppo_round``), and ``ppo_fml_dir`` is the model it was
+    trained on: the base one (round 0), the refined one (the last round) or the one of the
+    round between."""
     manifest = json.loads((ASSETS / "manifest.json").read_text())
     entry = manifest["policies"]["ppo_fml1"]
     _, _, info = load_policy(ASSETS / entry["policy_dir"], n_m=presets.fml_config(
@@ -79,6 +80,10 @@ def test_committed_policies_score_what_the_manifest_records():
     ref = manifest["refined"]["fml1"]
     refined = _surrogate_reduction(ASSETS / ref["ppo_fml_dir"], ASSETS / ref["ppo_dir"])
     assert refined == pytest.approx(ref["ppo_surrogate_reduction_pct"], abs=0.05)
+    # The residual policy, on the final model it was trained on (the law it corrects is
+    # part of the policy folder).
+    residual = _surrogate_reduction(ASSETS / ref["fml_dir"], ASSETS / ref["ppo_residual_dir"])
+    assert residual == pytest.approx(ref["ppo_residual_surrogate_reduction_pct"], abs=0.05)
 
 
 def test_manifest_names_the_configs_that_made_the_models():
