@@ -594,6 +594,7 @@ def _control_case(state: dict, case: tuple[float, float], progress: bool = True)
     from jaxfml.closed_loop import run_comparison
     from jaxfml.control.env import SurrogateParams
     from jaxfml.control.evaluate import episode_starts
+    from jaxfml.io import atomic_write_json
     from jaxfml.report import case_folder
 
     args, (re, phase) = state["args"], case
@@ -602,18 +603,39 @@ def _control_case(state: dict, case: tuple[float, float], progress: bool = True)
     if re not in state["predicted"]:
         # What the surrogate itself predicts for each controller, from this Re's developed
         # history (the CFD run's start): a shortfall on the CFD with a high prediction is
-        # the model's, a low prediction the optimiser's.
-        _, hist, _ = developed_states(cfd, [re], cache_dir=args.cache, progress=progress,
-                                      **spin_up)
-        h = jnp.asarray(hist[0][None, -SURROGATE_HISTORY:])
-        state["predicted"][re] = {
-            n: r["reduction_pct"] for n, r in state["compare"](
+        # the model's, a low prediction the optimiser's. Kept beside the runs, keyed like
+        # them, so that a resumed comparison does not redo minutes of surrogate MPC.
+        path = state["out"] / f"surrogate_re{re:g}.json"
+        setup = {"re": float(re), "cfd": cfd.key(), "history": SURROGATE_HISTORY,
+                 "t_end": float(state["t_end"]), "controllers": sorted(state["controllers"]),
+                 **state["info"], "run_info": state["run_info"]}
+        stored = _stored_prediction(path, setup)
+        if stored is None:
+            _, hist, _ = developed_states(cfd, [re], cache_dir=args.cache,
+                                          progress=progress, **spin_up)
+            h = jnp.asarray(hist[0][None, -SURROGATE_HISTORY:])
+            stored = {n: r["reduction_pct"] for n, r in state["compare"](
                 SurrogateParams(*state["fml"], h), episode_starts(h, state["n_m"])).items()}
+            atomic_write_json(path, {"setup": setup, "reduction_pct": stored})
+        state["predicted"][re] = stored
     return run_comparison(cfd, re, state["controllers"], state["n_m"],
                           case_folder(state["out"], re, phase), t_end=state["t_end"],
                           cache_dir=args.cache, spin_up=spin_up, info=state["info"],
                           phase=phase, run_info=state["run_info"],
                           surrogate=state["predicted"][re], progress=progress)
+
+
+def _stored_prediction(path: Path, setup: dict) -> dict | None:
+    """The surrogate's predictions {controller: reduction in percent} stored at ``path``
+    for exactly ``setup`` (compared as JSON), else None (missing, unreadable or made for
+    other models, controllers or settings)."""
+    try:
+        rec = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(rec, dict) or rec.get("setup") != json.loads(json.dumps(setup)):
+        return None
+    return rec.get("reduction_pct")
 
 
 def _worker_case(state: dict, case: tuple[float, float]) -> dict:

@@ -82,15 +82,24 @@ def test_control_refuses_runs_of_a_model_retrained_in_place(tmp_path):
             "--fml-dir", str(fml), "--t-end", "0.3", "--out", str(tmp_path / "k"),
             "--cache", str(tmp_path / "cache")]
     main(argv)
-    main(argv)  # same model: the stored runs are reloaded
+    # The surrogate's predictions are kept beside the runs, keyed like them.
+    pred = tmp_path / "k" / f"surrogate_re{presets.type1_reynolds('tiny'):g}.json"
+    stamp, first = pred.stat().st_mtime_ns, json.loads(pred.read_text())
+    assert set(first["reduction_pct"]) == {"zero", "mpc", "gain_mpc"}
+    main(argv)  # same model: the stored runs and predictions are reloaded
+    assert pred.stat().st_mtime_ns == stamp
     with pytest.raises(RunFileError, match="gain_mpc"):
         main([*argv, "--gain-mpc", "horizon=30"])
+    # Other settings: predicted again (before the stored run was refused).
+    again = json.loads(pred.read_text())["setup"]
+    assert again["run_info"]["gain_mpc"]["gain_mpc"]["horizon"] == 30
     model, params, norm, info = load_fml(fml)
     info = {k: v for k, v in info.items() if k not in ("format", "version", "fml")}
     export_model(fml, model.config, jax.tree_util.tree_map(lambda x: 1.01 * x, params), norm,
                  info)
     with pytest.raises(RunFileError, match="fml_digest"):
         main(argv)
+    assert json.loads(pred.read_text())["setup"]["fml_digest"] != first["setup"]["fml_digest"]
 
 
 def test_control_on_pinned_workers_gives_the_runs_of_one_process(tmp_path):

@@ -180,6 +180,8 @@ def test_reproduce_runs_type1_and_type2_and_resumes(tiny_run, capsys):
     config = json.loads((tiny_run / "config.json").read_text())
     assert config["type2_re"] == [110.0, 140.0]
     runs = sorted((tiny_run / "control").glob("*/re*/*.npz"))
+    runs += sorted((tiny_run / "control").glob("*/surrogate_re*.json"))  # the predictions
+    assert len([p for p in runs if p.suffix == ".json"]) == 3  # Type-I's Re, Type-II's two
     stamps = [p.stat().st_mtime_ns for p in runs]
     main(["reproduce", "--preset", "tiny", "--out", str(tiny_run), "--cache",
           str(tiny_run / "cache")])
