@@ -836,7 +836,7 @@ def _figures(args) -> None:
 
 def _demo(args) -> None:
     """Type-I at Re = 300 with the shipped models: baseline, the classical controllers,
-    PPO and MPC."""
+    PPO (and the residual PPO of the refined models) and MPC."""
     from jaxfml import presets
     from jaxfml.io import read_tagged_json
 
@@ -845,15 +845,20 @@ def _demo(args) -> None:
         # The classical laws of the sweep the refinement chose (refine.choose_baselines).
         pick = lambda m: (assets / m["refined"]["fml1"]["fml_dir"],
                           assets / m["refined"]["fml1"]["ppo_dir"],
-                          m["refined"]["fml1"].get("baselines"))
+                          m["refined"]["fml1"].get("baselines"),
+                          m["refined"]["fml1"].get("ppo_residual_dir"))
     else:
         pick = lambda m: (assets / m["models"]["fml1"]["fml_dir"],
-                          assets / m["policies"]["ppo_fml1"]["policy_dir"], None)
-    _, (fml_dir, ppo_dir, laws) = read_tagged_json(
+                          assets / m["policies"]["ppo_fml1"]["policy_dir"], None, None)
+    _, (fml_dir, ppo_dir, laws, residual) = read_tagged_json(
         assets / "manifest.json", "jaxfml.assets.v1", pick, SystemExit)
+    controllers = args.controllers or (DEFAULT_CONTROLLERS["fml1"]
+                                       + (",ppo_residual" if residual else ""))
     argv = ["control", "--preset", args.preset, "--model", "fml1", "--controllers",
-            args.controllers or DEFAULT_CONTROLLERS["fml1"], "--fml-dir", str(fml_dir),
+            controllers, "--fml-dir", str(fml_dir),
             "--ppo-dir", str(ppo_dir), "--out", args.out, "--cache", args.cache]
+    if residual is not None:
+        argv += ["--ppo-residual-dir", str(assets / residual)]
     if laws is not None:
         argv += ["--baseline-from", str(assets / laws)]
     if args.re is not None:

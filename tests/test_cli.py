@@ -33,14 +33,14 @@ def test_simulate_rejects_bad_control(tmp_path):
 
 
 def test_demo_runs_end_to_end_with_the_shipped_models(tmp_path, capsys):
-    """The README's main command on tiny settings: baseline, the classical controllers, PPO
-    and MPC, table, figures."""
+    """The README's main command on tiny settings: baseline, the classical controllers, PPO,
+    the residual PPO and MPC, table, figures."""
     out = tmp_path / "demo"
     main(["demo", "--preset", "tiny", "--out", str(out), "--cache", str(tmp_path / "cache")])
     assert "mean C_D" in capsys.readouterr().out
     res = json.loads((out / "re120" / "results.json").read_text())
-    assert set(res["runs"]) == {"baseline", "constant", "lift_p", "lift_pd", "ppo", "mpc",
-                                "gain_mpc"}
+    assert set(res["runs"]) == {"baseline", "constant", "lift_p", "lift_pd", "ppo",
+                                "ppo_residual", "mpc", "gain_mpc"}
     # The classical laws are the shipped sweep the refinement chose, not a new sweep.
     from jaxfml import presets
     from jaxfml.control.baselines import read_settings
@@ -49,15 +49,17 @@ def test_demo_runs_end_to_end_with_the_shipped_models(tmp_path, capsys):
     assert res["baseline_settings"] == read_settings(shipped)
     assert not (out / "baselines.json").exists()
     assert set(res["surrogate_reduction_pct"]) == {"zero", "constant", "lift_p", "lift_pd",
-                                                   "ppo", "mpc", "gain_mpc"}
+                                                   "ppo", "ppo_residual", "mpc", "gain_mpc"}
+    assert res["run_info"]["ppo_residual"]["ppo_residual_dir"].endswith(
+        "refined/fml1/ppo_residual")
     assert res["fml_dir"].endswith("refined/fml1/fml") and res["cfd"]["cells_per_d"] == 8
     for name, row in res["runs"].items():
         assert 1.0 < row["cd_mean"] < 2.0 and row["u_abs"] <= 1.0, name
     assert res["runs"]["baseline"]["u_abs"] == 0.0
     table = (out / "results.md").read_text()
-    assert table.count("| 120 | 8 |") == 7
+    assert table.count("| 120 | 8 |") == 8
     # Learned rows carry their margin over the best classical run, which is marked.
-    assert table.count(" pts |") == 3 and table.count("| best |") == 1
+    assert table.count(" pts |") == 4 and table.count("| best |") == 1
     for fig in ("closed_loop.png", "vorticity.png"):
         assert (out / "re120" / fig).stat().st_size > 10_000
     main(["figures", str(out)])  # redrawn from the stored runs alone
