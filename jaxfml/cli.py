@@ -423,9 +423,17 @@ def _train_ppo_config(args):
         if not cfg.residual:
             raise SystemExit("--baseline-from gives the PD law a residual policy corrects: "
                              "add --residual (or --ppo residual=RHO)")
-        gains = _read_baseline_settings(args.baseline_from)["lift_pd"]
-        cfg = dataclasses.replace(cfg, base_gains=tuple(float(g) for g in gains))
+        cfg = _correcting_law_of(cfg, args.baseline_from)
     return cfg
+
+
+def _correcting_law_of(cfg, sweep_path):
+    """The residual PPOConfig ``cfg`` correcting the lift_pd law of the sweep at
+    ``sweep_path`` (a baselines.json or surrogate_eval.json)."""
+    import dataclasses
+
+    gains = _read_baseline_settings(sweep_path)["lift_pd"]
+    return dataclasses.replace(cfg, base_gains=tuple(float(g) for g in gains))
 
 
 def _train_ppo(args) -> None:
@@ -871,10 +879,7 @@ def _demo(args) -> None:
 
 def _reproduce(args) -> None:
     """Every stage from nothing into one folder; each stage resumes or skips finished work."""
-    import dataclasses
-
     from jaxfml import presets
-    from jaxfml.control.baselines import read_settings
     from jaxfml.control.train_ppo import policy_matches
     from jaxfml.io import atomic_write_json
 
@@ -926,8 +931,7 @@ def _reproduce(args) -> None:
         if m in presets.RESIDUAL_PPO_MODELS:
             cfg = presets.ppo_residual_config(args.preset, m)
             if laws:
-                gains = read_settings(final["baseline_from"])["lift_pd"]
-                cfg = dataclasses.replace(cfg, base_gains=tuple(float(g) for g in gains))
+                cfg = _correcting_law_of(cfg, final["baseline_from"])
             if not policy_matches(residual, final["fml_dir"], cfg,
                                   sweep_window=presets.sweep_window(args.preset, m)):
                 timing.run(f"train-ppo-residual {m}", [
