@@ -591,46 +591,58 @@ def _control_state(args, settings: dict | None = None) -> dict:
             "compare": compare, "t_end": t_end, "predicted": {}}
 
 
-def _control_case(state: dict, case: tuple[float, float], progress: bool = True) -> dict:
-    """One comparison of ``jaxfml control``: every controller and the uncontrolled baseline
-    at Re = ``case[0]`` from the start phase ``case[1]``, beside what the surrogate predicts
-    for each (once per Re and process)."""
+def _prediction(state: dict, re: float, progress: bool = True) -> dict:
+    """What the surrogate itself predicts for each controller at Re = ``re``, from that
+    Re's developed history (the CFD runs' start): {controller: reduction in percent}. A
+    shortfall on the CFD with a high prediction is the model's, a low prediction the
+    optimiser's. Kept beside the runs in ``surrogate_re<Re>.json``, keyed like them, so
+    that it is made once per Re however many processes and calls ask for it."""
     import jax.numpy as jnp
 
     from jaxfml import presets
     from jaxfml.cfd.developed import developed_states
-    from jaxfml.closed_loop import run_comparison
     from jaxfml.control.env import SurrogateParams
     from jaxfml.control.evaluate import episode_starts
     from jaxfml.io import atomic_write_json
+
+    if re in state["predicted"]:
+        return state["predicted"][re]
+    args = state["args"]
+    cfd = presets.closed_loop_cfd(args.preset, re, args.q_max, args.cells_per_d)
+    path = state["out"] / f"surrogate_re{re:g}.json"
+    setup = {"re": float(re), "cfd": cfd.key(), "history": SURROGATE_HISTORY,
+             "t_end": float(state["t_end"]), "controllers": sorted(state["controllers"]),
+             **state["info"], "run_info": state["run_info"]}
+    stored = _stored_prediction(path, setup)
+    if stored is None:
+        _, hist, _ = developed_states(cfd, [re], cache_dir=args.cache, progress=progress,
+                                      **presets.spin_up_kwargs(args.preset))
+        h = jnp.asarray(hist[0][None, -SURROGATE_HISTORY:])
+        stored = {n: r["reduction_pct"] for n, r in state["compare"](
+            SurrogateParams(*state["fml"], h), episode_starts(h, state["n_m"])).items()}
+        atomic_write_json(path, {"setup": setup, "reduction_pct": stored})
+    state["predicted"][re] = stored
+    return stored
+
+
+def _control_case(state: dict, case: tuple[float, float], progress: bool = True) -> dict:
+    """One comparison of ``jaxfml control``: every controller and the uncontrolled baseline
+    at Re = ``case[0]`` from the start phase ``case[1]``, beside what the surrogate predicts
+    for each (:func:`_prediction`, asked for once the CFD runs are done, so that a worker
+    finds it made by the task that predicts it)."""
+    from jaxfml import presets
+    from jaxfml.closed_loop import run_comparison
     from jaxfml.report import case_folder
 
     args, (re, phase) = state["args"], case
-    cfd = presets.closed_loop_cfd(args.preset, re, args.q_max, args.cells_per_d)
-    spin_up = presets.spin_up_kwargs(args.preset)
-    if re not in state["predicted"]:
-        # What the surrogate itself predicts for each controller, from this Re's developed
-        # history (the CFD run's start): a shortfall on the CFD with a high prediction is
-        # the model's, a low prediction the optimiser's. Kept beside the runs, keyed like
-        # them, so that a resumed comparison does not redo minutes of surrogate MPC.
-        path = state["out"] / f"surrogate_re{re:g}.json"
-        setup = {"re": float(re), "cfd": cfd.key(), "history": SURROGATE_HISTORY,
-                 "t_end": float(state["t_end"]), "controllers": sorted(state["controllers"]),
-                 **state["info"], "run_info": state["run_info"]}
-        stored = _stored_prediction(path, setup)
-        if stored is None:
-            _, hist, _ = developed_states(cfd, [re], cache_dir=args.cache,
-                                          progress=progress, **spin_up)
-            h = jnp.asarray(hist[0][None, -SURROGATE_HISTORY:])
-            stored = {n: r["reduction_pct"] for n, r in state["compare"](
-                SurrogateParams(*state["fml"], h), episode_starts(h, state["n_m"])).items()}
-            atomic_write_json(path, {"setup": setup, "reduction_pct": stored})
-        state["predicted"][re] = stored
-    return run_comparison(cfd, re, state["controllers"], state["n_m"],
+    return run_comparison(presets.closed_loop_cfd(args.preset, re, args.q_max,
+                                                  args.cells_per_d),
+                          re, state["controllers"], state["n_m"],
                           case_folder(state["out"], re, phase), t_end=state["t_end"],
-                          cache_dir=args.cache, spin_up=spin_up, info=state["info"],
-                          phase=phase, run_info=state["run_info"],
-                          surrogate=state["predicted"][re], progress=progress)
+                          cache_dir=args.cache, spin_up=presets.spin_up_kwargs(args.preset),
+                          info=state["info"], phase=phase, run_info=state["run_info"],
+                          surrogate=lambda: _prediction(state, re, progress),
+                          progress=progress)
 
 
 def _stored_prediction(path: Path, setup: dict) -> dict | None:
@@ -646,8 +658,12 @@ def _stored_prediction(path: Path, setup: dict) -> dict | None:
     return rec.get("reduction_pct")
 
 
-def _worker_case(state: dict, case: tuple[float, float]) -> dict:
-    return _control_case(state, case, progress=False)
+def _worker_task(state: dict, task: tuple[str, object]):
+    """A task of ``jaxfml control`` on a worker: ("predict", Re) or ("case", (Re, phase))."""
+    kind, what = task
+    if kind == "predict":
+        return _prediction(state, what, progress=False)
+    return _control_case(state, what, progress=False)
 
 
 def _case_name(case: tuple[float, float]) -> str:
@@ -656,7 +672,6 @@ def _case_name(case: tuple[float, float]) -> str:
 
 
 def _control(args) -> None:
-    import collections
 
     from jaxfml import presets
     from jaxfml.report import write_report
@@ -669,28 +684,32 @@ def _control(args) -> None:
     # The costliest first (a higher Re takes smaller steps), so that workers end together.
     cases = sorted(((float(re), float(p)) for re in reynolds for p in args.phases),
                    key=lambda c: -c[0])
-    workers = worker_count(args.workers, len(cases))
+    # The surrogate's predictions (minutes of surrogate MPC per Re) are tasks of their
+    # own, handed out first, so that each is made once and the cases find them made.
+    tasks = ([("predict", re) for re in sorted({c[0] for c in cases}, reverse=True)]
+             + [("case", c) for c in cases])
+    workers = worker_count(args.workers, len(tasks))
     if workers > 1:
         from tqdm.auto import tqdm
 
         from jaxfml.cfd.developed import developed_states
         from jaxfml.workers import pinned_map
 
-        # A Re of several start phases is spun up here, alone as in one process, so that
-        # no two workers make the same developed state at once.
-        phases_of = collections.Counter(re for re, _ in cases)
-        for re in sorted(re for re, n in phases_of.items() if n > 1):
+        # Every Re is spun up here, alone as in one process (a prediction and a case start
+        # from the same developed state), so that no two workers make it at once.
+        for re in sorted({c[0] for c in cases}):
             developed_states(presets.closed_loop_cfd(args.preset, re, args.q_max,
                                                      args.cells_per_d), [re],
                              cache_dir=args.cache, **presets.spin_up_kwargs(args.preset))
         setup_args = (args, state["settings"])
-        done = pinned_map(_worker_case, cases, _control_state, setup_args, workers)
-        with tqdm(total=len(cases), desc=f"closed loop, {workers} workers",
-                  unit="case") as bar:
+        done = pinned_map(_worker_task, tasks, _control_state, setup_args, workers)
+        with tqdm(total=len(tasks), desc=f"closed loop, {workers} workers",
+                  unit="task") as bar:
             for i, table in done:
                 bar.update()
-                with bar.external_write_mode():
-                    _print_comparison(_case_name(cases[i]), table)
+                if tasks[i][0] == "case":
+                    with bar.external_write_mode():
+                        _print_comparison(_case_name(tasks[i][1]), table)
     else:
         for case in sorted(cases):
             _print_comparison(_case_name(case), _control_case(state, case))
@@ -1001,8 +1020,16 @@ class _StageTimer:
         atomic_write_text(self.path.with_suffix(".md"), self.table())
 
     def table(self) -> str:
-        """Markdown table of the stages' wall times in minutes, one column per call."""
-        names = list(dict.fromkeys(n for c in self.calls for n in c.get("order", c["stages"])))
+        """Markdown table of the stages' wall times in minutes, one column per call, the
+        stages in the order they run: a stage first run by a later call goes in after the
+        stage that call ran before it (a resumed call skips the stages it finds done)."""
+        names: list[str] = []
+        for c in self.calls:
+            prev = None
+            for n in c.get("order", c["stages"]):
+                if n not in names:
+                    names.insert(0 if prev is None else names.index(prev) + 1, n)
+                prev = n
         head = ["stage", *(f"call {i + 1} ({c['started']})" for i, c in enumerate(self.calls))]
         cell = lambda c, n: f"{c['stages'][n] / 60:.1f}" if n in c["stages"] else "-"
         lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]

@@ -198,7 +198,7 @@ def score_window(t_end: float) -> float:
 def run_comparison(cfd: CylinderConfig, re: float, controllers: dict, n_m: int, out,
                    t_end: float = 200.0, cache_dir="runs/cache", progress: bool = True,
                    spin_up: dict | None = None, info: dict | None = None,
-                   surrogate: dict | None = None, phase: float = 0.0,
+                   surrogate: dict | Callable[[], dict] | None = None, phase: float = 0.0,
                    run_info: dict | None = None) -> dict:
     """The uncontrolled baseline and each controller from the same developed state.
 
@@ -209,7 +209,8 @@ def run_comparison(cfd: CylinderConfig, re: float, controllers: dict, n_m: int, 
       info: extra metadata for ``results.json`` and every run's setup (model folders,
         preset, ...).
       surrogate: {name: drag reduction in percent the controller's own surrogate predicts}
-        (``"zero"`` for the baseline), kept in ``results.json`` beside the CFD's.
+        (``"zero"`` for the baseline), kept in ``results.json`` beside the CFD's; or a
+        function returning it, called once the runs are done.
       phase: uncontrolled time after the developed state before every run starts
         (:func:`run_closed_loop`); part of each run's setup when it is not 0.
       run_info: {name: metadata of that run only} (the folder and digest of a policy only
@@ -238,6 +239,8 @@ def run_comparison(cfd: CylinderConfig, re: float, controllers: dict, n_m: int, 
                                             spin_up=spin_up, phase=phase)
             save_run(path, results[name], setup)
         table[name] = summarize(results[name], results["baseline"], last=last)
+    if callable(surrogate):
+        surrogate = surrogate()
     atomic_write_json(out / "results.json", {"re": float(re), "t_end": float(t_end),
                                              "phase": float(phase),
                                              "cfd": cfd.to_dict(), "runs": table,

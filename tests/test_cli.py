@@ -92,7 +92,10 @@ def test_control_refuses_runs_of_a_model_retrained_in_place(tmp_path):
     assert pred.stat().st_mtime_ns == stamp
     with pytest.raises(RunFileError, match="gain_mpc"):
         main([*argv, "--gain-mpc", "horizon=30"])
-    # Other settings: predicted again (before the stored run was refused).
+    # The prediction is asked for once the runs are done: a refused comparison leaves it.
+    assert pred.stat().st_mtime_ns == stamp
+    (pred.parent / f"re{presets.type1_reynolds('tiny'):g}" / "gain_mpc.npz").unlink()
+    main([*argv, "--gain-mpc", "horizon=30"])  # other settings: predicted again
     again = json.loads(pred.read_text())["setup"]
     assert again["run_info"]["gain_mpc"]["gain_mpc"]["horizon"] == 30
     model, params, norm, info = load_fml(fml)
@@ -101,12 +104,16 @@ def test_control_refuses_runs_of_a_model_retrained_in_place(tmp_path):
                  info)
     with pytest.raises(RunFileError, match="fml_digest"):
         main(argv)
+    for run in (pred.parent / f"re{presets.type1_reynolds('tiny'):g}").glob("*.npz"):
+        run.unlink()
+    main(argv)  # the retrained model's prediction replaces the old model's
     assert json.loads(pred.read_text())["setup"]["fml_digest"] != first["setup"]["fml_digest"]
 
 
 def test_control_on_pinned_workers_gives_the_runs_of_one_process(tmp_path):
-    """--workers 2 shares the (Re, phase) cases among two processes pinned to a core each:
-    the same runs, tables and report as all cases in this process."""
+    """--workers 2 shares the (Re, phase) cases and the surrogate's per-Re predictions among
+    two processes pinned to a core each: the same runs, predictions, tables and report as
+    all of them in this process."""
     from jaxfml import presets
 
     fml = presets.assets("quick") / "fml" / "fml1_quick"
@@ -122,6 +129,11 @@ def test_control_on_pinned_workers_gives_the_runs_of_one_process(tmp_path):
         for name in ("baseline", "lift_p"):
             assert two["runs"][name]["cd_mean"] == pytest.approx(one["runs"][name]["cd_mean"],
                                                                  rel=1e-5)
+        assert set(two["surrogate_reduction_pct"]) == {"zero", "lift_p"}
+        for name, pct in one["surrogate_reduction_pct"].items():
+            assert two["surrogate_reduction_pct"][name] == pytest.approx(pct, abs=1e-4)
+    for re_ in (110, 140):  # each Re's prediction, made by its own task, is kept once
+        assert (tmp_path / "two" / f"surrogate_re{re_}.json").exists()
     table = (tmp_path / "two" / "results.md").read_text()
     assert len(re.findall(r"\| \+[\d.]+ \| lift_p \|", table)) == 4  # 2 Re x 2 phases
 
@@ -274,3 +286,20 @@ def test_refine_refuses_a_policy_swept_over_another_window(tmp_path):
     (tmp_path / "policy.json").write_text(json.dumps({"format": "jaxfml.ppo.v1"}))
     with pytest.raises(SystemExit, match=r"swept over \[200, None\].*sweeps over \[2000, 1000\]"):
         main(argv)
+
+
+def test_stage_table_puts_a_stage_of_a_later_call_where_it_runs(tmp_path):
+    """reproduce's timing.md lists the stages in the order they run, also when a resumed call
+    runs a stage the first call did not have and skips the stages it found done."""
+    from jaxfml.cli import _StageTimer
+
+    path = tmp_path / "timing.json"
+    path.write_text(json.dumps({"calls": [
+        {"started": "a", "stages": {"generate": 60.0, "refine": 120.0, "control": 180.0},
+         "order": ["generate", "refine", "control"], "total_s": 360.0},
+        {"started": "b", "stages": {"refine": 6.0, "residual": 30.0, "control": 12.0},
+         "order": ["refine", "residual", "control"], "total_s": 48.0}]}))
+    rows = [line.split(" | ")[0].lstrip("| ") for line in
+            _StageTimer(path).table().splitlines()[2:]]
+    assert rows == ["generate", "refine", "residual", "control", "total"]
+    assert "| residual | - | 0.5 | - |" in _StageTimer(path).table()
