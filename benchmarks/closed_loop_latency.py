@@ -1,11 +1,11 @@
 """Controller latency measured inside the closed loop, beside the CFD interval it answers.
 
 The shipped refined FML-1 and its PPO policy drive the CFD at Re = 300
-(``run_closed_loop``) with the preset's controllers: PPO, MPC (the preset's form; the
-residual MPC corrects the PD law of the shipped baseline sweep) and the
-gain-selecting MPC. Each controller call and each 0.1 CFD interval is timed where it
-happens in the loop, after both are compiled, from the cached developed state (spun up
-first if missing).
+(``run_closed_loop``) with the preset's controllers: PPO, the shipped residual PPO
+policy, MPC (the preset's form; the residual MPC corrects the PD law of the shipped
+baseline sweep) and the gain-selecting MPC. Each controller call and each 0.1 CFD
+interval is timed where it happens in the loop, after both are compiled, from the cached
+developed state (spun up first if missing).
 Full: the ``quick`` preset's mesh (26 fine cells/D) and the default mesh (52 fine cells/D,
 the ``paper`` preset's); ``--quick``: the tiny test grid at Re = 120.
 
@@ -29,7 +29,7 @@ from jaxfml.control.train_ppo import load_policy
 from jaxfml.fml.checkpoint import load_fml
 from jaxfml.io import read_tagged_json
 
-CONTROLLERS = ("ppo", "mpc", "gain_mpc")
+CONTROLLERS = ("ppo", "ppo_residual", "mpc", "gain_mpc")
 
 
 def main(argv=None) -> dict:
@@ -46,6 +46,7 @@ def main(argv=None) -> dict:
     model, params, norm, _ = load_fml(assets / refined["fml_dir"])
     n_m = model.config.n_m
     policy, pparams, pinfo = load_policy(assets / refined["ppo_dir"], n_m=n_m)
+    rpolicy, rparams, rinfo = load_policy(assets / refined["ppo_residual_dir"], n_m=n_m)
     settings = read_settings(assets / refined.get("baselines", f"{refined['ppo_dir']}/"
                                                   "surrogate_eval.json"))
     if args.quick:
@@ -57,7 +58,8 @@ def main(argv=None) -> dict:
     for preset, re, cfd in cases:
         ctrls = make_set(CONTROLLERS, model=model, fml=(params, norm),
                          mpc_cfg=presets.mpc_config(preset),
-                         policy=(policy, pparams, pinfo["n_m"]), baseline_settings=settings)
+                         policy=(policy, pparams, pinfo["n_m"]), baseline_settings=settings,
+                         residual_policy=(rpolicy, rparams, rinfo["n_m"]))
         for name, (ctrl, plan0, cp) in ctrls.items():
             name = name.upper()
             tic = time.perf_counter()

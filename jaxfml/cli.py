@@ -642,7 +642,7 @@ def _control_case(state: dict, case: tuple[float, float], progress: bool = True)
                           cache_dir=args.cache, spin_up=presets.spin_up_kwargs(args.preset),
                           info=state["info"], phase=phase, run_info=state["run_info"],
                           surrogate=lambda: _prediction(state, re, progress),
-                          progress=progress)
+                          progress=progress, set_aside_stale=args.set_aside_stale)
 
 
 def _stored_prediction(path: Path, setup: dict) -> dict | None:
@@ -961,6 +961,7 @@ def _reproduce(args) -> None:
                                        final["fml_dir"], "--ppo-dir", final["ppo_dir"], *laws,
                                        "--controllers", *controllers,
                                        "--out", str(root / "control" / kind),
+                                       "--set-aside-stale",
                                        "--workers", str(workers),
                                        "--phases", ",".join(
                                            f"{t:g}" for t in
@@ -1161,6 +1162,9 @@ def main(argv=None) -> None:
             p.add_argument("--baseline-from", default=None, metavar="JSON",
                            help="baseline settings from another sweep (a baselines.json or "
                                 "surrogate_eval.json) instead of a sweep on this model")
+            p.add_argument("--set-aside-stale", action="store_true",
+                           help="rename a stored run made with other settings (or unreadable) "
+                                "to <run>.stale-<k>.npz and redo it, instead of stopping")
         if name in ("generate", "refine", "control"):
             what = {"generate": "the data chunks", "refine": "each round's CFD runs",
                     "control": "the (Re, start phase) cases"}[name]

@@ -189,6 +189,16 @@ def load_run(path, setup: dict | None = None) -> LoopResult:
     return res
 
 
+def _set_aside(path: Path, why: Exception) -> Path:
+    """Renames the run ``path`` to ``<name>.stale-<k>.npz``, the first free k, and says so."""
+    k = 1
+    while (dest := path.with_name(f"{path.stem}.stale-{k}.npz")).exists():
+        k += 1
+    path.rename(dest)
+    log.warning("set aside %s as %s: %s", path.name, dest.name, why)
+    return dest
+
+
 def score_window(t_end: float) -> float:
     """Time units at the end of a closed-loop run that its scores average over: the last
     100, or the second half of a shorter run (the first is the transient)."""
@@ -199,7 +209,7 @@ def run_comparison(cfd: CylinderConfig, re: float, controllers: dict, n_m: int, 
                    t_end: float = 200.0, cache_dir="runs/cache", progress: bool = True,
                    spin_up: dict | None = None, info: dict | None = None,
                    surrogate: dict | Callable[[], dict] | None = None, phase: float = 0.0,
-                   run_info: dict | None = None) -> dict:
+                   run_info: dict | None = None, set_aside_stale: bool = False) -> dict:
     """The uncontrolled baseline and each controller from the same developed state.
 
     Args:
@@ -215,6 +225,9 @@ def run_comparison(cfd: CylinderConfig, re: float, controllers: dict, n_m: int, 
         (:func:`run_closed_loop`); part of each run's setup when it is not 0.
       run_info: {name: metadata of that run only} (the folder and digest of a policy only
         it uses), added to its setup and to ``results.json``.
+      set_aside_stale: a stored run made with another setup, or unreadable, is renamed to
+        ``<name>.stale-<k>.npz`` (the first free k) and redone; by default it stops the
+        comparison (:class:`RunFileError`).
 
     Returns:
       {name: summary row} (see :func:`summarize`, over :func:`score_window`).
@@ -231,8 +244,13 @@ def run_comparison(cfd: CylinderConfig, re: float, controllers: dict, n_m: int, 
                  **(info or {}), **(run_info or {}).get(name, {})}
         path = out / f"{name}.npz"
         if path.exists():
-            results[name] = load_run(path, setup)
-        else:
+            try:
+                results[name] = load_run(path, setup)
+            except RunFileError as exc:
+                if not set_aside_stale:
+                    raise
+                _set_aside(path, exc)
+        if name not in results:
             results[name] = run_closed_loop(cfd, re, ctrl, cp, n_m, t_end=t_end, plan0=plan0,
                                             snapshot_times=(t_end / 2, t_end),
                                             cache_dir=cache_dir, progress=progress,

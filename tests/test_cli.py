@@ -68,7 +68,8 @@ def test_demo_runs_end_to_end_with_the_shipped_models(tmp_path, capsys):
 
 def test_control_refuses_runs_of_a_model_retrained_in_place(tmp_path):
     """Stored runs name the model by content: retraining the model folder in place must not
-    bring back the old model's numbers. A gain-selecting MPC run is keyed by its settings."""
+    bring back the old model's numbers (or, with --set-aside-stale, the old runs are kept
+    aside and redone). A gain-selecting MPC run is keyed by its settings."""
     import shutil
 
     import jax
@@ -104,10 +105,16 @@ def test_control_refuses_runs_of_a_model_retrained_in_place(tmp_path):
                  info)
     with pytest.raises(RunFileError, match="fml_digest"):
         main(argv)
-    for run in (pred.parent / f"re{presets.type1_reynolds('tiny'):g}").glob("*.npz"):
-        run.unlink()
-    main(argv)  # the retrained model's prediction replaces the old model's
+    # reproduce's way: the old model's runs are set aside, kept, and redone.
+    case = pred.parent / f"re{presets.type1_reynolds('tiny'):g}"
+    old_mpc = (case / "mpc.npz").read_bytes()
+    main([*argv, "--set-aside-stale"])
+    assert (case / "mpc.stale-1.npz").read_bytes() == old_mpc
+    assert sorted(p.name for p in case.glob("*.stale-*.npz")) == [
+        "baseline.stale-1.npz", "gain_mpc.stale-1.npz", "mpc.stale-1.npz"]
     assert json.loads(pred.read_text())["setup"]["fml_digest"] != first["setup"]["fml_digest"]
+    main(argv)  # the new runs are found, nothing set aside again
+    assert not (case / "mpc.stale-2.npz").exists()
 
 
 def test_control_on_pinned_workers_gives_the_runs_of_one_process(tmp_path):
