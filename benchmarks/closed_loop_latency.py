@@ -73,8 +73,8 @@ def main(argv=None) -> dict:
                          "controller": name, "controller_p50_ms": p50,
                          "controller_p99_ms": float(np.percentile(res.controller_ms, 99)),
                          "cfd_interval_ms": cfd_ms, "ratio": p50 / cfd_ms,
-                         "loop_ms_per_interval": 1e3 * float(np.mean(res.cfd_ms
-                                                                     + res.controller_ms)),
+                         "loop_ms_per_interval": float(np.mean(res.cfd_ms
+                                                               + res.controller_ms)),
                          "wall_s_with_setup": wall})
     print(f"{'grid':24s} {'ctrl':>8s} {'p50 ms':>8s} {'p99 ms':>8s} {'CFD ms':>8s} "
           f"{'ratio':>7s}")

@@ -210,6 +210,7 @@ def run_dfg(out_dir, resolutions=(20, 40), boundaries=("markers", "mask"),
     out = Path(out_dir)
     path = out / "dfg.json"
     rows = json.loads(path.read_text())["rows"] if path.exists() else []
+    orders = dfg_orders(rows)
     for test in tests:
         for ib in boundaries:
             for n in resolutions:
@@ -224,7 +225,7 @@ def run_dfg(out_dir, resolutions=(20, 40), boundaries=("markers", "mask"),
                 orders = dfg_orders(rows)
                 atomic_write_json(path, {"rows": rows, "bounds": DFG_BOUNDS, "orders": orders})
                 atomic_write_text(out / "dfg.md", _dfg_table(rows, orders))
-    return {"rows": rows, "orders": dfg_orders(rows)}
+    return {"rows": rows, "orders": orders}
 
 
 def dfg_orders(rows) -> list[dict]:
