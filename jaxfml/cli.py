@@ -1075,7 +1075,7 @@ def main(argv=None) -> None:
                    help="instead: 2D-2 with the outflow moved, half the time step, (markers) "
                         "the markers on the surface and the interior forced 2 cells deep or "
                         "not at all, and the control-volume force, at --cells-per-d with --ib")
-    p.add_argument("--ib", choices=("markers", "mask"), default="markers",
+    p.add_argument("--ib", choices=("markers", "mask", "ghost"), default="markers",
                    help="immersed boundary of the validation and --stability runs")
     p.add_argument("--stretched", action="store_true",
                    help="the stretched mesh family (fine cells/D from --resolutions, or "

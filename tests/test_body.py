@@ -152,3 +152,38 @@ def test_interior_forcing_stays_clear_of_the_marker_stencils():
             assert 2.0 < reach < cfg.ib_interior_depth - 1.0, reach
             assert depth[mask > 0].min() > reach + 1.0
             assert not np.any(mask.ravel()[mk.idx[mk.weight > 0]])
+
+
+def test_ghost_faces_continue_a_linear_field_exactly_from_free_fluid_faces():
+    """The ghost-cell boundary prescribes every face beside a body cell down to the band,
+    reads each from four free fluid faces, and continues a linear field exactly: image
+    point, surface point and face lie on one normal (docs/design.md, section 14)."""
+    from jaxfml.cfd.body import GHOST_BAND, beside_body
+
+    cfg = CylinderConfig(cells_per_d=20, re_max=300.0, ib="ghost")
+    b = make_body(cfg)
+    (xu, yu), (xv, yv), _ = face_coordinates(cfg)
+    body_cells = np.asarray(b.fluid_cells) == 0
+    assert abs(body_cells.sum() * cfg.h**2 - math.pi * RADIUS**2) < 0.02
+    for k, (g, mask, x, y) in enumerate(((b.ghosts_u, b.mask_u, xu, yu),
+                                         (b.ghosts_v, b.mask_v, xv, yv))):
+        r = np.hypot(x, y).ravel()
+        near = beside_body(body_cells, k).ravel()
+        # Every face beside the body is prescribed or holds the interior field, never both.
+        held = np.zeros(r.size, bool)
+        held[g.idx] = True
+        assert not np.any(held & (mask.ravel() > 0))
+        assert np.all(held | (mask.ravel() > 0) | ~near)
+        assert np.all(r[mask.ravel() > 0] < RADIUS - GHOST_BAND * cfg.h)
+        assert not np.any(near[g.stencil])  # the image points read free faces only
+        np.testing.assert_allclose(g.weight.sum(1), 1.0, atol=1e-6)
+        theta = np.arctan2(y.ravel()[g.idx], x.ravel()[g.idx])
+        field = lambda px, py: 0.3 + 0.8 * px - 1.7 * py
+        f = field(x.ravel(), y.ravel())
+        surface = field(RADIUS * np.cos(theta), RADIUS * np.sin(theta))
+        got = (1 - g.coef) * surface + g.coef * (f[g.stencil] * g.weight).sum(1)
+        np.testing.assert_allclose(got, f[g.idx], atol=1e-5)
+        # The surface velocity is the jets' (radial, at 90 and 270 degrees: up to 0.6 in
+        # v, design.md section 1), zero off the openings.
+        assert np.mean(g.target == 0) > 0.7
+        assert (0.5 < np.abs(g.target).max() < 0.61) if k == 1 else np.abs(g.target).max() < 0.2

@@ -27,6 +27,7 @@ def test_default_grid_is_paper_domain():
     (dict(re_min=-1.0), "re_min"),
     (dict(re_max=float("nan")), "re_min"),
     (dict(jet_angles_deg=(90.0, 95.0)), "jet_angles"),
+    (dict(ib="cutcell"), "'markers', 'mask', 'ghost'"),
 ])
 def test_invalid_configs_raise(kwargs, match):
     with pytest.raises(ConfigError, match=match):
@@ -58,3 +59,13 @@ def test_config_roundtrip_and_key():
     assert cfg.key() != CylinderConfig().key()
     with pytest.raises(ConfigError, match="unknown"):
         CylinderConfig.from_dict({"cells": 3})
+
+
+def test_ghost_boundary_keys_apart_from_the_others_without_the_marker_fields():
+    """A ghost-cell config names its own solver: its key differs from the markers' and the
+    staircase's, its record leaves out the fields only the markers use, and it reads back."""
+    ghost = CylinderConfig(cells_per_d=20, ib="ghost")
+    assert len({ghost.key(), CylinderConfig(cells_per_d=20).key(),
+                CylinderConfig(cells_per_d=20, ib="mask").key()}) == 3
+    assert "ib_retraction" not in ghost.to_dict() and "ib_interior_depth" not in ghost.to_dict()
+    assert CylinderConfig.from_dict(ghost.to_dict()) == ghost

@@ -123,3 +123,49 @@ def test_separable_solve_equals_a_dense_solve(method):
     weighted_mean = lambda f: (f * area).sum() / area.sum()
     assert abs(weighted_mean(phi)) < 1e-5 * np.abs(phi).max()
     np.testing.assert_allclose(phi, dense - weighted_mean(dense), atol=1e-4 * np.abs(dense).max())
+
+
+def test_capacitance_solve_of_an_embedded_neumann_problem_is_exact():
+    """The Woodbury correction of the fast solve inverts an operator that differs from the
+    Neumann Laplacian on a few rows: here the Laplacian with the links across a square's
+    edges cut, the square's cells held to x = b and one far cell pinned. The result
+    satisfies every row to round-off, and, on the remaining cells, is the Neumann solve of
+    the region outside the square."""
+    from jaxfml.cfd.poisson import make_capacitance_solver, make_neumann_solver
+
+    n, h = 24, 0.25
+    solve = make_neumann_solver((n, n), (h, h))
+    inside = np.zeros((n, n), bool)
+    inside[9:14, 8:15] = True
+    fx = np.ones((n, n), np.float32)  # x-link (i, j)-(i + 1, j) kept?
+    fy = np.ones((n, n), np.float32)
+    fx[:-1] = 1.0 - (inside[:-1] | inside[1:])
+    fy[:, :-1] = 1.0 - (inside[:, :-1] | inside[:, 1:])
+    fx[-1], fy[:, -1] = 0.0, 0.0
+    pin = np.zeros((n, n), np.float32)
+    pin[-1, -1] = 1.0
+    fl = (~inside).astype(np.float32)
+
+    def div_grad(x, wx, wy):
+        gx = jnp.pad(jnp.diff(x, axis=0), ((0, 1), (0, 0))) * wx / h**2
+        gy = jnp.pad(jnp.diff(x, axis=1), ((0, 0), (0, 1))) * wy / h**2
+        return (gx - jnp.pad(gx[:-1], ((1, 0), (0, 0)))) + (gy - jnp.pad(gy[:, :-1],
+                                                                         ((0, 0), (1, 0))))
+
+    full = lambda x: div_grad(x, 1.0, 1.0)
+    op = lambda x: ((fl * div_grad(x, fx, fy) + (1 - fl) * x) * (1 - pin) + pin * x)
+    rows = inside.copy()
+    rows[1:] |= inside[:-1]
+    rows[:-1] |= inside[1:]
+    rows[:, 1:] |= inside[:, :-1]
+    rows[:, :-1] |= inside[:, 1:]
+    rows[-1, -1] = True
+    solve_op = make_capacitance_solver(solve, full, op, np.flatnonzero(rows.ravel()),
+                                       np.full((n, n), h * h))
+    b = np.random.default_rng(3).standard_normal((n, n)) * fl
+    b -= fl * b.sum() / fl.sum()  # compatible on the region outside the square
+    b[-1, -1] = 0.0
+    x = solve_op(jnp.asarray(b, jnp.float32))
+    res = np.asarray(op(x)) - b
+    assert np.abs(res).max() < 1e-4 * np.abs(b).max()
+    assert np.abs(np.asarray(x)[inside]).max() < 1e-5  # held at b = 0 there

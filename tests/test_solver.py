@@ -123,3 +123,24 @@ def test_public_entry_points_refuse_concrete_bad_inputs(small_cfg):
     # Traced values pass through (the caller checks them): jit of a good call still runs.
     _, sample = jax.jit(make_interval(small_cfg))(state, jnp.float32(0.5), re)
     assert np.isfinite(float(sample.cd))
+
+
+def test_ghost_boundary_keeps_the_fluid_divergence_free_and_the_drag_of_the_markers(
+        small_cfg):
+    """With the ghost-cell boundary the projection makes the fluid cells divergence free
+    (the body's own cells are left out of it) with the jets off and on, the outflow
+    carries the inflow, and the drag after 60 steps from a sudden start is that of the
+    marker boundary within 10%."""
+    import dataclasses
+
+    drag = {}
+    for ib in ("ghost", "markers"):
+        cfg = dataclasses.replace(small_cfg, ib=ib)
+        step = jax.jit(make_step(cfg))
+        state = initial_state(cfg, perturb=0.3)
+        for k in range(60):
+            state, info = step(state, jnp.float32(0.8 if k > 30 else 0.0), jnp.float32(120.0))
+            assert float(info.max_div) < 1e-4, (ib, k)
+        drag[ib] = 2 * float(info.force[0])
+        np.testing.assert_allclose(float(jnp.sum(state.u.data[-1])) * cfg.h, 6.0, rtol=1e-5)
+    assert abs(drag["ghost"] - drag["markers"]) < 0.1 * drag["markers"], drag

@@ -86,6 +86,22 @@ def test_dfg_2d1_markers_converge_to_the_benchmark(tmp_path):
 
 
 @pytest.mark.slow
+def test_dfg_2d1_ghost_boundary_converges_at_second_order(tmp_path):
+    """Steady confined cylinder at Re = 20 with the ghost-cell boundary (about seven
+    minutes): drag and lift inside the Schaefer-Turek bounds at 40 cells/D, and the drag
+    error against the reference value falling at an observed order of 1.5 or more from 20
+    to 40 cells/D (1.86 measured at T = 40; the markers' is 1.05), below the markers' own
+    error on each mesh (0.035 and 0.017)."""
+    rows = run_dfg(tmp_path, (20, 40), ("ghost",), ("2D-1",), t_end=40.0)["rows"]
+    coarse, fine = rows
+    assert coarse["steady"] and fine["steady"], rows
+    assert set(fine["inside"]) == {"cd", "cl"}, fine
+    orders = {o["cells_per_d"]: o for o in dfg_orders(rows)}
+    assert orders[20]["cd_error"] < 0.03 and orders[40]["cd_error"] < 0.012, orders
+    assert orders[40]["order"] >= 1.5, orders
+
+
+@pytest.mark.slow
 def test_dfg_2d2_markers_are_grid_converged_near_the_benchmark(tmp_path):
     """Periodic confined cylinder at Re = 100 on 20 and 40 cells/D (about four minutes):
     St inside its bounds, C_D max within 0.5% and C_L max within 3% of theirs on both

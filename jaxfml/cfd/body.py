@@ -36,7 +36,11 @@ class Body(NamedTuple):
       inside_u, inside_v: [nx, ny] 1 on faces inside the cylinder (the body's momentum in
         the force balance); equal to the masks for the staircase boundary.
       markers_u, markers_v: :class:`Markers` acting on each velocity component (none for
-        the staircase boundary).
+        the other boundaries).
+      ghosts_u, ghosts_v: :class:`Ghosts` of each velocity component (none but for the
+        ghost-cell boundary).
+      fluid_cells: [nx, ny] 1 on the cells whose centre is outside the cylinder: where
+        the ghost-cell boundary's projection enforces div u = 0 (all cells otherwise).
     """
 
     mask_u: np.ndarray
@@ -48,6 +52,9 @@ class Body(NamedTuple):
     inside_v: np.ndarray
     markers_u: "Markers"
     markers_v: "Markers"
+    ghosts_u: "Ghosts"
+    ghosts_v: "Ghosts"
+    fluid_cells: np.ndarray
 
 
 class Markers(NamedTuple):
@@ -144,6 +151,107 @@ def make_markers(x: np.ndarray, y: np.ndarray, component: int,
                    target.astype(np.float32), solve.astype(np.float32))
 
 
+class Ghosts(NamedTuple):
+    """The prescribed faces of one staggered velocity grid for the ghost-cell boundary:
+    every face beside a body cell (a cell whose centre is inside the cylinder) less than
+    :data:`GHOST_BAND` fine cells below the surface, each continued from the fluid along
+    its surface normal (docs/design.md, section 14).
+
+    Along the normal through the face g the velocity is taken linear, from its surface
+    value u_B at x_B = R n to its value at the image point x_I = (R + l) n in the fluid
+    (l = :data:`IMAGE_DISTANCE` fine cells), read by bilinear interpolation of the same
+    component: with c = s_g / l and s_g = r_g - R the face's signed distance from the
+    surface (negative inside), u_g = (1 - c) u_B + c u(x_I) (the ghost-cell method of
+    Tseng & Ferziger, J. Comput. Phys. 192, 2003, with the image point at a fixed
+    distance). The four faces around an image point are free fluid faces (beside no body
+    cell), so every prescribed face is set in one gather. A linear field is continued
+    exactly.
+
+    Attributes:
+      idx: [G] flat indices of the prescribed faces.
+      stencil: [G, 4] flat indices of the faces around each image point.
+      weight: [G, 4] bilinear weights (each row sums to 1).
+      coef: [G] c = s_g / l.
+      target: [G] this component of the surface velocity at x_B per unit control.
+    """
+
+    idx: np.ndarray
+    stencil: np.ndarray
+    weight: np.ndarray
+    coef: np.ndarray
+    target: np.ndarray
+
+
+GHOST_BAND = 2.0
+"""Depth below the surface, in fine cells, down to which the faces beside body cells are
+continued from the fluid: the reach of the fluid faces' stencils into the body (QUICK's
+second upwind value). Deeper faces hold the interior jet field."""
+IMAGE_DISTANCE = 2.5
+"""Distance of an image point from the surface, in fine cells: its bilinear stencil then
+lies at least 2.5 - sqrt(2) = 1.09 cells out, beyond every face beside a body cell (less
+than half a cell out), so the continuation reads free fluid faces only."""
+
+
+def bilinear_stencil(xs: np.ndarray, ys: np.ndarray, px: np.ndarray,
+                     py: np.ndarray) -> tuple[tuple[np.ndarray, np.ndarray], np.ndarray]:
+    """((i [P, 4], j [P, 4]), weights [P, 4]) of the bilinear interpolant at the points
+    (px, py) [P] on the grid with axes xs [nx], ys [ny] (any spacing)."""
+    i0 = np.searchsorted(xs, px) - 1
+    j0 = np.searchsorted(ys, py) - 1
+    tx = (px - xs[i0]) / (xs[i0 + 1] - xs[i0])
+    ty = (py - ys[j0]) / (ys[j0 + 1] - ys[j0])
+    ii = np.stack([i0, i0 + 1, i0, i0 + 1], 1)
+    jj = np.stack([j0, j0, j0 + 1, j0 + 1], 1)
+    w = np.stack([(1 - tx) * (1 - ty), tx * (1 - ty), (1 - tx) * ty, tx * ty], 1)
+    return (ii, jj), w
+
+
+def beside_body(body_cells: np.ndarray, component: int) -> np.ndarray:
+    """[nx, ny] True on the faces of ``component`` (0: x-faces, 1: y-faces) with a body
+    cell on either side; x-face (i, j) lies between cells (i, j) and (i + 1, j), y-face
+    (i, j) between (i, j) and (i, j + 1), and the last one of a row is on the boundary."""
+    b = np.asarray(body_cells, bool)
+    out = b.copy()
+    if component == 0:
+        out[:-1] |= b[1:]
+    else:
+        out[:, :-1] |= b[:, 1:]
+    return out
+
+
+def make_ghosts(x: np.ndarray, y: np.ndarray, component: int, body_cells: np.ndarray,
+                cfg: CylinderConfig) -> Ghosts:
+    """The prescribed faces of one velocity grid with faces at (x, y) [nx, ny] (relative
+    to the centre), given the body cells [nx, ny]; their surface velocity is the jet
+    profile (radial, :func:`jet_profile`).
+
+    Raises:
+      ValueError: if an image point's stencil reads a face beside a body cell.
+    """
+    h = cfg.h
+    r = np.hypot(x, y)
+    near = beside_body(body_cells, component)
+    gi, gj = np.nonzero(near & (r >= RADIUS - GHOST_BAND * h))
+    theta = np.arctan2(y[gi, gj], x[gi, gj])
+    image = RADIUS + IMAGE_DISTANCE * h
+    (ii, jj), w = bilinear_stencil(x[:, 0], y[0, :], image * np.cos(theta),
+                                   image * np.sin(theta))
+    if near[ii, jj].any():
+        raise ValueError("an image point's stencil reads a face beside the body")
+    e_r = np.cos(theta) if component == 0 else np.sin(theta)
+    ny = x.shape[1]
+    return Ghosts((gi * ny + gj).astype(np.int32), (ii * ny + jj).astype(np.int32),
+                  w.astype(np.float32),
+                  ((r[gi, gj] - RADIUS) / (IMAGE_DISTANCE * h)).astype(np.float32),
+                  (jet_profile(theta, cfg.q_max, cfg) * e_r).astype(np.float32))
+
+
+def _no_ghosts() -> Ghosts:
+    return Ghosts(np.zeros(0, np.int32), np.zeros((0, 4), np.int32),
+                  np.zeros((0, 4), np.float32), np.zeros(0, np.float32),
+                  np.zeros(0, np.float32))
+
+
 def _no_markers() -> Markers:
     return Markers(np.zeros((0, 9), np.int32), np.zeros((0, 9), np.float32),
                    np.zeros(0, np.float32), np.zeros(0, np.float32),
@@ -220,6 +328,10 @@ def make_body(cfg: CylinderConfig) -> Body:
     (xu, yu), (xv, yv), (xn, yn) = face_coordinates(cfg)
     inside_u = (np.hypot(xu, yu) < RADIUS).astype(np.float32)
     inside_v = (np.hypot(xv, yv) < RADIUS).astype(np.float32)
+    ghosts_u = ghosts_v = _no_ghosts()
+    markers_u = markers_v = _no_markers()
+    m = cfg.mesh()
+    fluid_cells = np.ones(cfg.shape, np.float32)
     if cfg.ib == "markers":
         # The interior forcing keeps the fluid inside the body at rest apart from the jet
         # supply. The marker stencils reach 2.1-2.3 cells below the surface; a forced
@@ -229,15 +341,23 @@ def make_body(cfg: CylinderConfig) -> Body:
         mask_u = (np.hypot(xu, yu) < deep).astype(np.float32)
         mask_v = (np.hypot(xv, yv) < deep).astype(np.float32)
         markers_u, markers_v = make_markers(xu, yu, 0, cfg), make_markers(xv, yv, 1, cfg)
+    elif cfg.ib == "ghost":
+        # Faces below the band hold the interior jet field, as with markers.
+        deep = RADIUS - GHOST_BAND * cfg.h
+        mask_u = (np.hypot(xu, yu) < deep).astype(np.float32)
+        mask_v = (np.hypot(xv, yv) < deep).astype(np.float32)
+        xc, yc = np.meshgrid(m.xc - cfg.center[0], m.yc - cfg.center[1], indexing="ij")
+        body_cells = np.hypot(xc, yc) < RADIUS
+        ghosts_u = make_ghosts(xu, yu, 0, body_cells, cfg)
+        ghosts_v = make_ghosts(xv, yv, 1, body_cells, cfg)
+        fluid_cells = (~body_cells).astype(np.float32)
     else:
         mask_u, mask_v = inside_u, inside_v
-        markers_u = markers_v = _no_markers()
     rn = np.hypot(xn, yn)
     fade = np.clip((rn - 0.25 * RADIUS) / (0.25 * RADIUS), 0.0, 1.0)
     psi = cfg.q_max * fade * _stream_function(np.arctan2(yn, xn), cfg)
-    m = cfg.mesh()
     jet_u = (psi[1:, 1:] - psi[1:, :-1]) / m.dy[None, :]
     jet_v = -(psi[1:, 1:] - psi[:-1, 1:]) / m.dx[:, None]
     return Body(mask_u, mask_v, (jet_u * mask_u).astype(np.float32),
                 (jet_v * mask_v).astype(np.float32), jet_thrust(cfg), inside_u, inside_v,
-                markers_u, markers_v)
+                markers_u, markers_v, ghosts_u, ghosts_v, fluid_cells)

@@ -51,8 +51,10 @@ class CylinderConfig:
         relative to the centre; unused on a uniform mesh.
       h_max: largest cell size of a stretched mesh.
       ib: immersed boundary, ``"markers"`` (Lagrangian markers whose velocities are
-        imposed exactly, docs/design.md, section 14) or ``"mask"`` (the first release's
-        staircase of forced faces).
+        imposed exactly, docs/design.md, section 14), ``"ghost"`` (the faces beside the body
+        continued from the fluid along the surface normal and held by a projection that
+        sees the body: a sharp boundary) or ``"mask"`` (the first release's staircase of
+        forced faces).
       ib_retraction: inward shift of the markers from the surface, in fine cells.
       ib_interior_depth: with markers, faces more than this many fine cells below the
         surface are forced to the interior jet field (docs/design.md, section 14); from
@@ -134,7 +136,7 @@ class CylinderConfig:
         if self.uniform:
             for k in ("fine_x", "fine_y", "h_max"):
                 d.pop(k, None)
-        if self.ib == "mask":
+        if self.ib != "markers":
             for k in MARKER_FIELDS:
                 d.pop(k, None)
         return d
@@ -142,14 +144,14 @@ class CylinderConfig:
     @classmethod
     def from_dict(cls, d: dict) -> "CylinderConfig":
         """Inverse of :meth:`to_dict`: a field that is absent takes its :data:`LEGACY` value,
-        except the :data:`MARKER_FIELDS` of a staircase config (which does not use them and
-        whose records leave them out): those keep their defaults."""
+        except the :data:`MARKER_FIELDS` of a staircase or ghost-cell config (which does
+        not use them and whose records leave them out): those keep their defaults."""
         fields = {f.name for f in dataclasses.fields(cls)}
         unknown = set(d) - fields
         if unknown:
             raise ConfigError(f"unknown CylinderConfig fields: {sorted(unknown)}")
         full = {**LEGACY, **d}
-        if full["ib"] == "mask":
+        if full["ib"] != "markers":
             for k in set(MARKER_FIELDS) - set(d):
                 full.pop(k, None)
         return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in full.items()})
@@ -163,7 +165,10 @@ leaves them out."""
 
 
 MARKER_FIELDS = ("ib_retraction", "ib_interior_depth")
-"""Fields only the marker boundary uses: a staircase config's record leaves them out."""
+"""Fields only the marker boundary uses: a staircase or ghost-cell config's record leaves
+them out."""
+IB_KINDS = ("markers", "mask", "ghost")
+"""The immersed boundaries (docs/design.md, section 14)."""
 
 
 @functools.lru_cache(maxsize=64)
@@ -185,8 +190,8 @@ def validate_config(cfg: CylinderConfig) -> None:
     """Raises :class:`ConfigError` with a readable message for an unusable config."""
     if cfg.geometry not in ("freestream", "channel"):
         raise ConfigError(f"geometry must be 'freestream' or 'channel', got {cfg.geometry!r}")
-    if cfg.ib not in ("markers", "mask"):
-        raise ConfigError(f"ib must be 'markers' or 'mask', got {cfg.ib!r}")
+    if cfg.ib not in IB_KINDS:
+        raise ConfigError(f"ib must be one of {', '.join(map(repr, IB_KINDS))}, got {cfg.ib!r}")
     if not (math.isfinite(cfg.ib_retraction) and 0.0 <= cfg.ib_retraction <= 1.0):
         raise ConfigError(f"ib_retraction must be in [0, 1] cells, got {cfg.ib_retraction}")
     if not (math.isfinite(cfg.stretch) and 1.0 <= cfg.stretch <= 1.1):

@@ -256,3 +256,52 @@ def _sweep_solver(tx, dx, x_factor, y_factor, dtype) -> Callable:
         return jnp.matmul(c.at[:, null].set(flat), vy.T, precision=_HI)
 
     return solve
+
+
+def make_capacitance_solver(solve: Callable, full_op: Callable, op: Callable,
+                            rows: np.ndarray, volume: np.ndarray,
+                            chunk: int = 256) -> Callable:
+    """Returns ``solve_op(b) -> x`` with op(x) = b for an operator that differs from the
+    Neumann Laplacian L = ``full_op`` (whose solve is ``solve``) only on the cells
+    ``rows``: the capacitance-matrix form of the Woodbury identity (Proskurowski &
+    Widlund, Math. Comp. 30, 1976), so that an embedded boundary costs two fast solves
+    and one small dense product.
+
+    With C x = (op(x) - L x) on ``rows`` [S], op(x) = b reads L x = b - E y, y = C x
+    (E putting S values on their cells). L is singular (constants) and ``solve`` is
+    exact on right-hand sides of zero volume-weighted sum, so x = P (b - E y) + alpha
+    with P = ``solve``, and y and alpha solve the (S + 1)-square system
+    (I + C P E) y - alpha C 1 = C P b, volume_S . y = volume . b, made and inverted once
+    with S fast solves.
+
+    Args:
+      solve: the fast solve of L, exact where the volume-weighted sum is zero.
+      full_op, op: [nx, ny] -> [nx, ny] linear maps L and the modified operator, which
+        must be regular.
+      rows: [S] flat indices of the cells where they differ.
+      volume: [nx, ny] cell volumes (the weights of L's compatibility condition).
+    """
+    shape = volume.shape
+    idx = jnp.asarray(rows)
+    vol_s = jnp.asarray(volume.reshape(-1)[rows], jnp.float32)
+    vol = jnp.asarray(volume, jnp.float32)
+    zero = jnp.zeros(shape, jnp.float32)
+    place = lambda y: zero.reshape(-1).at[idx].set(y).reshape(shape)
+    cap = lambda x: (op(x) - full_op(x)).reshape(-1)[idx]
+    column = jax.jit(jax.vmap(lambda j: cap(solve(zero.reshape(-1).at[j].set(1.0)
+                                                        .reshape(shape)))))
+    cols = np.concatenate([np.asarray(column(idx[i:i + chunk]), np.float64)
+                           for i in range(0, len(rows), chunk)])
+    n = len(rows)
+    k = np.zeros((n + 1, n + 1))
+    k[:n, :n] = np.eye(n) + cols.T  # column j: C P e_j
+    k[:n, n] = -np.asarray(cap(jnp.ones(shape, jnp.float32)), np.float64)
+    k[n, :n] = np.asarray(vol_s, np.float64)
+    k_inv = jnp.asarray(np.linalg.inv(k), jnp.float32)
+
+    def solve_op(b: jnp.ndarray) -> jnp.ndarray:
+        ya = jnp.matmul(k_inv, jnp.concatenate([cap(solve(b)), jnp.sum(vol * b)[None]]),
+                        precision=_HI)
+        return solve(b - place(ya[:-1])) + ya[-1]
+
+    return solve_op

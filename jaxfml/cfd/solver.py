@@ -40,7 +40,7 @@ from jax_cfd.base import grids
 
 from jaxfml.cfd import body as body_lib
 from jaxfml.cfd.config import CylinderConfig, check_control, check_re
-from jaxfml.cfd.poisson import make_neumann_solver, make_separable_solver
+from jaxfml.cfd.poisson import make_capacitance_solver, make_neumann_solver, make_separable_solver
 
 OUTFLOW_SPEED = 1.0
 
@@ -332,6 +332,67 @@ def _marker_change(mk: body_lib.Markers, w: jnp.ndarray, control) -> jnp.ndarray
     return mk.solve @ (control * mk.target - _interp(mk, w))
 
 
+def _body_projection(cfg: CylinderConfig, ops: Ops, poisson: Callable,
+                     body: body_lib.Body) -> tuple[jnp.ndarray, jnp.ndarray, Callable]:
+    """(free_u, free_v, project) of the ghost-cell boundary: the masks [nx, ny] of the
+    faces the projection moves (those neither prescribed by :class:`body_lib.Ghosts` nor
+    holding the interior field) and ``project(source) -> phi`` [nx, ny], the pressure
+    increment with div(free grad phi) = source on the fluid cells, after the source's
+    volume-weighted mean over them is removed (the prescribed faces' net flux, zero but
+    for round-off and the continuation's error, would make the Neumann problem
+    unsolvable). Body cells get phi = 0, and one far fluid cell (the last) is pinned to 0
+    in place of its equation, which the others imply, so that the operator is regular.
+    The solve is :func:`jaxfml.cfd.poisson.make_capacitance_solver` around the mesh's
+    fast Neumann solve."""
+    nx, ny = cfg.shape
+    m = cfg.mesh()
+    free = []
+    for g, mask in ((body.ghosts_u, body.mask_u), (body.ghosts_v, body.mask_v)):
+        f = np.ones(nx * ny, np.float32)
+        f[np.asarray(g.idx)] = 0.0
+        free.append(np.minimum(f.reshape(nx, ny), 1.0 - mask))
+    fluid = np.asarray(body.fluid_cells)
+    rows = fluid == 0
+    rows |= free[0] == 0
+    rows[1:] |= free[0][:-1] == 0  # x-face (i, j) is beside cells (i, j) and (i + 1, j)
+    rows |= free[1] == 0
+    rows[:, 1:] |= free[1][:, :-1] == 0
+    pin = np.zeros((nx, ny), np.float32)
+    pin[-1, -1] = 1.0
+    rows[-1, -1] = True
+    volume = np.outer(m.dx, m.dy)
+    free_u, free_v, fl, pin_j = map(jnp.asarray, (*free, fluid, pin))
+    zero = jnp.zeros((nx, ny), jnp.float32)
+    lin_div = lambda gx, gy: ops.divergence(gx, gy) - ops.divergence(zero, zero)
+
+    def full_op(x):
+        return lin_div(*ops.grad(x))
+
+    def op(x):
+        gx, gy = ops.grad(x)
+        a = fl * lin_div(free_u * gx, free_v * gy) + (1.0 - fl) * x
+        return a * (1.0 - pin_j) + pin_j * x
+
+    solve = make_capacitance_solver(poisson, full_op, op, np.flatnonzero(rows.reshape(-1)),
+                                    volume)
+    weights = jnp.asarray(volume * fluid, jnp.float32)
+
+    def project(source):
+        source = fl * (source - jnp.sum(weights * source) / jnp.sum(weights))
+        return solve(source * (1.0 - pin_j))
+
+    return free_u, free_v, project
+
+
+def _set_ghosts(g: body_lib.Ghosts, w: jnp.ndarray, control) -> jnp.ndarray:
+    """``w`` [nx, ny] with every ghost face continued from its image point,
+    u_g = (1 - c) u_B + c u(x_I) (:class:`body_lib.Ghosts`)."""
+    flat = w.reshape(-1)
+    image = jnp.sum(flat[g.stencil] * g.weight, axis=1)
+    return flat.at[g.idx].set((1.0 - g.coef) * control * g.target + g.coef * image).reshape(
+        w.shape)
+
+
 def make_step(cfg: CylinderConfig, diagnostics: bool = True) -> Callable:
     """Returns ``step(state, control, re) -> (state, StepInfo)`` advancing one dt.
 
@@ -350,12 +411,19 @@ def make_step(cfg: CylinderConfig, diagnostics: bool = True) -> Callable:
     in_u, in_v = jnp.asarray(body.inside_u), jnp.asarray(body.inside_v)
     mk_u, mk_v = (body_lib.Markers(*map(jnp.asarray, mk)) for mk in (body.markers_u,
                                                                        body.markers_v))
-    markers = cfg.ib == "markers"
+    markers, ghosts = cfg.ib == "markers", cfg.ib == "ghost"
+    gh_u, gh_v = (body_lib.Ghosts(*map(jnp.asarray, g)) for g in (body.ghosts_u,
+                                                                  body.ghosts_v))
+    fluid = jnp.asarray(body.fluid_cells)
     area_u = jnp.asarray(np.outer(m.dxu, m.dy), jnp.float32)
     area_v = jnp.asarray(np.outer(m.dx, m.dyv), jnp.float32)
     inv_hx = jnp.asarray(1.0 / m.dx, jnp.float32)[:, None]
     inv_hy = jnp.asarray(1.0 / m.dy, jnp.float32)[None, :]
     poisson = make_pressure_solver(cfg)
+    if ghosts:
+        free_u, free_v, project = _body_projection(cfg, ops, poisson, body)
+        # The body's momentum in the force balance covers every face it prescribes.
+        in_u, in_v = jnp.maximum(in_u, 1.0 - free_u), jnp.maximum(in_v, 1.0 - free_v)
     inflow_flux = float(np.sum(inflow_profile(cfg) * m.dy))
     dy_out = jnp.asarray(m.dy, jnp.float32)
     height = cfg.y_range[1] - cfg.y_range[0]
@@ -380,9 +448,21 @@ def make_step(cfg: CylinderConfig, diagnostics: bool = True) -> Callable:
         if markers:
             u_ib = u_ib + _spread(mk_u, _marker_change(mk_u, u_ib, control), (nx, ny))
             v_ib = v_ib + _spread(mk_v, _marker_change(mk_v, v_ib, control), (nx, ny))
+        elif ghosts:
+            u_ib, v_ib = _set_ghosts(gh_u, u_ib, control), _set_ghosts(gh_v, v_ib, control)
         corr_u, corr_v = u_ib - u_star, v_ib - v_star
-        phi = jax.named_call(poisson, name="pressure")(ops.divergence(u_ib, v_ib) / dt)
-        px, py = ops.grad(phi)
+        source = ops.divergence(u_ib, v_ib) / dt
+        if ghosts:
+            # The projection sees the body: div u = 0 on the fluid cells, the prescribed
+            # faces as Neumann data and left as they are; the pressure gradient withheld
+            # from them is the wall's reaction, part of the body's impulse on the fluid.
+            phi = jax.named_call(project, name="pressure")(source)
+            px, py = ops.grad(phi)
+            corr_u, corr_v = corr_u + dt * (1.0 - free_u) * px, corr_v + dt * (1.0 - free_v) * py
+            px, py = free_u * px, free_v * py
+        else:
+            phi = jax.named_call(poisson, name="pressure")(source)
+            px, py = ops.grad(phi)
         u1, v1 = u_ib - dt * px, v_ib - dt * py
         wrap = lambda like, d: grids.GridArray(d, like.offset, like.grid)
         new = FlowState(wrap(state.u, u1), wrap(state.v, v1), wrap(state.p, p + phi),
@@ -396,7 +476,7 @@ def make_step(cfg: CylinderConfig, diagnostics: bool = True) -> Callable:
         thrust = jnp.asarray(body.jet_thrust, jnp.float32) * control**2
         force = (m_new - m_old - impulse) / dt + thrust
         info = StepInfo(force.astype(jnp.float32),
-                        jnp.max(jnp.abs(ops.divergence(u1, v1))), cfl)
+                        jnp.max(jnp.abs(fluid * ops.divergence(u1, v1))), cfl)
         return new, info
 
     return step

@@ -19,7 +19,7 @@ import numpy as np
 
 from jaxfml import presets
 from jaxfml.cfd import diagnostics
-from jaxfml.cfd.config import QOI_DT, CylinderConfig
+from jaxfml.cfd.config import IB_KINDS, QOI_DT, CylinderConfig
 from jaxfml.cfd.developed import developed_states, spin_up
 from jaxfml.cfd.forces import make_box_probe
 from jaxfml.cfd.solver import initial_state, jitted_trajectory, make_step
@@ -203,10 +203,10 @@ def run_dfg(out_dir, resolutions=(20, 40), boundaries=("markers", "mask"),
     of the same case from a different solver config is rerun and replaced), rewriting
     ``dfg.{json,md}`` after each; returns the report."""
     bad = [t for t in tests if t not in DFG_BOUNDS] + [b for b in boundaries
-                                                       if b not in ("markers", "mask")]
+                                                       if b not in IB_KINDS]
     if bad:
         raise ConfigError(f"unknown DFG test or boundary {bad}; tests {tuple(DFG_BOUNDS)}, "
-                          "boundaries ('markers', 'mask')")
+                          f"boundaries {IB_KINDS}")
     out = Path(out_dir)
     path = out / "dfg.json"
     rows = json.loads(path.read_text())["rows"] if path.exists() else []
