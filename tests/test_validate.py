@@ -87,7 +87,7 @@ def test_dfg_2d1_markers_converge_to_the_benchmark(tmp_path):
 
 @pytest.mark.slow
 def test_dfg_2d1_ghost_boundary_converges_at_second_order(tmp_path):
-    """Steady confined cylinder at Re = 20 with the ghost-cell boundary (about seven
+    """Steady confined cylinder at Re = 20 with the ghost-cell boundary (about four
     minutes): drag and lift inside the Schaefer-Turek bounds at 40 cells/D, and the drag
     error against the reference value falling at an observed order of 1.5 or more from 20
     to 40 cells/D (1.86 measured at T = 40; the markers' is 1.05), below the markers' own
