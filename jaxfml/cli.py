@@ -672,7 +672,6 @@ def _case_name(case: tuple[float, float]) -> str:
 
 
 def _control(args) -> None:
-
     from jaxfml import presets
     from jaxfml.report import write_report
     from jaxfml.workers import worker_count
@@ -686,8 +685,8 @@ def _control(args) -> None:
                    key=lambda c: -c[0])
     # The surrogate's predictions (minutes of surrogate MPC per Re) are tasks of their
     # own, handed out first, so that each is made once and the cases find them made.
-    tasks = ([("predict", re) for re in sorted({c[0] for c in cases}, reverse=True)]
-             + [("case", c) for c in cases])
+    run_re = sorted({c[0] for c in cases}, reverse=True)
+    tasks = [("predict", re) for re in run_re] + [("case", c) for c in cases]
     workers = worker_count(args.workers, len(tasks))
     if workers > 1:
         from tqdm.auto import tqdm
@@ -697,7 +696,7 @@ def _control(args) -> None:
 
         # Every Re is spun up here, alone as in one process (a prediction and a case start
         # from the same developed state), so that no two workers make it at once.
-        for re in sorted({c[0] for c in cases}):
+        for re in reversed(run_re):
             developed_states(presets.closed_loop_cfd(args.preset, re, args.q_max,
                                                      args.cells_per_d), [re],
                              cache_dir=args.cache, **presets.spin_up_kwargs(args.preset))

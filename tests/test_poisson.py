@@ -137,7 +137,8 @@ def test_capacitance_solve_of_an_embedded_neumann_problem_is_exact():
     solve = make_neumann_solver((n, n), (h, h))
     inside = np.zeros((n, n), bool)
     inside[9:14, 8:15] = True
-    fx = np.ones((n, n), np.float32)  # x-link (i, j)-(i + 1, j) kept?
+    # 1 where the link between cells (i, j) and (i + 1, j) (fx) or (i, j + 1) (fy) is kept.
+    fx = np.ones((n, n), np.float32)
     fy = np.ones((n, n), np.float32)
     fx[:-1] = 1.0 - (inside[:-1] | inside[1:])
     fy[:, :-1] = 1.0 - (inside[:, :-1] | inside[:, 1:])
