@@ -219,9 +219,13 @@ def _grid_study(args) -> None:
 
     if not args.stretched and not args.uniform:
         raise ConfigError("give at least one mesh (--stretched or --uniform)")
-    depth = {} if args.interior_depth is None else {"ib_interior_depth": args.interior_depth}
+    if args.interior_depth is not None and args.ib != "markers":
+        raise ConfigError("--interior-depth applies to the marker boundary only")
+    kw = {"ib": args.ib}
+    if args.interior_depth is not None:
+        kw["ib_interior_depth"] = args.interior_depth
     for re in args.reynolds:
-        configs = [presets.study_cfd(n, re, **depth) for n in args.stretched]
+        configs = [presets.study_cfd(n, re, **kw) for n in args.stretched]
         configs += [CylinderConfig(cells_per_d=n, re_min=re, re_max=max(re, 500.0),
                                    ib=args.uniform_ib) for n in args.uniform]
         run_grid_study(args.out, configs, [re], args.t_end, cache_dir=args.cache)
@@ -1088,7 +1092,10 @@ def main(argv=None) -> None:
                    help="fine cells/D of the stretched meshes (jaxfml.presets.stretched_cfd)")
     p.add_argument("--uniform", type=_count_list, default=(14,),
                    help="cells/D of uniform meshes (default: the first release's quick grid)")
-    p.add_argument("--uniform-ib", choices=("mask", "markers"), default="mask",
+    p.add_argument("--ib", choices=("markers", "ghost"), default="markers",
+                   help="boundary of the stretched meshes (jaxfml.cfd.config.IB_KINDS; "
+                        "rows of each boundary are kept apart)")
+    p.add_argument("--uniform-ib", choices=("mask", "markers", "ghost"), default="mask",
                    help="boundary of the uniform meshes (mask: the first release's staircase)")
     p.add_argument("--interior-depth", type=float, default=None,
                    help="fine cells below the surface from which the stretched meshes force "

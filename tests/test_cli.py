@@ -32,6 +32,17 @@ def test_simulate_rejects_bad_control(tmp_path):
         main(["simulate", "--preset", "tiny", "--jet", "1.5", "--out", str(tmp_path)])
 
 
+def test_grid_study_refuses_an_interior_depth_without_markers(tmp_path):
+    import pytest
+
+    from jaxfml.cfd import ConfigError
+
+    with pytest.raises(ConfigError, match="marker boundary only"):
+        main(["grid-study", "--ib", "ghost", "--interior-depth", "2.0", "--stretched", "26",
+              "--uniform", "", "--out", str(tmp_path)])
+    assert not any(tmp_path.iterdir())
+
+
 def test_demo_runs_end_to_end_with_the_shipped_models(tmp_path, capsys):
     """The README's main command on tiny settings: baseline, the classical controllers, PPO,
     the residual PPO and MPC, table, figures."""

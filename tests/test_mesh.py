@@ -131,15 +131,21 @@ def test_box_probe_refuses_a_box_on_stretched_cells(stretched_cfg):
         make_box_probe(stretched_cfg, box=((-4.0, 5.0), (-1.5, 1.5)))
 
 
-def test_stretched_mesh_agrees_with_uniform_mesh(small_cfg):
+@pytest.mark.parametrize("ib", ["markers", "ghost"])
+def test_stretched_mesh_agrees_with_uniform_mesh(small_cfg, ib):
     """The same domain on a uniform mesh and on one that coarsens away from the body from
-    the same fine spacing: mean drag over 1-3 time units after a sudden start within 3%."""
-    coarse_far = dataclasses.replace(small_cfg, stretch=1.1, fine_x=(-1.5, 2.5),
+    the same fine spacing, with either boundary: mean drag over 1-3 time units after a
+    sudden start within 3%, the jets on for the last time unit, and every sampled field
+    divergence free (for the ghost boundary, on the fluid cells its projection solves)."""
+    uniform = dataclasses.replace(small_cfg, ib=ib)
+    coarse_far = dataclasses.replace(uniform, stretch=1.1, fine_x=(-1.5, 2.5),
                                      fine_y=(-1.5, 1.5), h_max=0.3)
     assert np.prod(coarse_far.shape) < 0.7 * np.prod(small_cfg.shape)
+    controls = jnp.concatenate([jnp.zeros(20), jnp.full(10, 0.8)])
     res = []
-    for cfg in (small_cfg, coarse_far):
-        _, s = jitted_trajectory(cfg)(initial_state(cfg), jnp.zeros(30), 100.0)
+    for cfg in (uniform, coarse_far):
+        _, s = jitted_trajectory(cfg)(initial_state(cfg), controls, 100.0)
+        assert float(np.max(np.asarray(s.max_div))) < 1e-4, cfg
         res.append(float(np.mean(np.asarray(s.cd)[10:])))
     assert abs(res[1] / res[0] - 1) < 0.03, res
 
