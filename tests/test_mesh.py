@@ -152,7 +152,8 @@ def test_stretched_mesh_agrees_with_uniform_mesh(small_cfg, ib):
 
 def test_grid_study_laws(tmp_path, small_cfg):
     """The study's laws on a tiny grid: constant jets hold u = +-1, the lift law follows
-    u_n = 0.5 u_{n-1} + 0.5 clip(-C_L), and a rerun reuses the stored row."""
+    u_n = 0.5 u_{n-1} + 0.5 clip(-C_L), a rerun reuses the stored row, and each boundary is
+    compared with its own finest mesh."""
     from jaxfml.cfd.grid_study import LAWS, Law, make_law_run, run_grid_study
 
     state = initial_state(small_cfg, perturb=0.3)
@@ -180,6 +181,13 @@ def test_grid_study_laws(tmp_path, small_cfg):
     other = dataclasses.replace(small_cfg, ib_retraction=0.2)
     third = run_grid_study(tmp_path, [other], [120.0], t_end=1.0, cache_dir=tmp_path, **spin)
     assert [r["key"] for r in third["rows"]] == [other.key()]
+    # Another boundary on the same mesh is a row of its own, compared with its own finest
+    # mesh; blowing on top (u = +1) pushes the lift down.
+    ghost = dataclasses.replace(small_cfg, ib="ghost")
+    both = run_grid_study(tmp_path, [ghost], [120.0], t_end=1.0, cache_dir=tmp_path, **spin)
+    assert sorted(r["ib"] for r in both["rows"]) == ["ghost", "markers"]
+    assert (tmp_path / "study.md").read_text().count("| +0.00% |") == 2
+    assert all(r["laws"]["jet +1"]["cl_mean"] < -0.1 for r in both["rows"])
 
 
 def _rhs_error(cells: int, nu: float = 0.01) -> float:

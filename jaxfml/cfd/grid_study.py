@@ -99,6 +99,7 @@ def case_row(cfg: CylinderConfig, re: float, t_end: float, cache_dir, **spin) ->
     m = cfg.mesh()
     laws_out = {name: {"cd_mean": float(mean_cd[i]),
                        "reduction_pct": float(100 * (1 - mean_cd[i] / base)),
+                       "cl_mean": float(cl[i, half].mean()),
                        "cl_rms": float(np.sqrt(np.mean(cl[i, half] ** 2))),
                        **_shedding(cd[i, half], cl[i, half]),
                        "u_mean": float(u[i, half].mean())}
@@ -111,17 +112,21 @@ def case_row(cfg: CylinderConfig, re: float, t_end: float, cache_dir, **spin) ->
 
 
 def _table(rows: list[dict]) -> str:
+    """The study's table; each row is compared with the finest mesh of its own Re and
+    boundary. ``C_L mean, u = +1`` is the jets' static lift (minus the loop gain of the lift
+    law, which locks at |u| near 1 where it exceeds 1); old rows without it print ``-``."""
     finest = {}
     for r in rows:
-        if r["re"] not in finest or r["h_min"] < finest[r["re"]]["h_min"]:
-            finest[r["re"]] = r
+        key = (r["re"], r["ib"])
+        if key not in finest or r["h_min"] < finest[key]["h_min"]:
+            finest[key] = r
     head = ["Re", "cells/D (fine)", "stretch", "boundary", "grid", "cells", "cells per jet",
             "C_D uncontrolled", "dC_D vs finest"]
     head += [f"{name} reduction" for name in list(LAWS)[1:]]
-    head += ["max |d reduction| vs finest"]
+    head += ["max |d reduction| vs finest", "C_L mean, u = +1", "lift law: mean u"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
-        f = finest[r["re"]]
+        f = finest[r["re"], r["ib"]]
         base, fbase = r["laws"]["uncontrolled"]["cd_mean"], f["laws"]["uncontrolled"]["cd_mean"]
         red = [r["laws"][k]["reduction_pct"] for k in list(LAWS)[1:]]
         gap = max(abs(a - f["laws"][k]["reduction_pct"])
@@ -131,7 +136,10 @@ def _table(rows: list[dict]) -> str:
         cells = [f"{r['re']:g}", str(r["cells_per_d"]), f"{r['stretch']:.3f}", r["ib"],
                  f"{r['grid'][0]}x{r['grid'][1]}", str(r["cells"]), f"{r['jet_cells']:.1f}",
                  f"{base:.4f}", f"{r['dcd_vs_finest_pct']:+.2f}%"]
+        cl_jet = r["laws"]["jet +1"].get("cl_mean")
         cells += [f"{x:.2f}%" for x in red] + [f"{gap:.2f} pts"]
+        cells += ["-" if cl_jet is None else f"{cl_jet:+.3f}",
+                  f"{r['laws']['lift law']['u_mean']:+.2f}"]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
