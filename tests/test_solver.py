@@ -1,6 +1,9 @@
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from jaxfml.cfd import (
     CylinderConfig,
@@ -24,9 +27,10 @@ def test_divergence_free_every_step(small_cfg):
     np.testing.assert_allclose(float(jnp.sum(state.u.data[-1])) * small_cfg.h, 6.0, rtol=1e-5)
 
 
-def test_vmap_over_re_matches_loop(small_cfg, warm_state):
+@pytest.mark.parametrize("ib", ["markers", "ghost"])
+def test_vmap_over_re_matches_loop(small_cfg, warm_state, ib):
     res = jnp.asarray([100.0, 115.0, 130.0, 150.0], jnp.float32)
-    traj = make_trajectory(small_cfg)
+    traj = make_trajectory(dataclasses.replace(small_cfg, ib=ib))
     controls = jnp.full((5,), 0.3)
     batched = jax.jit(jax.vmap(traj, in_axes=(None, None, 0)))(warm_state, controls, res)[1]
     for i, re in enumerate(res):
@@ -47,8 +51,11 @@ def test_constant_jet_changes_forces_smoothly(small_cfg, warm_state):
     assert np.all(np.isfinite(cd))
 
 
-def test_gradient_matches_finite_difference(small_cfg, warm_state):
-    traj = make_trajectory(small_cfg)
+@pytest.mark.parametrize("ib", ["markers", "ghost"])
+def test_gradient_matches_finite_difference(small_cfg, warm_state, ib):
+    """d(mean C_D)/du over three intervals against a central difference, with either
+    boundary (the ghost one differentiates through its capacitance solve)."""
+    traj = make_trajectory(dataclasses.replace(small_cfg, ib=ib))
 
     def mean_cd(u):
         _, s = traj(warm_state, jnp.full((3,), u), jnp.float32(100.0))
@@ -131,7 +138,6 @@ def test_ghost_boundary_keeps_the_fluid_divergence_free_and_the_drag_of_the_mark
     (the body's own cells are left out of it) with the jets off and on, the outflow
     carries the inflow, and the drag after 60 steps from a sudden start is that of the
     marker boundary within 10%."""
-    import dataclasses
 
     drag = {}
     for ib in ("ghost", "markers"):
