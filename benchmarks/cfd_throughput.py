@@ -10,7 +10,9 @@ mesh the solver runs on; ``batch8_over_batch1_uniform`` on the uniform one;
 ``lax.map``, the alternative to ``vmap`` on a CPU, also on the ``quick`` mesh), a measured
 T = 200 at Re = 300 on it (the shorter of two runs; ``--quick``: one of T = 2), and the
 ``quick`` preset's mesh (the family at 26 fine cells/D) beside the first release's
-``quick`` mesh (uniform 14 cells/D, staircase) at batch 1. Compile time is reported
+``quick`` mesh (uniform 14 cells/D, staircase) at batch 1, and both meshes with the
+ghost-cell boundary instead of the markers (``ghost_over_markers_{default,quick}``: the
+cost of a step of one over the other). Compile time is reported
 apart; timings are the best of ``--repeats`` rounds, each round timing every case once in
 turn (a drifting machine speed then weighs on every ratio alike).
 
@@ -20,6 +22,7 @@ turn (a drifting machine speed then weighs on every ratio alike).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import resource
 import time
 
@@ -131,6 +134,10 @@ def main(argv=None) -> dict:
                                intervals)
     cases["quick"] = case_ours(f"jaxfml IB, quick preset ({quick.cells_per_d} cells/D)", quick,
                                1, intervals)
+    for key, c in (("default", default), ("quick", quick)):
+        g = dataclasses.replace(c, ib="ghost")
+        cases[key, "ghost"] = case_ours(f"jaxfml ghost cell, {key} ({g.cells_per_d} cells/D)",
+                                        g, 1, intervals)
     for tail, batching in (("", jax.vmap), (", loop", loop)):
         cases["quick", 8, tail] = case_ours(
             f"jaxfml IB, quick preset, batch 8{tail}", quick, 8, intervals, batching=batching)
@@ -156,6 +163,8 @@ def main(argv=None) -> dict:
         "batch8_over_batch1_loop": per_step(("default", 8, "loop")) / per_step(("default", 1)),
         "batch8_over_batch1_quick": per_step(("quick", 8, "")) / per_step("quick"),
         "batch8_over_batch1_quick_loop": per_step(("quick", 8, ", loop")) / per_step("quick"),
+        "ghost_over_markers_default": per_step(("default", "ghost")) / per_step(("default", 1)),
+        "ghost_over_markers_quick": per_step(("quick", "ghost")) / per_step("quick"),
         "quick_sim_time_per_wall_s": row["quick"]["sim_time_per_wall_s"],
         "quick_over_first_release_speed": (row["quick"]["sim_time_per_wall_s"]
                                            / row["first"]["sim_time_per_wall_s"]),

@@ -138,7 +138,6 @@ def test_ghost_boundary_keeps_the_fluid_divergence_free_and_the_drag_of_the_mark
     (the body's own cells are left out of it) with the jets off and on, the outflow
     carries the inflow, and the drag after 60 steps from a sudden start is that of the
     marker boundary within 10%."""
-
     drag = {}
     for ib in ("ghost", "markers"):
         cfg = dataclasses.replace(small_cfg, ib=ib)
