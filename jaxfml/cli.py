@@ -206,7 +206,8 @@ def _validate_cfd(args) -> None:
     res = tuple(int(x) for x in args.resolutions.split(","))
     reyn = tuple(float(x) for x in args.reynolds.split(","))
     report = run_validation(args.out, res, reyn, cache_dir=args.cache, ib=args.ib,
-                            stretched=args.stretched, width=args.width)
+                            stretched=args.stretched, width=args.width,
+                            upstream=args.upstream)
     print((Path(args.out) / "report.md").read_text())
     print(json.dumps({"cases": len(report["rows"])}))
 
@@ -1066,6 +1067,9 @@ def main(argv=None) -> None:
     p.add_argument("--width", type=float, default=None,
                    help="lateral extent of the domain in D (default: the paper's 20), to "
                         "measure the blockage of the reference cases")
+    p.add_argument("--upstream", type=float, default=None,
+                   help="distance of the inflow upstream of the cylinder in D (default: the "
+                        "paper's 10), to measure its effect on the reference cases")
     p.add_argument("--stability", default=None, metavar="RE,RE,...",
                    help="instead: run these Re from a sudden start to --t-end")
     p.add_argument("--cells-per-d", type=_count, default=20, help="resolution for --stability")

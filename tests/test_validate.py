@@ -29,10 +29,13 @@ def test_re100_coarse_grid_in_reference_ranges(tmp_path):
         assert lo - tol <= row[stat] <= hi + tol, (key, row[stat])
 
 
-def test_validation_width_is_checked_before_any_run(tmp_path):
+def test_validation_domain_is_checked_before_any_run(tmp_path):
     for bad in (5.0, float("nan")):
         with pytest.raises(ConfigError, match="width"):
             run_validation(tmp_path, (10,), (100.0,), cache_dir=tmp_path, width=bad)
+    for bad in (2.0, float("inf")):
+        with pytest.raises(ConfigError, match="upstream"):
+            run_validation(tmp_path, (10,), (100.0,), cache_dir=tmp_path, upstream=bad)
     assert not any(tmp_path.iterdir())
 
 

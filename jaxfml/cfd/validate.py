@@ -42,23 +42,29 @@ def case_stats(cfg: CylinderConfig, re: float, cache_dir) -> dict:
     h = hist[0]
     st = diagnostics.shedding_stats(h[:, 0], h[:, 1], QOI_DT, 5)
     return {"cells_per_d": cfg.cells_per_d, "re": re, "ib": cfg.ib, "stretch": cfg.stretch,
-            "grid": list(cfg.shape), "y_range": list(cfg.y_range),
+            "grid": list(cfg.shape), "x_range": list(cfg.x_range), "y_range": list(cfg.y_range),
             "dt": cfg.dt, "t_end": h.shape[0] * QOI_DT, "developed": bool(dev[0]),
             "cd_mean": st.cd_mean, "cl_amp": st.cl_amp, "strouhal": st.strouhal}
 
 
 def run_validation(out_dir, resolutions=(10, 20, 30), reynolds=(100, 200),
                    cache_dir="runs/cache", ib: str = "markers", stretched: bool = False,
-                   width: float | None = None) -> dict:
+                   width: float | None = None, upstream: float | None = None) -> dict:
     """Runs every case (boundary ``ib``) and writes ``report.json`` / ``report.md``;
     returns the report. Uniform meshes share one Re range; ``stretched`` meshes are the
     :func:`jaxfml.presets.stretched_cfd` members with re_min = Re, the configs of
     ``jaxfml grid-study``, whose developed states they reuse. ``width`` (in D) replaces
     the domain's lateral extent by [-width / 2, width / 2] (the paper's is 20), so that
-    the blockage D / width can be measured."""
+    the blockage D / width can be measured; ``upstream`` (in D) moves the inflow to
+    x = -upstream (the paper's is 10), so that the effect of an inflow held at the free
+    stream close to the body can be."""
     if width is not None and not (np.isfinite(width) and width >= 10.0):
         raise ConfigError(f"width must be at least 10 D, got {width}")
+    if upstream is not None and not (np.isfinite(upstream) and upstream >= 5.0):
+        raise ConfigError(f"upstream must be at least 5 D, got {upstream}")
     dom = {} if width is None else {"y_range": (-0.5 * width, 0.5 * width)}
+    if upstream is not None:
+        dom["x_range"] = (-float(upstream), CylinderConfig().x_range[1])
     rows = []
     for re in reynolds:
         for n in resolutions:
