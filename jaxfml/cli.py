@@ -216,6 +216,7 @@ def _grid_study(args) -> None:
     from jaxfml import presets
     from jaxfml.cfd.config import CylinderConfig
     from jaxfml.cfd.grid_study import run_grid_study
+    from jaxfml.cfd.validate import domain
     from jaxfml.errors import ConfigError
 
     if not args.stretched and not args.uniform:
@@ -225,6 +226,7 @@ def _grid_study(args) -> None:
     kw = {"ib": args.ib}
     if args.interior_depth is not None:
         kw["ib_interior_depth"] = args.interior_depth
+    kw.update(domain(args.width, args.upstream))
     for re in args.reynolds:
         configs = [presets.study_cfd(n, re, **kw) for n in args.stretched]
         configs += [CylinderConfig(cells_per_d=n, re_min=re, re_max=max(re, 500.0),
@@ -1106,6 +1108,13 @@ def main(argv=None) -> None:
                         "the body's interior (CylinderConfig.ib_interior_depth; default: the "
                         "config's). A row is replaced by one of another depth, so give each "
                         "depth its own --out")
+    p.add_argument("--width", type=float, default=None,
+                   help="lateral extent of the stretched meshes' domain in D (default: the "
+                        "paper's 20); a row is replaced by one of another domain, so give "
+                        "each domain its own --out")
+    p.add_argument("--upstream", type=float, default=None,
+                   help="distance of their inflow upstream of the cylinder in D (default: "
+                        "the paper's 10)")
     p.add_argument("--reynolds", type=_re_list, default=(100.0, 300.0))
     p.add_argument("--t-end", type=_closed_loop_time, default=100.0)
     p.add_argument("--out", default="runs/grid_study")

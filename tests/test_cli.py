@@ -32,7 +32,7 @@ def test_simulate_rejects_bad_control(tmp_path):
         main(["simulate", "--preset", "tiny", "--jet", "1.5", "--out", str(tmp_path)])
 
 
-def test_grid_study_refuses_an_interior_depth_without_markers(tmp_path):
+def test_grid_study_refuses_bad_options_before_running(tmp_path):
     import pytest
 
     from jaxfml.cfd import ConfigError
@@ -40,6 +40,9 @@ def test_grid_study_refuses_an_interior_depth_without_markers(tmp_path):
     with pytest.raises(ConfigError, match="marker boundary only"):
         main(["grid-study", "--ib", "ghost", "--interior-depth", "2.0", "--stretched", "26",
               "--uniform", "", "--out", str(tmp_path)])
+    with pytest.raises(ConfigError, match="upstream must be at least 5 D"):
+        main(["grid-study", "--upstream", "3", "--stretched", "26", "--uniform", "",
+              "--out", str(tmp_path)])
     assert not any(tmp_path.iterdir())
 
 

@@ -47,6 +47,23 @@ def case_stats(cfg: CylinderConfig, re: float, cache_dir) -> dict:
             "cd_mean": st.cd_mean, "cl_amp": st.cl_amp, "strouhal": st.strouhal}
 
 
+def domain(width: float | None = None, upstream: float | None = None) -> dict:
+    """Config fields of a domain ``width`` D wide (y in [-width / 2, width / 2]) with its
+    inflow ``upstream`` D ahead of the cylinder; None keeps the paper's (20, 10).
+
+    Raises:
+      ConfigError: a width under 10 D or an upstream distance under 5 D, or not finite.
+    """
+    if width is not None and not (np.isfinite(width) and width >= 10.0):
+        raise ConfigError(f"width must be at least 10 D, got {width}")
+    if upstream is not None and not (np.isfinite(upstream) and upstream >= 5.0):
+        raise ConfigError(f"upstream must be at least 5 D, got {upstream}")
+    dom = {} if width is None else {"y_range": (-0.5 * width, 0.5 * width)}
+    if upstream is not None:
+        dom["x_range"] = (-float(upstream), CylinderConfig().x_range[1])
+    return dom
+
+
 def run_validation(out_dir, resolutions=(10, 20, 30), reynolds=(100, 200),
                    cache_dir="runs/cache", ib: str = "markers", stretched: bool = False,
                    width: float | None = None, upstream: float | None = None) -> dict:
@@ -58,13 +75,7 @@ def run_validation(out_dir, resolutions=(10, 20, 30), reynolds=(100, 200),
     the blockage D / width can be measured; ``upstream`` (in D) moves the inflow to
     x = -upstream (the paper's is 10), so that the effect of an inflow held at the free
     stream close to the body can be."""
-    if width is not None and not (np.isfinite(width) and width >= 10.0):
-        raise ConfigError(f"width must be at least 10 D, got {width}")
-    if upstream is not None and not (np.isfinite(upstream) and upstream >= 5.0):
-        raise ConfigError(f"upstream must be at least 5 D, got {upstream}")
-    dom = {} if width is None else {"y_range": (-0.5 * width, 0.5 * width)}
-    if upstream is not None:
-        dom["x_range"] = (-float(upstream), CylinderConfig().x_range[1])
+    dom = domain(width, upstream)
     rows = []
     for re in reynolds:
         for n in resolutions:
