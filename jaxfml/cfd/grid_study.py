@@ -113,8 +113,9 @@ def case_row(cfg: CylinderConfig, re: float, t_end: float, cache_dir, **spin) ->
 
 def _table(rows: list[dict]) -> str:
     """The study's table; each row is compared with the finest mesh of its own Re and
-    boundary. ``C_L mean, u = +1`` is the jets' static lift (minus the loop gain of the lift
-    law, which locks at |u| near 1 where it exceeds 1); old rows without it print ``-``."""
+    boundary. ``C_L mean, u = +1`` is the jets' static lift per unit u; its magnitude is
+    the lift law's static loop gain, and where that exceeds 1 the law locks at |u| near 1
+    (``lift law: mean u``). Rows made before the mean lift was recorded print ``-``."""
     finest = {}
     for r in rows:
         key = (r["re"], r["ib"])
