@@ -41,7 +41,11 @@ _FINAL_KEYS = ("controller", "re", "cfd_reduction_pct", "surrogate_reduction_pct
 def _read(path: Path) -> dict:
     if not path.exists():
         raise ConfigError(f"{path} is missing: run `jaxfml reproduce` to the end first")
-    return json.loads(path.read_text())
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise ConfigError(f"{path} is not valid JSON ({err}): rerun the stage that "
+                          f"wrote it") from err
 
 
 def _score(ppo_dir: Path) -> tuple[float, str, float]:
@@ -144,7 +148,7 @@ def _environments(root: Path) -> dict:
     from jaxfml.provenance import environment
 
     timing = root / "timing.json"
-    calls = json.loads(timing.read_text())["calls"] if timing.exists() else []
+    calls = _read(timing).get("calls", []) if timing.exists() else []
     return {"reproduce_calls": [{"started": c.get("started"),
                                  "environment": c.get("environment")} for c in calls],
             "ship": environment()}

@@ -93,4 +93,12 @@ def test_ship_refuses_other_presets_and_unfinished_runs_and_keeps_the_old(tiny_r
     with pytest.raises(ConfigError, match="missing"):
         ship(partial, dest, "tiny")
     assert (dest / "manifest.json").read_text() == before
+    (tiny_run / "timing.json").rename(tiny_run / "timing.json.good")
+    (tiny_run / "timing.json").write_text('{"calls": [')
+    try:
+        with pytest.raises(ConfigError, match="timing.json is not valid JSON"):
+            ship(tiny_run, dest, "tiny")
+    finally:
+        (tiny_run / "timing.json.good").replace(tiny_run / "timing.json")
+    assert (dest / "manifest.json").read_text() == before
     assert not (tmp_path / "assets" / "tiny.tmp").exists()
