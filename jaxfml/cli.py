@@ -728,12 +728,11 @@ def _control(args) -> None:
     print(f"wrote {report}")
 
 
-def _refine(args) -> None:
+def _refine_config(args):
+    """The preset's RefineConfig with the command line's overrides."""
     import dataclasses
 
     from jaxfml import presets
-    from jaxfml.data import load_dataset
-    from jaxfml.refine import Setup, check_base_window, refine
 
     cfg = presets.refine_config(args.preset)
     if args.rounds is not None:
@@ -742,6 +741,17 @@ def _refine(args) -> None:
         cfg = dataclasses.replace(cfg, controllers=tuple(args.controllers.split(",")))
     if args.fml_n_r is not None:
         cfg = dataclasses.replace(cfg, fml_n_r=args.fml_n_r)
+    if args.fml_steps is not None:
+        cfg = dataclasses.replace(cfg, fml_steps=args.fml_steps)
+    return cfg
+
+
+def _refine(args) -> None:
+    from jaxfml import presets
+    from jaxfml.data import load_dataset
+    from jaxfml.refine import Setup, check_base_window, refine
+
+    cfg = _refine_config(args)
     fml_dir, ppo_dir = args.fml_dir or _dir("fml", args), args.ppo_dir or _dir("ppo", args)
     window = presets.sweep_window(args.preset, args.model)
     try:
@@ -1238,6 +1248,9 @@ def main(argv=None) -> None:
                            help="recurrent steps n_R of each continuation's loss (default: "
                                 "the preset's, 10 for quick and paper; the paper's loss, "
                                 "which the base training keeps, is 3); changes the rounds' key")
+            p.add_argument("--fml-steps", type=_count, default=None, metavar="N",
+                           help="optimizer steps of each continuation of G (default: the "
+                                "preset's, 3,000 for quick); changes the rounds' key")
         if name == "train-ppo":
             p.add_argument("--fml-dir", default=None)
             p.add_argument("--episodes", type=_count, default=None, help="override the preset")

@@ -331,3 +331,20 @@ def test_stage_table_puts_a_stage_of_a_later_call_where_it_runs(tmp_path):
             _StageTimer(path).table().splitlines()[2:]]
     assert rows == ["generate", "refine", "residual", "control", "total"]
     assert "| residual | - | 0.5 | - |" in _StageTimer(path).table()
+
+
+def test_refine_overrides_reach_the_config_and_its_key():
+    """``refine --fml-steps`` and ``--fml-n-r`` change the continuation of G and the
+    rounds' key; nothing given keeps the preset's config; a zero count is refused."""
+    import argparse
+
+    from jaxfml import presets
+    from jaxfml.cli import _refine_config
+
+    none = dict(preset="quick", rounds=None, controllers=None, fml_n_r=None, fml_steps=None)
+    assert _refine_config(argparse.Namespace(**none)) == presets.refine_config("quick")
+    cfg = _refine_config(argparse.Namespace(**{**none, "fml_steps": 1500, "fml_n_r": 5}))
+    assert (cfg.fml_steps, cfg.fml_n_r) == (1500, 5)
+    assert cfg.key() != presets.refine_config("quick").key()
+    with pytest.raises(SystemExit):
+        main(["refine", "--preset", "tiny", "--fml-steps", "0"])
