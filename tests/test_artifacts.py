@@ -139,7 +139,7 @@ def test_refined_models_give_the_errors_their_report_records(name):
             want = rows[(ctrl, float(re[i]))]["cd_err"]
             assert err["cd_rel_l2"] == pytest.approx(want, rel=1e-3), (ctrl, re[i])
             # A guard against a broken model, not the 1% target: the shipped
-            # FML-2 misses that at Re 500 (3.1-4.8% along the four there; README).
+            # FML-2 misses that at Re 500 (2.7-4.3% along the four there; README).
             assert err["cd_rel_l2"] < 0.05
 
 
