@@ -148,10 +148,12 @@ def write_report(root, title: str = "Closed loop") -> Path:
                   for t in [float(r.snap_t[i])]]
         if panels:
             plot_vorticity_grid(panels, folder / "vorticity.png", ncols=len(runs))
-        reds = ", ".join(f"{n} {-row['drag_reduction_pct']:+.1f}%"
-                         for n, row in res["runs"].items() if n != "baseline")
-        panels2.append((f"Re = {res['re']:g} ({res['cfd']['cells_per_d']} cells/D), C_D change:"
-                        f"\n{reds}",
+        reds = [f"{n} {-row['drag_reduction_pct']:+.1f}%"
+                for n, row in res["runs"].items() if n != "baseline"]
+        # Three runs a line, so that six or seven fit over a panel of the Type-II figure.
+        title = [", ".join(reds[i:i + 3]) for i in range(0, len(reds), 3)]
+        panels2.append((f"Re = {res['re']:g} ({res['cfd']['cells_per_d']} cells/D), C_D change:\n"
+                        + "\n".join(title),
                         runs["baseline"].t, {n: r.cd for n, r in runs.items()}))
         surr = res.get("surrogate_reduction_pct", {})
         summary[f"{res['re']:g}"] = {
