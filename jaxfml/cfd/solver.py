@@ -314,22 +314,50 @@ def check_inputs(cfg: CylinderConfig, control, re) -> None:
         check_re(re, cfg)
 
 
-def _interp(mk: body_lib.Markers, w: jnp.ndarray) -> jnp.ndarray:
+class _Window(NamedTuple):
+    """The box of faces [rows, cols] that holds every marker stencil of one velocity grid,
+    and the stencils' flat indices [M, 9] into that box.
+
+    The markers read and write a few hundred faces around the cylinder. Scattering into a
+    zero field the size of the mesh and adding it costs two passes over every face; sliced
+    to this box, the scatter and the sum touch only the box. The sums are the same, term
+    for term, so the result is the same to the bit.
+    """
+
+    rows: slice
+    cols: slice
+    idx: jnp.ndarray
+
+
+def _window(idx: np.ndarray, shape: tuple[int, int]) -> _Window:
+    """The :class:`_Window` of the flat face indices ``idx`` on a [nx, ny] field."""
+    i, j = np.divmod(np.asarray(idx), shape[1])
+    rows, cols = slice(int(i.min()), int(i.max()) + 1), slice(int(j.min()), int(j.max()) + 1)
+    width = cols.stop - cols.start
+    return _Window(rows, cols, jnp.asarray((i - rows.start) * width + (j - cols.start)))
+
+
+def _interp(mk: body_lib.Markers, win: _Window, w: jnp.ndarray) -> jnp.ndarray:
     """Velocity at the markers [M] from a face field ``w`` [nx, ny]."""
-    return jnp.sum(w.reshape(-1)[mk.idx] * mk.weight, axis=1)
+    return jnp.sum(w[win.rows, win.cols].reshape(-1)[win.idx] * mk.weight, axis=1)
 
 
-def _spread(mk: body_lib.Markers, du: jnp.ndarray, shape: tuple[int, int]) -> jnp.ndarray:
-    """Face-field change [nx, ny] that spreads the marker velocity changes ``du`` [M]."""
+def _spread(mk: body_lib.Markers, win: _Window, du: jnp.ndarray,
+            w: jnp.ndarray) -> jnp.ndarray:
+    """``w`` [nx, ny] plus the spreading of the marker velocity changes ``du`` [M]."""
     vals = (mk.weight * (mk.volume * du)[:, None]).reshape(-1)
-    return jnp.zeros(shape[0] * shape[1], du.dtype).at[mk.idx.reshape(-1)].add(
-        vals).reshape(shape)
+    box = (win.rows.stop - win.rows.start, win.cols.stop - win.cols.start)
+    change = jnp.zeros(box[0] * box[1], du.dtype).at[win.idx.reshape(-1)].add(vals)
+    return w.at[win.rows, win.cols].add(change.reshape(box))
 
 
-def _marker_change(mk: body_lib.Markers, w: jnp.ndarray, control) -> jnp.ndarray:
-    """Marker velocity changes [M] whose spreading makes the interpolated velocity of ``w``
-    equal the target: dU = (A + ridge I)^-1 (U_target - U) (:class:`body_lib.Markers`)."""
-    return mk.solve @ (control * mk.target - _interp(mk, w))
+def _force_markers(mk: body_lib.Markers, win: _Window, w: jnp.ndarray,
+                   control) -> jnp.ndarray:
+    """``w`` [nx, ny] after the marker forcing: the marker velocity changes
+    dU = (A + ridge I)^-1 (U_target - U) spread back, so that the interpolated velocity
+    equals the target (:class:`body_lib.Markers`)."""
+    du = mk.solve @ (control * mk.target - _interp(mk, win, w))
+    return _spread(mk, win, du, w)
 
 
 def _body_projection(cfg: CylinderConfig, ops: Ops, poisson: Callable,
@@ -412,6 +440,8 @@ def make_step(cfg: CylinderConfig, diagnostics: bool = True) -> Callable:
     mk_u, mk_v = (body_lib.Markers(*map(jnp.asarray, mk)) for mk in (body.markers_u,
                                                                        body.markers_v))
     markers, ghosts = cfg.ib == "markers", cfg.ib == "ghost"
+    if markers:
+        win_u, win_v = (_window(mk.idx, (nx, ny)) for mk in (body.markers_u, body.markers_v))
     gh_u, gh_v = (body_lib.Ghosts(*map(jnp.asarray, g)) for g in (body.ghosts_u,
                                                                   body.ghosts_v))
     fluid = jnp.asarray(body.fluid_cells)
@@ -446,8 +476,8 @@ def make_step(cfg: CylinderConfig, diagnostics: bool = True) -> Callable:
         u_ib = u_star + chi_u * (control * jet_u - u_star)
         v_ib = v_star + chi_v * (control * jet_v - v_star)
         if markers:
-            u_ib = u_ib + _spread(mk_u, _marker_change(mk_u, u_ib, control), (nx, ny))
-            v_ib = v_ib + _spread(mk_v, _marker_change(mk_v, v_ib, control), (nx, ny))
+            u_ib = _force_markers(mk_u, win_u, u_ib, control)
+            v_ib = _force_markers(mk_v, win_v, v_ib, control)
         elif ghosts:
             u_ib, v_ib = _set_ghosts(gh_u, u_ib, control), _set_ghosts(gh_v, v_ib, control)
         corr_u, corr_v = u_ib - u_star, v_ib - v_star
