@@ -1111,10 +1111,10 @@ def main(argv=None) -> None:
                         "none: no bounds apply; the 2D-1 order comes from three meshes)")
     p.add_argument("--dfg-checks", action="store_true",
                    help="instead: 2D-2 with the outflow moved, half and a quarter of the time "
-                        "step, (markers) "
-                        "the markers on the surface and the interior forced 2 cells deep or "
-                        "not at all, Re 2%% higher, the inlet moved upstream, the channel "
-                        "mirrored, and the control-volume force, at --cells-per-d with --ib")
+                        "step, (markers) the markers on the surface and the interior forced "
+                        "2 cells deep or not at all, Re 2%% higher, the inlet moved upstream, "
+                        "the channel mirrored, and the control-volume force, at --cells-per-d "
+                        "with --ib")
     p.add_argument("--ib", choices=IB_CHOICES, default="markers",
                    help="immersed boundary of the validation and --stability runs")
     p.add_argument("--stretched", action="store_true",
