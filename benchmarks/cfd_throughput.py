@@ -4,17 +4,20 @@ Prints ms per solver step, Mcell-steps/s and simulated time units per wall secon
 batch sizes 1, 4, 8 over Re on the uniform 20 cells/D mesh (``--quick``: 10 cells/D), and
 the stock ``semi_implicit_navier_stokes`` (van Leer convection, FFT pressure, periodic) on
 the same grid; then the default stretched mesh (:data:`jaxfml.presets.DEFAULT_GRID`) at
-batch 1 and 8 (``batch8_over_batch1``: the cost of a batch of 8 over a single run on the
-mesh the solver runs on; ``batch8_over_batch1_uniform`` on the uniform one;
-``batch8_over_batch1_loop`` the same batch as a loop over the members inside one program,
-``lax.map``, the alternative to ``vmap`` on a CPU, also on the ``quick`` mesh), a measured
-T = 200 at Re = 300 on it (the shorter of two runs; ``--quick``: one of T = 2), and the
-``quick`` preset's mesh (the family at 26 fine cells/D) beside the first release's
-``quick`` mesh (uniform 14 cells/D, staircase) at batch 1, and both meshes with the
-ghost-cell boundary instead of the markers (``ghost_over_markers_{default,quick}``: the
-cost of a step of one over the other). Compile time is reported
-apart; timings are the best of ``--repeats`` rounds, each round timing every case once in
-turn (a drifting machine speed then weighs on every ratio alike).
+batch 1 and 8. Batches run as the package runs them
+(:func:`jaxfml.cfd.batching.vmap_members`: one vmap, or on a CPU a loop over vmapped
+chunks of at most 2**19 cells), beside one vmap over all eight (``vmap`` rows) and a loop
+over the members inside one program (``loop`` rows, ``lax.map``). ``batch8_over_batch1``
+is the cost of a batch of 8 over a single run on the mesh the solver runs on, ``_uniform``
+on the uniform one, ``_quick`` on the ``quick`` preset's, with ``_vmap`` and ``_loop`` for
+the two alternatives. Then a measured T = 200 at Re = 300 on the default mesh (the shorter
+of two runs; ``--quick``: one of T = 2), and the ``quick`` preset's mesh (the family at 26
+fine cells/D) beside the first release's ``quick`` mesh (uniform 14 cells/D, staircase) at
+batch 1, and both meshes with the ghost-cell boundary instead of the markers
+(``ghost_over_markers_{default,quick}``: the cost of a step of one over the other).
+Compile time is reported apart; timings are the best of ``--repeats`` rounds, each round
+timing every case once in turn (a drifting machine speed then weighs on every ratio
+alike).
 
     python benchmarks/cfd_throughput.py [--quick] [--json PATH]
 """
@@ -34,6 +37,7 @@ from _report import finish, interleaved_best_times
 
 from jaxfml import presets
 from jaxfml.cfd import CylinderConfig, initial_state, make_trajectory
+from jaxfml.cfd.batching import chunk_members, vmap_members
 
 BATCHES = (1, 4, 8)
 
@@ -45,9 +49,12 @@ def loop(fn):
 
 
 def case_ours(name: str, cfg: CylinderConfig, batch: int, intervals: int,
-              batching=jax.vmap) -> dict:
+              batching=None) -> dict:
     """A compiled case of our solver: batch 1 is the plain call; larger batches map the
-    trajectory over Re with ``batching`` (``jax.vmap``, the package's, or :func:`loop`)."""
+    trajectory over Re with ``batching`` (``None``: the package's
+    :func:`~jaxfml.cfd.batching.vmap_members`; ``jax.vmap`` or :func:`loop`)."""
+    if batching is None:
+        batching = lambda fn: vmap_members(fn, cfg.shape[0] * cfg.shape[1])
     state = initial_state(cfg, perturb=0.3)
     controls = jnp.zeros((intervals,), jnp.float32)
     re = jnp.float32(300.0)
@@ -124,12 +131,15 @@ def main(argv=None) -> dict:
     cases = {"stock": case_stock(cfg, intervals * cfg.substeps)}
     cases.update({("uniform", b): case_ours(f"jaxfml IB, batch {b}", cfg, b, intervals)
                   for b in BATCHES})
+    cases["uniform", 8, "vmap"] = case_ours("jaxfml IB, batch 8, vmap", cfg, 8, intervals,
+                                            batching=jax.vmap)
     cases.update({("default", b): case_ours(
         f"jaxfml IB, stretched {default.cells_per_d} cells/D{tail}", default, b, intervals)
         for b, tail in ((1, ""), (8, ", batch 8"))})
-    cases["default", 8, "loop"] = case_ours(
-        f"jaxfml IB, stretched {default.cells_per_d} cells/D, batch 8, loop", default, 8,
-        intervals, batching=loop)
+    for tail, batching in (("vmap", jax.vmap), ("loop", loop)):
+        cases["default", 8, tail] = case_ours(
+            f"jaxfml IB, stretched {default.cells_per_d} cells/D, batch 8, {tail}", default, 8,
+            intervals, batching=batching)
     cases["first"] = case_ours("jaxfml IB, first release's quick (14, mask)", first, 1,
                                intervals)
     cases["quick"] = case_ours(f"jaxfml IB, quick preset ({quick.cells_per_d} cells/D)", quick,
@@ -138,7 +148,7 @@ def main(argv=None) -> dict:
         g = dataclasses.replace(c, ib="ghost")
         cases[key, "ghost"] = case_ours(f"jaxfml ghost cell, {key} ({g.cells_per_d} cells/D)",
                                         g, 1, intervals)
-    for tail, batching in (("", jax.vmap), (", loop", loop)):
+    for tail, batching in (("", None), (", loop", loop)):
         cases["quick", 8, tail] = case_ours(
             f"jaxfml IB, quick preset, batch 8{tail}", quick, 8, intervals, batching=batching)
     walls = interleaved_best_times([c["fn"] for c in cases.values()], args.repeats)
@@ -159,8 +169,13 @@ def main(argv=None) -> dict:
         "default_grid": f"{default.shape[0]}x{default.shape[1]}, {default.cells_per_d} cells/D "
                         f"fine, stretch {default.stretch}, dt {default.dt:.4g}",
         "batch8_over_batch1": per_step(("default", 8)) / per_step(("default", 1)),
-        "batch8_over_batch1_uniform": per_step(("uniform", 8)) / per_step(("uniform", 1)),
+        "batch8_over_batch1_vmap": per_step(("default", 8, "vmap")) / per_step(("default", 1)),
         "batch8_over_batch1_loop": per_step(("default", 8, "loop")) / per_step(("default", 1)),
+        "batch8_over_batch1_uniform": per_step(("uniform", 8)) / per_step(("uniform", 1)),
+        "batch8_over_batch1_uniform_vmap": (per_step(("uniform", 8, "vmap"))
+                                            / per_step(("uniform", 1))),
+        "chunk_members_default": chunk_members(int(np.prod(default.shape))),
+        "chunk_members_uniform": chunk_members(int(np.prod(cfg.shape))),
         "batch8_over_batch1_quick": per_step(("quick", 8, "")) / per_step("quick"),
         "batch8_over_batch1_quick_loop": per_step(("quick", 8, ", loop")) / per_step("quick"),
         "ghost_over_markers_default": per_step(("default", "ghost")) / per_step(("default", 1)),
@@ -171,11 +186,11 @@ def main(argv=None) -> dict:
         "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         "device": jax.devices()[0].device_kind, "uniform_cells_per_d": cfg.cells_per_d,
     }
-    hdr = f"{'case':40s} {'grid':>9s} {'B':>2s} {'ms/step':>8s} {'Mcell-st/s':>10s} " \
+    hdr = f"{'case':48s} {'grid':>9s} {'B':>2s} {'ms/step':>8s} {'Mcell-st/s':>10s} " \
           f"{'t/wall-s':>8s} {'compile':>8s}"
     print(hdr)
     for r in rows:
-        print(f"{r['name']:40s} {r['grid']:>9s} {r['batch']:2d} {r['ms_per_step']:8.2f} "
+        print(f"{r['name']:48s} {r['grid']:>9s} {r['batch']:2d} {r['ms_per_step']:8.2f} "
               f"{r['mcell_steps_per_s']:10.1f} {r['sim_time_per_wall_s']:8.3f} "
               f"{r['compile_s']:7.1f}s")
     return finish(rows, summary, args.json)

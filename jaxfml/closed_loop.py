@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
+from jaxfml.cfd.batching import vmap_members
 from jaxfml.cfd.config import QOI_DT, CylinderConfig, check_re
 from jaxfml.cfd.developed import check_health, developed_state, developed_states
 from jaxfml.cfd.diagnostics import vorticity_window
@@ -271,7 +272,8 @@ def run_comparison(cfd: CylinderConfig, re: float, controllers: dict, n_m: int, 
 @functools.lru_cache(maxsize=16)
 def make_batched_loop(cfd: CylinderConfig, controller: Callable) -> Callable:
     """Returns ``run(flow, qoi, plan, seg, ctrl_params, re) -> (flow, qoi, plan, samples,
-    u)``, jitted and vmapped over a batch (``ctrl_params`` shared by every member).
+    u)``, jitted and vmapped over a batch (``ctrl_params`` shared by every member; in
+    chunks on a CPU, :func:`jaxfml.cfd.batching.vmap_members`).
 
     Each interval: u_c = controller(ctrl_params, qoi, plan), u = active * clip(u_c + eps,
     -1, 1), the CFD advances 0.1 with u and (C_D, C_L, u) are pushed onto ``qoi``, so the
@@ -295,7 +297,8 @@ def make_batched_loop(cfd: CylinderConfig, controller: Callable) -> Callable:
         (flow, qoi, plan), (samples, u) = jax.lax.scan(body, (flow, qoi, plan), seg)
         return flow, qoi, plan, samples, u
 
-    return jax.jit(jax.vmap(run, in_axes=(0, 0, 0, 0, None, 0)))
+    return jax.jit(vmap_members(run, cfd.shape[0] * cfd.shape[1],
+                                in_axes=(0, 0, 0, 0, None, 0)))
 
 
 def controlled_runs(cfd: CylinderConfig, controller: Callable, plan0, ctrl_params, n_m: int,

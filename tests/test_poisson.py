@@ -15,11 +15,12 @@ def test_dct2_matches_scipy_and_inverts(axis):
     np.testing.assert_allclose(back, x, atol=1e-5)
 
 
-def test_neumann_solve_residual():
+@pytest.mark.parametrize("method", ["sweep", "dct"])
+def test_neumann_solve_residual(method):
     nx, ny, h = 40, 30, 0.1
     rhs = np.random.default_rng(1).standard_normal((nx, ny))
     rhs -= rhs.mean()
-    phi = np.asarray(make_neumann_solver((nx, ny), (h, h), jnp.float32)(
+    phi = np.asarray(make_neumann_solver((nx, ny), (h, h), jnp.float32, method=method)(
         jnp.asarray(rhs, jnp.float32)), np.float64)
     pad = np.pad(phi, 1, mode="edge")  # mirror ghost = homogeneous Neumann
     lap = (pad[2:, 1:-1] + pad[:-2, 1:-1] + pad[1:-1, 2:] + pad[1:-1, :-2] - 4 * phi) / h**2
@@ -27,7 +28,8 @@ def test_neumann_solve_residual():
     assert abs(phi.mean()) < 1e-5
 
 
-def test_neumann_solve_manufactured():
+@pytest.mark.parametrize("method", ["sweep", "dct"])
+def test_neumann_solve_manufactured(method):
     """cos(pi x / Lx) cos(2 pi y / Ly) satisfies the Neumann condition; the discrete
     eigenvalue is exact for the 5-point stencil."""
     nx, ny, h = 32, 24, 1.0 / 8
@@ -36,8 +38,33 @@ def test_neumann_solve_manufactured():
     lx, ly = nx * h, ny * h
     phi = np.cos(np.pi * x / lx)[:, None] * np.cos(2 * np.pi * y / ly)[None, :]
     lam = -(4 / h**2) * (np.sin(np.pi / (2 * nx)) ** 2 + np.sin(2 * np.pi / (2 * ny)) ** 2)
-    out = make_neumann_solver((nx, ny), (h, h))(jnp.asarray(lam * phi, jnp.float32))
+    out = make_neumann_solver((nx, ny), (h, h), method=method)(
+        jnp.asarray(lam * phi, jnp.float32))
     np.testing.assert_allclose(np.asarray(out), phi, atol=2e-5)
+
+
+def test_neumann_solver_methods_agree_and_auto_sweeps_on_a_cpu():
+    """The y-DCT with Thomas sweeps along x equals the two-axis DCT on a mesh whose cells
+    are not square (hx != hy) and whose right-hand side has a y-constant part; ``auto``
+    picks the sweep (a scan) on the CPU backend."""
+    import jax
+
+    nx, ny, hx, hy = 36, 20, 0.15, 0.1
+    rng = np.random.default_rng(5)
+    rhs = rng.standard_normal((nx, ny)) + rng.standard_normal(nx)[:, None]
+    rhs -= rhs.mean()
+    r = jnp.asarray(rhs, jnp.float32)
+    sweep = make_neumann_solver((nx, ny), (hx, hy), method="sweep")(r)
+    dct = make_neumann_solver((nx, ny), (hx, hy), method="dct")(r)
+    np.testing.assert_allclose(np.asarray(sweep), np.asarray(dct),
+                               atol=2e-6 * float(np.abs(np.asarray(dct)).max()))
+    assert abs(float(jnp.mean(sweep))) < 1e-6
+    assert jax.default_backend() == "cpu"
+    for method, scans in (("auto", True), ("sweep", True), ("dct", False)):
+        jaxpr = str(jax.make_jaxpr(make_neumann_solver((nx, ny), (hx, hy), method=method))(r))
+        assert ("scan" in jaxpr) == scans, method
+    with pytest.raises(ValueError, match="method must be one of"):
+        make_neumann_solver((nx, ny), (hx, hy), method="fft")
 
 
 def _fv_laplacian(phi, m):

@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxfml.cfd import diagnostics
+from jaxfml.cfd.batching import vmap_members
 from jaxfml.cfd.config import QOI_DT, CylinderConfig
 from jaxfml.cfd.developed import developed_states
 from jaxfml.cfd.solver import make_interval
@@ -71,7 +72,8 @@ def run_laws(cfg: CylinderConfig, state, laws: dict, re: float, n: int):
     law = Law(*(jnp.asarray(v, jnp.float32) for v in zip(*laws.values(), strict=True)))
     batch = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (len(laws),) + x.shape[1:]),
                                    state)
-    run = jax.jit(jax.vmap(make_law_run(cfg, n), in_axes=(0, 0, None)))
+    run = jax.jit(vmap_members(make_law_run(cfg, n), cfg.shape[0] * cfg.shape[1],
+                               in_axes=(0, 0, None)))
     cd, cl, u = map(np.asarray, run(batch, law, jnp.float32(re)))
     if not np.all(np.isfinite(cd)):
         raise FloatingPointError(f"non-finite drag at Re = {re:g} on {cfg.shape}")

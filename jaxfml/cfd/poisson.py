@@ -5,7 +5,8 @@ back to dense eigendecompositions on every axis when any axis is non-periodic, w
 costs ~10x more at our sizes. The cell-centred 5-point Neumann Laplacian is diagonalised
 exactly by the DCT-II on each axis, and ``jax.scipy.fft.dct`` is slow on CPU, so the DCT-II and its
 exact inverse are written here on top of a complex FFT with Makhoul's reordering
-(J. Makhoul, IEEE Trans. ASSP 28, 1980).
+(J. Makhoul, IEEE Trans. ASSP 28, 1980). On a CPU the uniform solve takes the DCT along
+y alone and Thomas sweeps along x, as the stretched solve below does.
 
 On a stretched mesh the finite-volume Laplacian is still separable, L = L_x (+) L_y, and
 each 1-D factor is similar to a symmetric matrix. :func:`make_separable_solver` solves it
@@ -78,20 +79,46 @@ def neumann_eigenvalues(n: int, h: float) -> np.ndarray:
     return -(4.0 / h**2) * np.sin(0.5 * np.pi * k / n) ** 2
 
 
+NEUMANN_METHODS = ("auto", "sweep", "dct")
+
+
 def make_neumann_solver(shape: tuple[int, int], step: tuple[float, float],
-                        dtype=jnp.float32) -> Callable[[jnp.ndarray], jnp.ndarray]:
+                        dtype=jnp.float32, method: str = "auto"
+                        ) -> Callable[[jnp.ndarray], jnp.ndarray]:
     """Returns ``solve(rhs) -> phi`` for lap(phi) = rhs, d(phi)/dn = 0, mean(phi) = 0.
 
+    ``method="dct"`` diagonalises both axes by the DCT-II (four real FFT passes with their
+    reorderings); ``"sweep"`` takes the DCT along y alone and solves the tridiagonal
+    problem of each y-mode along x by the Thomas algorithm, as :func:`make_separable_solver`
+    does on a stretched mesh. ``"auto"`` picks the sweep on a CPU, where it took 0.76 ms
+    against 1.24 for the two-axis DCT on the 600 x 400 mesh of ``CylinderConfig()`` (a
+    one-off timing on the 2-core machine of README "Performance"), and the DCT on an
+    accelerator, where the 2 nx sequential steps of a sweep would each launch kernels.
+
     Args:
-      shape: cells (nx, ny).
+      shape: cells (nx, ny); ny even (and nx too for ``"dct"``).
       step: cell sizes (hx, hy).
       dtype: floating dtype of rhs.
+      method: one of :data:`NEUMANN_METHODS`.
 
     The right-hand side must have zero sum (the compatibility condition); its mean is
     removed, which projects out round-off.
+
+    Raises:
+      ValueError: an unknown ``method``.
     """
-    lam = (neumann_eigenvalues(shape[0], step[0])[:, None]
-           + neumann_eigenvalues(shape[1], step[1])[None, :])
+    if method not in NEUMANN_METHODS:
+        raise ValueError(f"method must be one of {NEUMANN_METHODS}, not {method!r}")
+    if method == "auto":
+        method = "sweep" if jax.default_backend() == "cpu" else "dct"
+    nx, ny = shape
+    ly = neumann_eigenvalues(ny, step[1])
+    if method == "sweep":
+        dx = np.full(nx, float(step[0]))
+        tx = _neumann_t(dx, dx)
+        return _sweep_solver(tx, dx, _eigen_factor(tx, dx), ly, 0,
+                             lambda r: dct2(r, 1), lambda c: idct2(c, 1), dtype)
+    lam = neumann_eigenvalues(nx, step[0])[:, None] + ly[None, :]
     lam[0, 0] = 1.0
     inv = 1.0 / lam
     inv[0, 0] = 0.0
@@ -194,8 +221,13 @@ def make_separable_solver(dx: np.ndarray, dxu: np.ndarray, dy: np.ndarray, dyv: 
     if method == "auto":
         method = "sweep" if jax.default_backend() == "cpu" else "dense"
     tx = _neumann_t(dx, dxu)
-    build = _dense_solver if method == "dense" else _sweep_solver
-    return build(tx, dx, _eigen_factor(tx, dx), neumann_factor(dy, dyv), dtype)
+    x_factor, (ly, vy, iy) = _eigen_factor(tx, dx), neumann_factor(dy, dyv)
+    if method == "dense":
+        return _dense_solver(x_factor, (ly, vy, iy), dtype)
+    vy, iy = jnp.asarray(vy, dtype), jnp.asarray(iy, dtype)
+    return _sweep_solver(tx, dx, x_factor, ly, len(ly) - 1,
+                         lambda r: jnp.matmul(r, iy.T, precision=_HI),
+                         lambda c: jnp.matmul(c, vy.T, precision=_HI), dtype)
 
 
 def _inverse_but_null(lam: np.ndarray) -> np.ndarray:
@@ -210,7 +242,7 @@ def _inverse_but_null(lam: np.ndarray) -> np.ndarray:
 _HI = jax.lax.Precision.HIGHEST
 
 
-def _dense_solver(tx, dx, x_factor, y_factor, dtype) -> Callable:
+def _dense_solver(x_factor, y_factor, dtype) -> Callable:
     """Fast diagonalisation of both axes:
     phi = V_x [(V_x^-1 rhs V_y^-T) / (lam_x + lam_y)] V_y^T."""
     (lx, vx, ix), (ly, vy, iy) = x_factor, y_factor
@@ -224,17 +256,25 @@ def _dense_solver(tx, dx, x_factor, y_factor, dtype) -> Callable:
     return solve
 
 
-def _sweep_solver(tx, dx, x_factor, y_factor, dtype) -> Callable:
-    """y-modes, then one Thomas sweep along x per mode; the y null mode (the last) by the
-    x eigen-factors with the constant dropped."""
-    (lx, vx, ix), (ly, vy, iy) = x_factor, y_factor
-    null = len(ly) - 1
-    shifted = ly.copy()
+def _sweep_solver(tx, dx, x_factor, ly, null: int, to_modes: Callable,
+                  from_modes: Callable, dtype) -> Callable:
+    """y-modes, then one Thomas sweep along x per mode; the y null mode by the x
+    eigen-factors with the constant dropped.
+
+    Args:
+      tx, dx: the symmetric part and cell widths of L_x (:func:`_neumann_t`).
+      x_factor: L_x's eigen-factors (:func:`_eigen_factor`).
+      ly: [ny] L_y's eigenvalues in the order of the modes; ``null`` the constant's.
+      to_modes, from_modes: [nx, ny] -> [nx, ny], the y transform and its inverse (a
+        product with V_y^-T and V_y^T, or the DCT-II pair on a uniform axis).
+    """
+    lx, vx, ix = x_factor
+    shifted = np.array(ly, np.float64)
     shifted[null] = -1.0  # any regular shift: that column is replaced below
     as_j = lambda a: jnp.asarray(a, dtype)
     mult, inv_piv, upper = map(as_j, thomas_factors(tx, dx, shifted))
     width = as_j(dx)[:, None]
-    vx, ix, vy, iy, inv_x = map(as_j, (vx, ix, vy, iy, _inverse_but_null(lx)))
+    vx, ix, inv_x = map(as_j, (vx, ix, _inverse_but_null(lx)))
 
     def forward(prev, row):
         b, m = row
@@ -247,13 +287,13 @@ def _sweep_solver(tx, dx, x_factor, y_factor, dtype) -> Callable:
         return c, c
 
     def solve(rhs: jnp.ndarray) -> jnp.ndarray:
-        modes = jnp.matmul(rhs, iy.T, precision=_HI)
+        modes = to_modes(rhs)
         zero = jnp.zeros_like(modes[0])
         _, y = jax.lax.scan(forward, zero, (modes * width, mult))
         _, c = jax.lax.scan(backward, zero, (y * inv_piv, upper), reverse=True)
         flat = jnp.matmul(vx, inv_x * jnp.matmul(ix, modes[:, null], precision=_HI),
                           precision=_HI)
-        return jnp.matmul(c.at[:, null].set(flat), vy.T, precision=_HI)
+        return from_modes(c.at[:, null].set(flat))
 
     return solve
 

@@ -39,6 +39,7 @@ import numpy as np
 from jax_cfd.base import grids
 
 from jaxfml.cfd import body as body_lib
+from jaxfml.cfd.batching import vmap_members
 from jaxfml.cfd.config import CylinderConfig, check_control, check_re
 from jaxfml.cfd.poisson import make_capacitance_solver, make_neumann_solver, make_separable_solver
 
@@ -295,11 +296,19 @@ def make_ops(cfg: CylinderConfig) -> Ops:
 
 def make_pressure_solver(cfg: CylinderConfig) -> Callable:
     """``solve(rhs) -> phi`` for the discrete Neumann Laplacian div(grad(phi)) = rhs of
-    ``cfg``'s mesh: the DCT on a uniform mesh, the separable solve of
-    :func:`jaxfml.cfd.poisson.make_separable_solver` on a stretched one."""
+    ``cfg``'s mesh: the DCT solve of :func:`jaxfml.cfd.poisson.make_neumann_solver` on a
+    uniform mesh, the separable solve of :func:`jaxfml.cfd.poisson.make_separable_solver`
+    on a stretched one (on a CPU both take Thomas sweeps along x).
+
+    The ghost-cell boundary keeps the two-axis DCT on a uniform mesh: its capacitance
+    correction carries the fast solve's round-off into the fluid's divergence, and the
+    sweeps' float32 error on the lowest y-modes raised its largest value over the 60
+    steps of ``tests/test_solver.py``'s ghost test (72 x 48 mesh) from 1.0e-4 to 1.2e-4.
+    """
     m = cfg.mesh()
     if cfg.uniform:
-        return make_neumann_solver(m.shape, (cfg.h, cfg.h))
+        return make_neumann_solver(m.shape, (cfg.h, cfg.h),
+                                   method="dct" if cfg.ib == "ghost" else "auto")
     return make_separable_solver(m.dx, m.dxu, m.dy, m.dyv)
 
 
@@ -568,12 +577,12 @@ def make_trajectory(cfg: CylinderConfig) -> Callable:
 
 @functools.lru_cache(maxsize=None)
 def jitted_trajectory(cfg: CylinderConfig, batched: bool = False) -> Callable:
-    """Cached ``jit`` of :func:`make_trajectory` (``vmap``-ed over a leading axis if
-    ``batched``), so repeated calls with one config compile once; concrete controls and Re
-    are checked before the call (:func:`check_inputs`)."""
+    """Cached ``jit`` of :func:`make_trajectory` (mapped over a leading axis if ``batched``,
+    by :func:`jaxfml.cfd.batching.vmap_members`), so repeated calls with one config compile
+    once; concrete controls and Re are checked before the call (:func:`check_inputs`)."""
     fn = make_trajectory(cfg)
     if batched:
-        fn = jax.vmap(fn)
+        fn = vmap_members(fn, cfg.shape[0] * cfg.shape[1])
     jitted = jax.jit(fn)
 
     @functools.wraps(jitted)

@@ -30,6 +30,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from tqdm.auto import tqdm
 
 import jaxfml
+from jaxfml.cfd.batching import vmap_members
 from jaxfml.cfd.config import CylinderConfig
 from jaxfml.cfd.developed import developed_states
 from jaxfml.cfd.solver import jitted_trajectory, make_interval
@@ -106,7 +107,7 @@ def jitted_law_trajectory(cfd: CylinderConfig, n_delay: int):
             body, (state, *carry), (seg[0], seg[1]))
         return state, (u_prev, hist), samples, u
 
-    return jax.jit(jax.vmap(run))
+    return jax.jit(vmap_members(run, cfd.shape[0] * cfd.shape[1]))
 
 
 def _shard(tree, batch: int):

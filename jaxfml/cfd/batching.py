@@ -1,0 +1,84 @@
+"""Batches of flow states: ``jax.vmap`` over the members, in cache-sized chunks on a CPU.
+
+A vmapped step streams every member's fields through each stencil pass together. On a
+CPU, eight states of the default mesh (8 x 101,652 cells, several fields each) no longer
+fit the caches, and one vmap over the eight costs more than eight single runs; a loop over
+the members (``lax.map``) loses the vectorised pressure solve instead. A loop over chunks
+that are each one vmap keeps both: on the 2-core machine of README "Performance", a batch
+of eight on the default mesh in chunks of four cost 7.3-7.4 single runs against 8.1-8.2
+for one vmap and for the loop, and 8.1 against 11.0 on the uniform 20 cells/D mesh in
+chunks of two, while on the 25,088-cell ``quick`` mesh one vmap over eight (5.6) stayed
+the cheapest. :data:`CPU_CHUNK_CELLS` is where those measurements put the limit. On an
+accelerator a batch is always one vmap.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import jax
+
+#: The most mesh cells (members x cells per member) one vmapped chunk of a batch holds on
+#: a CPU; see the module docstring for the timings behind it.
+CPU_CHUNK_CELLS = 2**19
+
+
+def chunk_members(cells: int, backend: str | None = None,
+                  chunk_cells: int = CPU_CHUNK_CELLS) -> int | None:
+    """Members per vmapped chunk for a mesh of ``cells`` cells: on a CPU the largest power
+    of two whose chunk holds at most ``chunk_cells`` cells (at least 1), so that chunks
+    divide the usual power-of-two batches; ``None`` (no limit) on an accelerator.
+
+    Args:
+      cells: cells of one member's mesh.
+      backend: ``jax.default_backend()`` when ``None``.
+      chunk_cells: the CPU limit, :data:`CPU_CHUNK_CELLS` unless given.
+    """
+    if cells < 1 or chunk_cells < 1:
+        raise ValueError(f"cells and chunk_cells must be positive, got {cells}, {chunk_cells}")
+    if (backend or jax.default_backend()) != "cpu":
+        return None
+    n = max(1, chunk_cells // cells)
+    return 1 << (n.bit_length() - 1)
+
+
+def vmap_members(fn: Callable, cells: int, in_axes: int | None | Sequence = 0,
+                 chunk_cells: int = CPU_CHUNK_CELLS) -> Callable:
+    """``jax.vmap(fn, in_axes)`` over the leading axis of the mapped arguments, run as a
+    loop over vmapped chunks (``lax.map`` with ``batch_size``) when the batch holds more
+    members than :func:`chunk_members` allows; the chunk is chosen when ``fn`` is traced.
+
+    A batch that fits one chunk is the plain vmap, so its results are the vmap's to the
+    bit; a chunked batch rounds as vmapped batches do (not to the bit like single runs).
+
+    Args:
+      fn: the function of one member.
+      cells: cells of one member's mesh.
+      in_axes: 0 (every argument mapped) or one entry per positional argument, each 0 or
+        ``None`` (shared by all members).
+      chunk_cells: the CPU limit of :func:`chunk_members`.
+    """
+    vfn = jax.vmap(fn, in_axes=in_axes)
+
+    def batched(*args):
+        axes = (in_axes,) * len(args) if in_axes is None or isinstance(in_axes, int) \
+            else tuple(in_axes)
+        if len(axes) != len(args) or any(a not in (0, None) for a in axes):
+            raise ValueError(f"in_axes must be 0 or None per argument, got {in_axes}")
+        mapped = [i for i, a in enumerate(axes) if a == 0]
+        if not mapped:
+            raise ValueError("vmap_members needs at least one mapped argument")
+        size = jax.tree_util.tree_leaves(args[mapped[0]])[0].shape[0]
+        chunk = chunk_members(cells, chunk_cells=chunk_cells)
+        if chunk is None or size <= chunk:
+            return vfn(*args)
+
+        def one(xs):
+            full = list(args)
+            for i, x in zip(mapped, xs, strict=True):
+                full[i] = x
+            return fn(*full)
+
+        return jax.lax.map(one, tuple(args[i] for i in mapped), batch_size=chunk)
+
+    return batched
