@@ -6,7 +6,7 @@ the stock ``semi_implicit_navier_stokes`` (van Leer convection, FFT pressure, pe
 the same grid; then the default stretched mesh (:data:`jaxfml.presets.DEFAULT_GRID`) at
 batch 1 and 8. Batches run as the package runs them
 (:func:`jaxfml.cfd.batching.vmap_members`: one vmap, or on a CPU a loop over vmapped
-chunks of at most 2**19 cells), beside one vmap over all eight (``vmap`` rows) and a loop
+chunks of at most 450,000 cells), beside one vmap over all eight (``vmap`` rows) and a loop
 over the members inside one program (``loop`` rows, ``lax.map``). ``batch8_over_batch1``
 is the cost of a batch of 8 over a single run on the mesh the solver runs on, ``_uniform``
 on the uniform one, ``_quick`` on the ``quick`` preset's, with ``_vmap`` and ``_loop`` for

@@ -8,12 +8,12 @@ from jaxfml.cfd.batching import CPU_CHUNK_CELLS, chunk_members, vmap_members
 
 
 def test_chunk_members_holds_at_most_the_limit_in_powers_of_two():
-    # 2**19 = 524,288 cells: the default mesh (394 x 258) takes 4 members, the quick mesh
-    # (196 x 128) 16, the uniform 600 x 400 mesh 2, and a mesh above the limit 1.
-    assert CPU_CHUNK_CELLS == 524_288
+    # 450,000 cells: the default mesh (394 x 258) takes 4 members, the quick mesh
+    # (196 x 128) 16, the uniform 600 x 400 mesh 1, and so does a mesh above the limit.
+    assert CPU_CHUNK_CELLS == 450_000
     assert chunk_members(394 * 258, "cpu") == 4
     assert chunk_members(196 * 128, "cpu") == 16
-    assert chunk_members(600 * 400, "cpu") == 2
+    assert chunk_members(600 * 400, "cpu") == 1
     assert chunk_members(1_000_000, "cpu") == 1
     assert chunk_members(100, "cpu", chunk_cells=300) == 2
     assert chunk_members(394 * 258, "gpu") is None

@@ -4,11 +4,12 @@ A vmapped step streams every member's fields through each stencil pass together.
 CPU, eight states of the default mesh (8 x 101,652 cells, several fields each) no longer
 fit the caches, and one vmap over the eight costs more than eight single runs; a loop over
 the members (``lax.map``) loses the vectorised pressure solve instead. A loop over chunks
-that are each one vmap keeps both: on the 2-core machine of README "Performance", a batch
-of eight on the default mesh in chunks of four cost 7.3-7.4 single runs against 8.1-8.2
-for one vmap and for the loop, and 8.1 against 11.0 on the uniform 20 cells/D mesh in
-chunks of two, while on the 25,088-cell ``quick`` mesh one vmap over eight (5.6) stayed
-the cheapest. :data:`CPU_CHUNK_CELLS` is where those measurements put the limit. On an
+that are each one vmap keeps both. On the 2-core machine of README "Performance", a
+batch of eight on the default mesh in chunks of four (406,608 cells a chunk) cost 6.8-7.4
+single runs against 8.1-8.3 for one vmap and 8.0-8.2 for the loop; on the uniform
+20 cells/D mesh chunks of two (480,000 cells) cost 8.7 against 8.0 for the loop; on the
+25,088-cell ``quick`` mesh one vmap over eight stayed the cheapest (5.4-5.9).
+:data:`CPU_CHUNK_CELLS` lies between the chunk that paid and the one that did not. On an
 accelerator a batch is always one vmap.
 """
 
@@ -20,7 +21,7 @@ import jax
 
 #: The most mesh cells (members x cells per member) one vmapped chunk of a batch holds on
 #: a CPU; see the module docstring for the timings behind it.
-CPU_CHUNK_CELLS = 2**19
+CPU_CHUNK_CELLS = 450_000
 
 
 def chunk_members(cells: int, backend: str | None = None,
