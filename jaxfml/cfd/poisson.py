@@ -82,6 +82,20 @@ def neumann_eigenvalues(n: int, h: float) -> np.ndarray:
 NEUMANN_METHODS = ("auto", "sweep", "dct")
 
 
+def _resolve(method: str, methods: tuple[str, ...], accelerated: str) -> str:
+    """``method`` checked against ``methods``; ``"auto"`` is the sweep on a CPU and
+    ``accelerated`` elsewhere.
+
+    Raises:
+      ValueError: an unknown ``method``.
+    """
+    if method not in methods:
+        raise ValueError(f"method must be one of {methods}, not {method!r}")
+    if method == "auto":
+        return "sweep" if jax.default_backend() == "cpu" else accelerated
+    return method
+
+
 def make_neumann_solver(shape: tuple[int, int], step: tuple[float, float],
                         dtype=jnp.float32, method: str = "auto"
                         ) -> Callable[[jnp.ndarray], jnp.ndarray]:
@@ -107,10 +121,7 @@ def make_neumann_solver(shape: tuple[int, int], step: tuple[float, float],
     Raises:
       ValueError: an unknown ``method``.
     """
-    if method not in NEUMANN_METHODS:
-        raise ValueError(f"method must be one of {NEUMANN_METHODS}, not {method!r}")
-    if method == "auto":
-        method = "sweep" if jax.default_backend() == "cpu" else "dct"
+    method = _resolve(method, NEUMANN_METHODS, "dct")
     nx, ny = shape
     ly = neumann_eigenvalues(ny, step[1])
     if method == "sweep":
@@ -216,10 +227,7 @@ def make_separable_solver(dx: np.ndarray, dxu: np.ndarray, dy: np.ndarray, dyv: 
     Raises:
       ValueError: an unknown ``method``.
     """
-    if method not in SEPARABLE_METHODS:
-        raise ValueError(f"method must be one of {SEPARABLE_METHODS}, not {method!r}")
-    if method == "auto":
-        method = "sweep" if jax.default_backend() == "cpu" else "dense"
+    method = _resolve(method, SEPARABLE_METHODS, "dense")
     tx = _neumann_t(dx, dxu)
     x_factor, (ly, vy, iy) = _eigen_factor(tx, dx), neumann_factor(dy, dyv)
     if method == "dense":
