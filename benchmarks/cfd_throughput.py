@@ -6,13 +6,14 @@ the stock ``semi_implicit_navier_stokes`` (van Leer convection, FFT pressure, pe
 the same grid; then the default stretched mesh (:data:`jaxfml.presets.DEFAULT_GRID`) at
 batch 1 and 8. Batches run as the package runs them
 (:func:`jaxfml.cfd.batching.vmap_members`: one vmap, or on a CPU a loop over vmapped
-chunks of at most 450,000 cells), beside one vmap over all eight (``vmap`` rows) and a loop
-over the members inside one program (``loop`` rows, ``lax.map``). ``batch8_over_batch1``
-is the cost of a batch of 8 over a single run on the mesh the solver runs on, ``_uniform``
-on the uniform one, ``_quick`` on the ``quick`` preset's, with ``_vmap`` and ``_loop`` for
-the two alternatives. Then a measured T = 200 at Re = 300 on the default mesh (the shorter
-of two runs; ``--quick``: one of T = 2), and the ``quick`` preset's mesh (the family at 26
-fine cells/D) beside the first release's ``quick`` mesh (uniform 14 cells/D, staircase) at
+chunks of at most 450,000 cells), beside one vmap over all eight (``vmap`` rows), a loop
+over the members inside one program (``loop`` rows, ``lax.map``) and chunks of another
+size (``chunks`` rows). ``batch8_over_batch1`` is the cost of a batch of 8 over a single
+run on the mesh the solver runs on, ``_uniform`` on the uniform one, ``_quick`` on the
+``quick`` preset's, with ``_vmap``, ``_loop`` and ``_chunks<k>`` for the alternatives.
+Then a measured T = 200 at Re = 300 on the default mesh (the shorter of two runs;
+``--quick``: one of T = 2), and the ``quick`` preset's mesh (the family at 26 fine
+cells/D) beside the first release's ``quick`` mesh (uniform 14 cells/D, staircase) at
 batch 1, and both meshes with the ghost-cell boundary instead of the markers
 (``ghost_over_markers_{default,quick}``: the cost of a step of one over the other).
 Compile time is reported apart; timings are the best of ``--repeats`` rounds, each round
@@ -42,10 +43,15 @@ from jaxfml.cfd.batching import chunk_members, vmap_members
 BATCHES = (1, 4, 8)
 
 
-def loop(fn):
-    """``fn`` mapped over the leading axis of every argument by ``lax.map`` (a loop over the
-    members inside one program), the alternative to ``jax.vmap`` timed beside it."""
-    return lambda *args: jax.lax.map(lambda xs: fn(*xs), args)
+def chunks(size: int):
+    """A batching of ``fn`` over the leading axis of every argument by ``lax.map`` in
+    vmapped chunks of ``size`` members (1: a loop over the members inside one program),
+    the alternatives to the package's choice timed beside it."""
+    return lambda fn: (lambda *args: jax.lax.map(lambda xs: fn(*xs), args,
+                                                 batch_size=size if size > 1 else None))
+
+
+loop = chunks(1)
 
 
 def case_ours(name: str, cfg: CylinderConfig, batch: int, intervals: int,
@@ -133,10 +139,12 @@ def main(argv=None) -> dict:
                   for b in BATCHES})
     cases["uniform", 8, "vmap"] = case_ours("jaxfml IB, batch 8, vmap", cfg, 8, intervals,
                                             batching=jax.vmap)
+    cases["uniform", 8, "chunks2"] = case_ours("jaxfml IB, batch 8, chunks of 2", cfg, 8,
+                                               intervals, batching=chunks(2))
     cases.update({("default", b): case_ours(
         f"jaxfml IB, stretched {default.cells_per_d} cells/D{tail}", default, b, intervals)
         for b, tail in ((1, ""), (8, ", batch 8"))})
-    for tail, batching in (("vmap", jax.vmap), ("loop", loop)):
+    for tail, batching in (("vmap", jax.vmap), ("loop", loop), ("chunks of 2", chunks(2))):
         cases["default", 8, tail] = case_ours(
             f"jaxfml IB, stretched {default.cells_per_d} cells/D, batch 8, {tail}", default, 8,
             intervals, batching=batching)
@@ -148,7 +156,7 @@ def main(argv=None) -> dict:
         g = dataclasses.replace(c, ib="ghost")
         cases[key, "ghost"] = case_ours(f"jaxfml ghost cell, {key} ({g.cells_per_d} cells/D)",
                                         g, 1, intervals)
-    for tail, batching in (("", None), (", loop", loop)):
+    for tail, batching in (("", None), (", loop", loop), (", chunks of 4", chunks(4))):
         cases["quick", 8, tail] = case_ours(
             f"jaxfml IB, quick preset, batch 8{tail}", quick, 8, intervals, batching=batching)
     walls = interleaved_best_times([c["fn"] for c in cases.values()], args.repeats)
@@ -172,12 +180,18 @@ def main(argv=None) -> dict:
         "batch8_over_batch1_vmap": per_step(("default", 8, "vmap")) / per_step(("default", 1)),
         "batch8_over_batch1_loop": per_step(("default", 8, "loop")) / per_step(("default", 1)),
         "batch8_over_batch1_uniform": per_step(("uniform", 8)) / per_step(("uniform", 1)),
+        "batch8_over_batch1_chunks2": (per_step(("default", 8, "chunks of 2"))
+                                       / per_step(("default", 1))),
         "batch8_over_batch1_uniform_vmap": (per_step(("uniform", 8, "vmap"))
                                             / per_step(("uniform", 1))),
+        "batch8_over_batch1_uniform_chunks2": (per_step(("uniform", 8, "chunks2"))
+                                               / per_step(("uniform", 1))),
         "chunk_members_default": chunk_members(int(np.prod(default.shape))),
         "chunk_members_uniform": chunk_members(int(np.prod(cfg.shape))),
         "batch8_over_batch1_quick": per_step(("quick", 8, "")) / per_step("quick"),
         "batch8_over_batch1_quick_loop": per_step(("quick", 8, ", loop")) / per_step("quick"),
+        "batch8_over_batch1_quick_chunks4": (per_step(("quick", 8, ", chunks of 4"))
+                                             / per_step("quick")),
         "ghost_over_markers_default": per_step(("default", "ghost")) / per_step(("default", 1)),
         "ghost_over_markers_quick": per_step(("quick", "ghost")) / per_step("quick"),
         "quick_sim_time_per_wall_s": row["quick"]["sim_time_per_wall_s"],
