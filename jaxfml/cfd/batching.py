@@ -4,11 +4,12 @@ A vmapped step streams every member's fields through each stencil pass together.
 CPU, eight states of the default mesh (8 x 101,652 cells, several fields each) no longer
 fit the caches, and one vmap over the eight costs more than eight single runs; a loop over
 the members (``lax.map``) loses the vectorised pressure solve instead. A loop over chunks
-that are each one vmap keeps both. On the 2-core machine of README "Performance", a
-batch of eight on the default mesh in chunks of four (406,608 cells a chunk) cost 6.8-7.4
-single runs against 8.1-8.3 for one vmap and 8.0-8.2 for the loop; on the uniform
-20 cells/D mesh chunks of two (480,000 cells) cost 8.7 against 8.0 for the loop; on the
-25,088-cell ``quick`` mesh one vmap over eight stayed the cheapest (5.4-5.9).
+that are each one vmap keeps both. ``benchmarks/cfd_throughput.py`` (README
+"Performance", a 2-core CPU) times a batch of eight each way: on the default mesh chunks
+of four (406,608 cells a chunk) cost 6.8-7.3 single runs, chunks of two 7.3, one vmap
+8.1-8.3 and the loop 8.0-8.1; on the uniform 20 cells/D mesh chunks of two (480,000
+cells) cost 9.0-9.2 against 8.5-8.9 for the loop; on the 25,088-cell ``quick`` mesh one
+vmap over eight is the cheapest (5.4-5.9; chunks of four 5.8).
 :data:`CPU_CHUNK_CELLS` lies between the chunk that paid and the one that did not. On an
 accelerator a batch is always one vmap.
 """
