@@ -60,7 +60,7 @@ def case_ours(name: str, cfg: CylinderConfig, batch: int, intervals: int,
     trajectory over Re with ``batching`` (``None``: the package's
     :func:`~jaxfml.cfd.batching.vmap_members`; ``jax.vmap`` or :func:`loop`)."""
     if batching is None:
-        batching = lambda fn: vmap_members(fn, cfg.shape[0] * cfg.shape[1])
+        batching = lambda fn: vmap_members(fn, cfg.cells)
     state = initial_state(cfg, perturb=0.3)
     controls = jnp.zeros((intervals,), jnp.float32)
     re = jnp.float32(300.0)
@@ -139,7 +139,7 @@ def main(argv=None) -> dict:
                   for b in BATCHES})
     cases["uniform", 8, "vmap"] = case_ours("jaxfml IB, batch 8, vmap", cfg, 8, intervals,
                                             batching=jax.vmap)
-    cases["uniform", 8, "chunks2"] = case_ours("jaxfml IB, batch 8, chunks of 2", cfg, 8,
+    cases["uniform", 8, "chunks of 2"] = case_ours("jaxfml IB, batch 8, chunks of 2", cfg, 8,
                                                intervals, batching=chunks(2))
     cases.update({("default", b): case_ours(
         f"jaxfml IB, stretched {default.cells_per_d} cells/D{tail}", default, b, intervals)
@@ -173,7 +173,7 @@ def main(argv=None) -> dict:
                                       + ", ".join(f"{w:.0f}" for w in measured["walls_s"])
                                       + " s)" if t_end == 200.0 else
                                       f"--quick: a measured T = {t_end:g} run x {200 / t_end:g}"),
-        "cells_default": int(np.prod(default.shape)),
+        "cells_default": default.cells,
         "default_grid": f"{default.shape[0]}x{default.shape[1]}, {default.cells_per_d} cells/D "
                         f"fine, stretch {default.stretch}, dt {default.dt:.4g}",
         "batch8_over_batch1": per_step(("default", 8)) / per_step(("default", 1)),
@@ -184,10 +184,10 @@ def main(argv=None) -> dict:
                                        / per_step(("default", 1))),
         "batch8_over_batch1_uniform_vmap": (per_step(("uniform", 8, "vmap"))
                                             / per_step(("uniform", 1))),
-        "batch8_over_batch1_uniform_chunks2": (per_step(("uniform", 8, "chunks2"))
+        "batch8_over_batch1_uniform_chunks2": (per_step(("uniform", 8, "chunks of 2"))
                                                / per_step(("uniform", 1))),
-        "chunk_members_default": chunk_members(int(np.prod(default.shape))),
-        "chunk_members_uniform": chunk_members(int(np.prod(cfg.shape))),
+        "chunk_members_default": chunk_members(default.cells),
+        "chunk_members_uniform": chunk_members(cfg.cells),
         "batch8_over_batch1_quick": per_step(("quick", 8, "")) / per_step("quick"),
         "batch8_over_batch1_quick_loop": per_step(("quick", 8, ", loop")) / per_step("quick"),
         "batch8_over_batch1_quick_chunks4": (per_step(("quick", 8, ", chunks of 4"))

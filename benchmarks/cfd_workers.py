@@ -48,7 +48,7 @@ def child(preset: str, batch: int, intervals: int, repeats: int, core: int | Non
         jax.block_until_ready(traj(state, controls, re))
         best = min(best, time.perf_counter() - t)
     print(json.dumps({"ms_per_interval": 1e3 * best / intervals / batch,
-                      "cells": int(cfg.shape[0] * cfg.shape[1])}))
+                      "cells": cfg.cells}))
 
 
 def run_case(name: str, procs: list[tuple[int, int | None]], args) -> dict:

@@ -297,8 +297,7 @@ def make_batched_loop(cfd: CylinderConfig, controller: Callable) -> Callable:
         (flow, qoi, plan), (samples, u) = jax.lax.scan(body, (flow, qoi, plan), seg)
         return flow, qoi, plan, samples, u
 
-    return jax.jit(vmap_members(run, cfd.shape[0] * cfd.shape[1],
-                                in_axes=(0, 0, 0, 0, None, 0)))
+    return jax.jit(vmap_members(run, cfd.cells, in_axes=(0, 0, 0, 0, None, 0)))
 
 
 def controlled_runs(cfd: CylinderConfig, controller: Callable, plan0, ctrl_params, n_m: int,

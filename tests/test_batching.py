@@ -28,7 +28,7 @@ def _batch(state, n):
 def test_chunked_batch_repeats_single_runs_and_one_chunk_is_the_vmap(small_cfg, warm_state):
     """Five members in chunks of two (two chunks and a remainder of one) give each member's
     single run; a limit that holds the whole batch gives jax.vmap's result to the bit."""
-    cells = small_cfg.shape[0] * small_cfg.shape[1]
+    cells = small_cfg.cells
     traj = make_trajectory(small_cfg)
     res = jnp.asarray([100.0, 110.0, 120.0, 135.0, 150.0], jnp.float32)
     controls = jnp.asarray(np.linspace(-0.8, 0.8, 5 * 4).reshape(5, 4), jnp.float32)
@@ -48,7 +48,7 @@ def test_chunked_batch_repeats_single_runs_and_one_chunk_is_the_vmap(small_cfg, 
 
 
 def test_shared_arguments_and_bad_axes(small_cfg, warm_state):
-    cells = small_cfg.shape[0] * small_cfg.shape[1]
+    cells = small_cfg.cells
     traj = make_trajectory(small_cfg)
     res = jnp.asarray([100.0, 125.0, 150.0], jnp.float32)
     controls = jnp.full((3,), 0.5, jnp.float32)

@@ -108,6 +108,12 @@ class CylinderConfig:
         return self.mesh().shape
 
     @property
+    def cells(self) -> int:
+        """Cells of the mesh, nx * ny."""
+        nx, ny = self.shape
+        return nx * ny
+
+    @property
     def substeps(self) -> int:
         """Solver steps per QoI interval: the smallest n with u_ref (0.1/n) / h <= cfl and
         (0.1/n) 8 / (re_min h^2) <= :data:`DIFFUSION_NUMBER`."""

@@ -72,8 +72,7 @@ def run_laws(cfg: CylinderConfig, state, laws: dict, re: float, n: int):
     law = Law(*(jnp.asarray(v, jnp.float32) for v in zip(*laws.values(), strict=True)))
     batch = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (len(laws),) + x.shape[1:]),
                                    state)
-    run = jax.jit(vmap_members(make_law_run(cfg, n), cfg.shape[0] * cfg.shape[1],
-                               in_axes=(0, 0, None)))
+    run = jax.jit(vmap_members(make_law_run(cfg, n), cfg.cells, in_axes=(0, 0, None)))
     cd, cl, u = map(np.asarray, run(batch, law, jnp.float32(re)))
     if not np.all(np.isfinite(cd)):
         raise FloatingPointError(f"non-finite drag at Re = {re:g} on {cfg.shape}")
@@ -108,7 +107,7 @@ def case_row(cfg: CylinderConfig, re: float, t_end: float, cache_dir, **spin) ->
                 for i, name in enumerate(LAWS)}
     return {"re": float(re), "cells_per_d": cfg.cells_per_d, "stretch": cfg.stretch, "ib": cfg.ib,
             "interior_depth": cfg.ib_interior_depth if cfg.ib == "markers" else None,
-            "key": cfg.key(), "grid": list(cfg.shape), "cells": int(np.prod(cfg.shape)),
+            "key": cfg.key(), "grid": list(cfg.shape), "cells": cfg.cells,
             "x_range": list(cfg.x_range), "y_range": list(cfg.y_range),
             "h_min": m.h_min, "jet_cells": float(np.radians(cfg.jet_width_deg) * 0.5 / m.h_min),
             "dt": cfg.dt, "developed": bool(developed[0]), "t_end": t_end, "laws": laws_out}

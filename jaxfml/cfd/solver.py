@@ -582,7 +582,7 @@ def jitted_trajectory(cfg: CylinderConfig, batched: bool = False) -> Callable:
     once; concrete controls and Re are checked before the call (:func:`check_inputs`)."""
     fn = make_trajectory(cfg)
     if batched:
-        fn = vmap_members(fn, cfg.shape[0] * cfg.shape[1])
+        fn = vmap_members(fn, cfg.cells)
     jitted = jax.jit(fn)
 
     @functools.wraps(jitted)

@@ -107,7 +107,7 @@ def jitted_law_trajectory(cfd: CylinderConfig, n_delay: int):
             body, (state, *carry), (seg[0], seg[1]))
         return state, (u_prev, hist), samples, u
 
-    return jax.jit(vmap_members(run, cfd.shape[0] * cfd.shape[1]))
+    return jax.jit(vmap_members(run, cfd.cells))
 
 
 def _shard(tree, batch: int):
