@@ -553,7 +553,7 @@ def _control_state(args, settings: dict | None = None) -> dict:
     from jaxfml.control import baselines
     from jaxfml.control.controllers import make_set
     from jaxfml.control.env import SurrogateParams, make_surrogate_env
-    from jaxfml.control.evaluate import make_comparison
+    from jaxfml.control.evaluate import ANCHOR_T, make_anchored_prediction, make_comparison
     from jaxfml.control.train_ppo import load_policy, policy_digest
     from jaxfml.fml.checkpoint import load_surrogate
     from jaxfml.io import digest
@@ -604,9 +604,34 @@ def _control_state(args, settings: dict | None = None) -> dict:
     # The surrogate predicts each CFD run like for like: as many steps, the same window.
     compare = make_comparison(env, controllers, length=int(round(t_end / QOI_DT)),
                               last=int(round(score_window(t_end) / QOI_DT)))
+    window = int(round(min(ANCHOR_T, score_window(t_end)) / QOI_DT))
     return {"args": args, "out": out, "n_m": n_m, "fml": (fml_params, norm), "info": info,
             "run_info": run_info, "settings": settings, "controllers": controllers,
-            "compare": compare, "t_end": t_end, "predicted": {}}
+            "compare": compare, "t_end": t_end, "predicted": {},
+            "anchored": (make_anchored_prediction(env, controllers, window), window)}
+
+
+def _anchored(state: dict, runs: dict) -> dict:
+    """{controller: reduction in percent} the surrogate predicts re-anchored on each CFD
+    run's own states (:func:`jaxfml.control.evaluate.make_anchored_prediction`), over the
+    runs' scored window; the uncontrolled run is the reference. Empty when the runs are too
+    short to hold a controller's window of history before the scored window."""
+    import numpy as np
+
+    from jaxfml.cfd.config import QOI_DT
+    from jaxfml.closed_loop import score_window
+    from jaxfml.control.env import SurrogateParams, window_length
+    from jaxfml.control.evaluate import anchor_starts
+
+    predict, window = state["anchored"]
+    last = int(round(score_window(state["t_end"]) / QOI_DT))
+    starts = anchor_starts(len(runs["baseline"].cd), last, window)
+    if starts.size == 0 or starts[0] < window_length(state["n_m"]) - 1:
+        return {}
+    records = {("zero" if n == "baseline" else n): (np.stack([r.cd, r.cl], -1), r.u)
+               for n, r in runs.items()}
+    rows = predict(SurrogateParams(*state["fml"], None), records, starts)
+    return {n: r["reduction_pct"] for n, r in rows.items()}
 
 
 def _prediction(state: dict, re: float, progress: bool = True) -> dict:
@@ -660,6 +685,7 @@ def _control_case(state: dict, case: tuple[float, float], progress: bool = True)
                           cache_dir=args.cache, spin_up=presets.spin_up_kwargs(args.preset),
                           info=state["info"], phase=phase, run_info=state["run_info"],
                           surrogate=lambda: _prediction(state, re, progress),
+                          anchored=lambda runs: _anchored(state, runs),
                           progress=progress, set_aside_stale=args.set_aside_stale)
 
 

@@ -210,7 +210,8 @@ def run_comparison(cfd: CylinderConfig, re: float, controllers: dict, n_m: int, 
                    t_end: float = 200.0, cache_dir="runs/cache", progress: bool = True,
                    spin_up: dict | None = None, info: dict | None = None,
                    surrogate: dict | Callable[[], dict] | None = None, phase: float = 0.0,
-                   run_info: dict | None = None, set_aside_stale: bool = False) -> dict:
+                   run_info: dict | None = None, set_aside_stale: bool = False,
+                   anchored: Callable[[dict], dict] | None = None) -> dict:
     """The uncontrolled baseline and each controller from the same developed state.
 
     Args:
@@ -226,6 +227,10 @@ def run_comparison(cfd: CylinderConfig, re: float, controllers: dict, n_m: int, 
         (:func:`run_closed_loop`); part of each run's setup when it is not 0.
       run_info: {name: metadata of that run only} (the folder and digest of a policy only
         it uses), added to its setup and to ``results.json``.
+      anchored: ``anchored(results) -> {name: reduction in percent}`` from the finished
+        runs ({name: LoopResult}): the surrogate re-anchored on each run's own states
+        (:func:`jaxfml.control.evaluate.make_anchored_prediction`), kept in
+        ``results.json`` as ``anchored_reduction_pct``.
       set_aside_stale: a stored run made with another setup, or unreadable, is renamed to
         ``<name>.stale-<k>.npz`` (the first free k) and redone; by default it stops the
         comparison (:class:`RunFileError`).
@@ -264,6 +269,8 @@ def run_comparison(cfd: CylinderConfig, re: float, controllers: dict, n_m: int, 
                                              "phase": float(phase),
                                              "cfd": cfd.to_dict(), "runs": table,
                                              "surrogate_reduction_pct": surrogate or {},
+                                             **({"anchored_reduction_pct": anchored(results)}
+                                                if anchored else {}),
                                              **({"run_info": run_info} if run_info else {}),
                                              **(info or {})})
     return table

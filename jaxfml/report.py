@@ -15,12 +15,13 @@ import numpy as np
 
 from jaxfml.cfd.config import QOI_DT
 from jaxfml.closed_loop import load_run
+from jaxfml.control.evaluate import ANCHOR_T
 from jaxfml.errors import RunFileError
 from jaxfml.io import atomic_write_json, atomic_write_text
 from jaxfml.plotting import plot_control_runs, plot_type2, plot_vorticity_grid
 
 COLUMNS = ("Re", "cells/D", "start", "run", "mean C_D", "drag reduction", "vs best baseline",
-           "surrogate predicted", "C_L rms", "mean abs u", "saturated",
+           "surrogate predicted", "surrogate re-anchored", "C_L rms", "mean abs u", "saturated",
            "FML error C_D / C_L (T = 2)", "controller p50 / p99", "CFD per interval", "ratio")
 ORDER = ("baseline", "constant", "lift_p", "lift_pd", "ppo", "ppo_residual", "mpc", "gain_mpc")
 HORIZON = 20
@@ -100,6 +101,8 @@ def _row(res: dict, name: str, row: dict, err: dict | None, marg: dict) -> str:
           "best" if marg.get("baseline_best") == name else "-")
     pred = None if name == "baseline" else res.get("surrogate_reduction_pct", {}).get(name)
     pred = "-" if pred is None else f"{pred:.1f}%"
+    anch = None if name == "baseline" else res.get("anchored_reduction_pct", {}).get(name)
+    anch = "-" if anch is None else f"{anch:.1f}%"
     lat = "-" if name == "baseline" else (f"{row['controller_p50_ms']:.2f} / "
                                           f"{row['controller_p99_ms']:.2f} ms")
     ratio = "-" if name == "baseline" else f"{100 * row['latency_ratio']:.1f}%"
@@ -109,7 +112,7 @@ def _row(res: dict, name: str, row: dict, err: dict | None, marg: dict) -> str:
         ratio = "-"
     cells = [f"{res['re']:g}", str(res["cfd"]["cells_per_d"]), f"+{res.get('phase', 0.0):g}",
              name, f"{row['cd_mean']:.3f}",
-             red, vs, pred, f"{row['cl_rms']:.3f}", f"{row['u_abs']:.3f}",
+             red, vs, pred, anch, f"{row['cl_rms']:.3f}", f"{row['u_abs']:.3f}",
              f"{100 * row['u_saturated']:.0f}%",
              "-" if not err else (f"{100 * err['cd_rel_l2']:.2f}% / "
                                   f"{100 * err['cl_rms_over_amp']:.1f}%"),
@@ -133,7 +136,11 @@ def write_report(root, title: str = "Closed loop") -> Path:
              "feedback, settings from their surrogate sweep) on the same run. \"surrogate "
              "predicted\": the reduction the controller gets on its own surrogate, scored like "
              "the CFD run (as long, over the same closing window) from four starts in the "
-             "same developed history.", "",
+             "same developed history. \"surrogate re-anchored\": the same, but restarted "
+             "from the CFD run's own state (its recorded history) at the start of every "
+             f"{ANCHOR_T:g} time units of the closing window (all of it if shorter) and run "
+             "to the next, against zero control restarted alike along the uncontrolled run.",
+             "",
              "| " + " | ".join(COLUMNS) + " |",
              "|" + "---|" * len(COLUMNS)]
     panels2, summary, by_phase = [], {}, {}
@@ -171,9 +178,11 @@ def write_report(root, title: str = "Closed loop") -> Path:
                         + "\n".join(title),
                         runs["baseline"].t, {n: r.cd for n, r in runs.items()}))
         surr = res.get("surrogate_reduction_pct", {})
+        anch = res.get("anchored_reduction_pct", {})
         summary[f"{res['re']:g}"] = {
             **{n: {**row, **({"fml_error": errs[n]} if n in errs else {}),
-                   **({"surrogate_reduction_pct": surr[n]} if n in surr else {})}
+                   **({"surrogate_reduction_pct": surr[n]} if n in surr else {}),
+                   **({"anchored_reduction_pct": anch[n]} if n in anch else {})}
                for n, row in res["runs"].items()}, "margins": marg, "start_phase": phase}
     if len(panels2) > 1:
         plot_type2(panels2, root / "type2.png")

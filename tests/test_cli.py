@@ -64,6 +64,8 @@ def test_demo_runs_end_to_end_with_the_shipped_models(tmp_path, capsys):
     assert not (out / "baselines.json").exists()
     assert set(res["surrogate_reduction_pct"]) == {"zero", "constant", "lift_p", "lift_pd",
                                                    "ppo", "ppo_residual", "mpc", "gain_mpc"}
+    # Runs of 0.5 hold no controller's window of history: nothing to re-anchor on.
+    assert res["anchored_reduction_pct"] == {}
     assert res["run_info"]["ppo_residual"]["ppo_residual_dir"].endswith(
         "refined/fml1/ppo_residual")
     assert res["fml_dir"].endswith("refined/fml1/fml") and res["cfd"]["cells_per_d"] == 8
@@ -71,7 +73,7 @@ def test_demo_runs_end_to_end_with_the_shipped_models(tmp_path, capsys):
         assert 1.0 < row["cd_mean"] < 2.0 and row["u_abs"] <= 1.0, name
     assert res["runs"]["baseline"]["u_abs"] == 0.0
     table = (out / "results.md").read_text()
-    assert table.count("| 120 | 8 |") == 8
+    assert table.count("| 120 | 8 |") == 8 and "| surrogate re-anchored |" in table
     # Learned rows carry their margin over the best classical run, which is marked.
     assert table.count(" pts |") == 4 and table.count("| best |") == 1
     for fig in ("closed_loop.png", "vorticity.png"):
@@ -157,6 +159,45 @@ def test_control_on_pinned_workers_gives_the_runs_of_one_process(tmp_path):
         assert (tmp_path / "two" / f"surrogate_re{re_}.json").exists()
     table = (tmp_path / "two" / "results.md").read_text()
     assert len(re.findall(r"\| \+[\d.]+ \| lift_p \|", table)) == 4  # 2 Re x 2 phases
+
+
+def test_control_re_anchors_the_surrogate_on_each_runs_own_states(tmp_path):
+    """Runs long enough to hold a window of history before their scored window get the
+    re-anchored prediction: each controller restarted on the surrogate from its own run's
+    recorded states, zero control from the uncontrolled run's, over the scored window."""
+    import numpy as np
+
+    from jaxfml import presets
+    from jaxfml.closed_loop import load_run
+    from jaxfml.control.baselines import make
+    from jaxfml.control.env import SurrogateParams, make_surrogate_env
+    from jaxfml.control.evaluate import anchor_starts, make_anchored_prediction
+    from jaxfml.fml.checkpoint import load_surrogate
+
+    fml = presets.assets("quick") / "fml" / "fml1_quick"
+    out = tmp_path / "k"
+    main(["control", "--preset", "tiny", "--model", "fml1", "--controllers", "lift_p,mpc",
+          "--fml-dir", str(fml), "--t-end", "12", "--out", str(out),
+          "--cache", str(tmp_path / "cache")])
+    case = out / f"re{presets.type1_reynolds('tiny'):g}"
+    res = json.loads((case / "results.json").read_text())
+    anchored = res["anchored_reduction_pct"]
+    assert set(anchored) == {"zero", "lift_p", "mpc"} and anchored["zero"] == 0.0
+    assert all(np.isfinite(v) for v in anchored.values())
+    # The lift law's figure by hand from the stored runs: windows of the 6 time units
+    # scored (the whole window, shorter than 10), started from the runs' own records.
+    model, params, norm, _ = load_surrogate(fml)
+    runs = {n: load_run(case / f"{n}.npz") for n in ("baseline", "lift_p")}
+    ctrl, plan0 = make("lift_p")
+    predict = make_anchored_prediction(make_surrogate_env(model), {"lift_p": (
+        ctrl, plan0, np.asarray(res["baseline_settings"]["lift_p"], np.float32))}, 60)
+    rows = predict(SurrogateParams(params, norm, None),
+                   {"zero" if n == "baseline" else n: (np.stack([r.cd, r.cl], -1), r.u)
+                    for n, r in runs.items()}, anchor_starts(120, 60, 60))
+    assert anchored["lift_p"] == pytest.approx(rows["lift_p"]["reduction_pct"], abs=1e-4)
+    assert anchored["lift_p"] != pytest.approx(res["surrogate_reduction_pct"]["lift_p"],
+                                               abs=1e-3)
+    assert "| surrogate re-anchored |" in (out / "results.md").read_text()
 
 
 def test_ppo_overrides_are_typed_and_checked():

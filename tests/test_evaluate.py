@@ -43,3 +43,48 @@ def _index(tree, i):
     import jax
 
     return jax.tree_util.tree_map(lambda x: x[i], tree)
+
+
+def test_anchored_prediction_of_the_surrogates_own_runs_is_exact(surrogate):
+    """Re-anchored on records the surrogate made itself under the same controllers, the
+    prediction is those records' mean C_D over the closing window (the controller's state
+    and the recorded controls line up), and its reduction is the records' ratio."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    from jaxfml.control.baselines import make, zero_controller
+    from jaxfml.control.env import initial_state, make_surrogate_env, window_length
+    from jaxfml.control.evaluate import (
+        anchor_starts,
+        make_anchored_prediction,
+        make_episode,
+        recorded_state,
+    )
+    from jaxfml.errors import ConfigError
+
+    model, params = surrogate
+    env = make_surrogate_env(model)
+    n_m, w = model.config.n_m, window_length(model.config.n_m)
+    hist = np.asarray(params.histories[0, :w])
+    lift, plan0 = make("lift_p")
+    gains = jnp.asarray([-0.5, 0.0], jnp.float32)
+    runs = {"zero": (*zero_controller(), None), "lift_p": (lift, plan0, gains)}
+    records, n, last = {}, w + 120, 100
+    for name, (c, p0, cp) in runs.items():
+        cd, cl, u = (np.asarray(x) for x in make_episode(env, c, n - w)(
+            params, initial_state(jnp.asarray(hist), n_m), cp, p0))
+        v = np.concatenate([hist, np.stack([cd, cl], -1)])
+        records[name] = (v, np.concatenate([np.zeros(w), u]))
+    assert np.abs(records["lift_p"][1][-last:]).mean() > 0.01  # the law acts
+    starts = anchor_starts(n, last, 20)
+    assert list(starts) == [n - 101, n - 81, n - 61, n - 41, n - 21]
+    rows = make_anchored_prediction(env, {"lift_p": runs["lift_p"]}, 20)(
+        params, records, starts)
+    for name in runs:
+        assert rows[name]["cd_mean"] == pytest.approx(
+            float(records[name][0][-last:, 0].mean()), rel=1e-6)
+    ratio = records["lift_p"][0][-last:, 0].mean() / records["zero"][0][-last:, 0].mean()
+    assert rows["lift_p"]["reduction_pct"] == pytest.approx(100 * (1 - ratio), abs=1e-3)
+    assert rows["zero"]["reduction_pct"] == 0.0
+    with pytest.raises(ConfigError, match="needs"):
+        recorded_state(*records["zero"], n_m, w - 2)

@@ -24,6 +24,11 @@ LEARNED = ("ppo", "ppo_residual", "mpc", "gain_mpc")
 """Controllers made from the surrogate, each measured by its margin over the best baseline."""
 STARTS = 4
 """Episode starts of a surrogate score (spread evenly over the developed histories)."""
+ANCHOR_T = 10.0
+"""Time units of each window of an anchored prediction (:func:`make_anchored_prediction`):
+the whole lookahead of the residual MPC (2 of corrections and 8 of the law after them),
+several shedding periods, and short enough that a Re-blind model still carries the Re of
+the state it starts from."""
 SWEEP_LENGTH, SWEEP_LAST = 2000, 1000
 """Episode of the baseline sweep and the steps it scores: the T = 200 of a closed-loop CFD
 run scored over its last 100, as the CFD evaluation is. A 200-step episode scored whole
@@ -175,3 +180,70 @@ def margins(rows: dict, learned=LEARNED) -> dict:
             if classical:
                 out[f"{n}_margin_pts"] = rows[n]["reduction_pct"] - out["baseline_best_pct"]
     return out
+
+
+def recorded_state(v: np.ndarray, u: np.ndarray, n_m: int, end: int) -> EnvState:
+    """The controller's state at sample ``end`` of a recorded closed-loop run.
+
+    Args:
+      v: [N, 2] recorded (C_D, C_L), v[i] after interval i; u: [N] the control applied
+        in interval i (so u[i] took v[i - 1] to v[i]).
+      end: index of the newest sample the state holds.
+
+    Returns:
+      EnvState holding v[end - w + 1 .. end] and the n_M controls u[end - n_M + 1 .. end]
+      that produced its newest samples (w = :func:`window_length`).
+
+    Raises:
+      ConfigError: ``end`` leaves less than a window of record before it.
+    """
+    w = window_length(n_m)
+    if not w - 1 <= end < len(v):
+        raise ConfigError(f"a state at sample {end} needs {w} samples of record before it "
+                          f"(record of {len(v)})")
+    return EnvState(jnp.asarray(v[end - w + 1:end + 1], jnp.float32),
+                    jnp.asarray(u[end - n_m + 1:end + 1], jnp.float32), jnp.int32(0))
+
+
+def anchor_starts(n: int, last: int, window: int) -> np.ndarray:
+    """Newest-sample indices of the windows that tile the last ``last`` of ``n`` samples:
+    each window of ``window`` steps predicts the samples after its start."""
+    return np.arange(n - last - 1, n - window, window)
+
+
+def make_anchored_prediction(env: Env, controllers: dict, window: int) -> Callable:
+    """Returns ``predict(env_params, records, starts) -> rows``: each controller run on the
+    surrogate for ``window`` steps from its own CFD run's state at every start
+    (:func:`recorded_state`), and zero control likewise from the uncontrolled run.
+
+    A long free-running prediction of a Re-blind surrogate forgets the Re it starts from;
+    this one re-anchors the surrogate on the states the CFD run actually visited, so the
+    model only has to be right where and for as long as the controller relies on it.
+
+    Args:
+      controllers: {name: (controller, plan0, ctrl_params)}, as for :func:`make_comparison`.
+      window: steps of each window.
+
+    ``records`` is {name: (v [N, 2], u [N])} with ``"zero"`` the uncontrolled run; names
+    without a controller are skipped. A row has cd_mean (the predicted mean C_D over every
+    window and step) and reduction_pct against the zero row; the zero row comes first.
+    """
+    runs = {"zero": (*zero_controller(), None), **controllers}
+    eps = {name: batched_episode(env, c, window) for name, (c, _, _) in runs.items()}
+
+    def predict(env_params, records: dict, starts) -> dict:
+        out = {}
+        for name in [n for n in runs if n in records]:
+            _, plan0, cp = runs[name]
+            v, u = records[name]
+            states = jax.tree_util.tree_map(
+                lambda *x: jnp.stack(x), *[recorded_state(v, u, env.n_m, int(s))
+                                           for s in starts])
+            cd = np.asarray(eps[name](env_params, states, cp, plan0)[0])
+            out[name] = {"cd_mean": float(cd.mean())}
+        if "zero" in out:
+            for row in out.values():
+                row["reduction_pct"] = 100.0 * (1.0 - row["cd_mean"] / out["zero"]["cd_mean"])
+        return out
+
+    return predict
