@@ -118,6 +118,14 @@ def _closed_loop_time(text: str) -> float:
     return x
 
 
+def _anchor_time(text: str) -> float:
+    """Windows of a re-anchored prediction: at least one QoI interval."""
+    x = _number(text)
+    if x < 0.1 - 1e-9:
+        raise argparse.ArgumentTypeError(f"must be >= 0.1 (one QoI interval), got {text!r}")
+    return x
+
+
 def _re_list(text: str) -> tuple[float, ...]:
     return tuple(_positive(x) for x in text.split(","))
 
@@ -604,7 +612,8 @@ def _control_state(args, settings: dict | None = None) -> dict:
     # The surrogate predicts each CFD run like for like: as many steps, the same window.
     compare = make_comparison(env, controllers, length=int(round(t_end / QOI_DT)),
                               last=int(round(score_window(t_end) / QOI_DT)))
-    window = int(round(min(ANCHOR_T, score_window(t_end)) / QOI_DT))
+    anchor_t = getattr(args, "anchor_t", None) or ANCHOR_T
+    window = int(round(min(anchor_t, score_window(t_end)) / QOI_DT))
     return {"args": args, "out": out, "n_m": n_m, "fml": (fml_params, norm), "info": info,
             "run_info": run_info, "settings": settings, "controllers": controllers,
             "compare": compare, "t_end": t_end, "predicted": {},
@@ -612,10 +621,11 @@ def _control_state(args, settings: dict | None = None) -> dict:
 
 
 def _anchored(state: dict, runs: dict) -> dict:
-    """{controller: reduction in percent} the surrogate predicts re-anchored on each CFD
-    run's own states (:func:`jaxfml.control.evaluate.make_anchored_prediction`), over the
-    runs' scored window; the uncontrolled run is the reference. Empty when the runs are too
-    short to hold a controller's window of history before the scored window."""
+    """(window in time units, {controller: reduction in percent}): what the surrogate
+    predicts re-anchored on each CFD run's own states
+    (:func:`jaxfml.control.evaluate.make_anchored_prediction`) over the runs' scored window,
+    the uncontrolled run the reference. The dict is empty when the runs are too short to
+    hold a controller's window of history before the scored window."""
     import numpy as np
 
     from jaxfml.cfd.config import QOI_DT
@@ -627,11 +637,11 @@ def _anchored(state: dict, runs: dict) -> dict:
     last = int(round(score_window(state["t_end"]) / QOI_DT))
     starts = anchor_starts(len(runs["baseline"].cd), last, window)
     if starts.size == 0 or starts[0] < window_length(state["n_m"]) - 1:
-        return {}
+        return window * QOI_DT, {}
     records = {("zero" if n == "baseline" else n): (np.stack([r.cd, r.cl], -1), r.u)
                for n, r in runs.items()}
     rows = predict(SurrogateParams(*state["fml"], None), records, starts)
-    return {n: r["reduction_pct"] for n, r in rows.items()}
+    return window * QOI_DT, {n: r["reduction_pct"] for n, r in rows.items()}
 
 
 def _prediction(state: dict, re: float, progress: bool = True) -> dict:
@@ -1250,6 +1260,10 @@ def main(argv=None) -> None:
             p.add_argument("--set-aside-stale", action="store_true",
                            help="rename a stored run made with other settings (or unreadable) "
                                 "to <run>.stale-<k>.npz and redo it, instead of stopping")
+            p.add_argument("--anchor-t", type=_anchor_time, default=None, metavar="T",
+                           help="windows of the re-anchored prediction (the surrogate "
+                                "restarted from each run's own state every T of the scored "
+                                "window; default 10, or the whole window if shorter)")
         if name in ("generate", "refine", "control"):
             what = {"generate": "the data chunks", "refine": "each round's CFD runs",
                     "control": "the (Re, start phase) cases"}[name]

@@ -227,10 +227,10 @@ def run_comparison(cfd: CylinderConfig, re: float, controllers: dict, n_m: int, 
         (:func:`run_closed_loop`); part of each run's setup when it is not 0.
       run_info: {name: metadata of that run only} (the folder and digest of a policy only
         it uses), added to its setup and to ``results.json``.
-      anchored: ``anchored(results) -> {name: reduction in percent}`` from the finished
-        runs ({name: LoopResult}): the surrogate re-anchored on each run's own states
-        (:func:`jaxfml.control.evaluate.make_anchored_prediction`), kept in
-        ``results.json`` as ``anchored_reduction_pct``.
+      anchored: ``anchored(results) -> (window_t, {name: reduction in percent})`` from the
+        finished runs ({name: LoopResult}): the surrogate re-anchored on each run's own
+        states every ``window_t`` (:func:`jaxfml.control.evaluate.make_anchored_prediction`),
+        kept in ``results.json`` as ``anchored_window_t`` and ``anchored_reduction_pct``.
       set_aside_stale: a stored run made with another setup, or unreadable, is renamed to
         ``<name>.stale-<k>.npz`` (the first free k) and redone; by default it stops the
         comparison (:class:`RunFileError`).
@@ -265,12 +265,15 @@ def run_comparison(cfd: CylinderConfig, re: float, controllers: dict, n_m: int, 
         table[name] = summarize(results[name], results["baseline"], last=last)
     if callable(surrogate):
         surrogate = surrogate()
+    anchor = {}
+    if anchored is not None:
+        window_t, pct = anchored(results)
+        anchor = {"anchored_window_t": float(window_t), "anchored_reduction_pct": pct}
     atomic_write_json(out / "results.json", {"re": float(re), "t_end": float(t_end),
                                              "phase": float(phase),
                                              "cfd": cfd.to_dict(), "runs": table,
                                              "surrogate_reduction_pct": surrogate or {},
-                                             **({"anchored_reduction_pct": anchored(results)}
-                                                if anchored else {}),
+                                             **anchor,
                                              **({"run_info": run_info} if run_info else {}),
                                              **(info or {})})
     return table

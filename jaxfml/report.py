@@ -138,8 +138,9 @@ def write_report(root, title: str = "Closed loop") -> Path:
              "the CFD run (as long, over the same closing window) from four starts in the "
              "same developed history. \"surrogate re-anchored\": the same, but restarted "
              "from the CFD run's own state (its recorded history) at the start of every "
-             f"{ANCHOR_T:g} time units of the closing window (all of it if shorter) and run "
-             "to the next, against zero control restarted alike along the uncontrolled run.",
+             f"{cases[0][1].get('anchored_window_t', ANCHOR_T):g} time units of the closing "
+             "window and run to the next, against zero control restarted alike along the "
+             "uncontrolled run.",
              "",
              "| " + " | ".join(COLUMNS) + " |",
              "|" + "---|" * len(COLUMNS)]

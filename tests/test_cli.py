@@ -198,6 +198,16 @@ def test_control_re_anchors_the_surrogate_on_each_runs_own_states(tmp_path):
     assert anchored["lift_p"] != pytest.approx(res["surrogate_reduction_pct"]["lift_p"],
                                                abs=1e-3)
     assert "| surrogate re-anchored |" in (out / "results.md").read_text()
+    assert res["anchored_window_t"] == pytest.approx(6.0)
+    # Shorter windows re-anchor more often; the stored runs are reused as they are.
+    main(["control", "--preset", "tiny", "--model", "fml1", "--controllers", "lift_p,mpc",
+          "--fml-dir", str(fml), "--t-end", "12", "--out", str(out), "--anchor-t", "3",
+          "--cache", str(tmp_path / "cache")])
+    res3 = json.loads((case / "results.json").read_text())
+    assert res3["anchored_window_t"] == pytest.approx(3.0)
+    assert res3["runs"] == res["runs"] and set(res3["anchored_reduction_pct"]) == set(anchored)
+    with pytest.raises(SystemExit):
+        main(["control", "--preset", "tiny", "--anchor-t", "0.05", "--out", str(out)])
 
 
 def test_ppo_overrides_are_typed_and_checked():
