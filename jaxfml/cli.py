@@ -467,10 +467,32 @@ def _train_ppo(args) -> None:
     cfg = _train_ppo_config(args)
     hist = _control_histories(args)
     out = args.out or _dir("ppo", args)
-    summary = train_ppo(args.fml_dir or _dir("fml", args), hist, cfg,
+    fml_dir = args.fml_dir or _dir("fml", args)
+    summary = train_ppo(fml_dir, hist, cfg,
                         out, seed=args.seed, mpc_cfg=_mpc_config(args),
-                        sweep_window=presets.sweep_window(args.preset, args.model))
+                        sweep_window=presets.sweep_window(args.preset, args.model),
+                        starts=_start_pool(args, fml_dir))
     print(json.dumps(summary, indent=1))
+
+
+def _start_pool(args, fml_dir):
+    """The recorded states of ``--starts-data`` (and ``--starts-runs``) as a restart pool
+    for PPO's episodes (:func:`jaxfml.control.env.start_pool`), or None."""
+    if args.starts_data is None:
+        if args.starts_runs is not None:
+            raise SystemExit("--starts-runs needs --starts-data (the data set its runs "
+                             "were appended to)")
+        return None
+    from jaxfml.control.env import start_pool
+    from jaxfml.data import load_dataset
+    from jaxfml.fml.checkpoint import load_surrogate
+
+    data = load_dataset(args.starts_data)
+    if args.starts_runs is not None:
+        from jaxfml.refine import aggregated_data
+
+        data = aggregated_data(data, args.starts_runs)
+    return start_pool(data.V, data.u, load_surrogate(fml_dir)[0].config.n_m)
 
 
 ENSEMBLE_HELP = ("model folder (default: the preset's); several joined by commas are one "
@@ -1309,6 +1331,13 @@ def main(argv=None) -> None:
                            help="the PD law a residual policy corrects, from this sweep (a "
                                 "baselines.json or surrogate_eval.json; default: the sweep "
                                 "on the same surrogate)")
+            p.add_argument("--starts-data", default=None, metavar="DATA_DIR",
+                           help="restart every training episode from a recorded state of "
+                                "this data set's trajectories (MBPO-style branched rollouts) "
+                                "instead of a developed uncontrolled history")
+            p.add_argument("--starts-runs", default=None, metavar="REFINE_DIR",
+                           help="with --starts-data: the refinement's CFD runs (controlled "
+                                "ones) appended to the pool, as train-fml --with-runs does")
         if name in ("train-ppo", "refine"):
             p.add_argument("--ppo", action="append", metavar="KEY=VALUE",
                            help="override a PPOConfig field (repeatable), e.g. seeds=2 or "

@@ -579,6 +579,40 @@ def test_train_fml_with_runs_and_validate_along_score_another_model(tiny_run, tm
               str(tiny_run / "data" / "fml1"), "--with-rounds", "1", "--out", str(tmp_path / "x")])
 
 
+def test_ppo_restarted_from_recorded_states_is_keyed_by_its_pool(tiny_run, tmp_path):
+    """PPO trained with a pool of recorded states to restart from names the pool in
+    policy.json and matches only a request for that pool; the CLI refuses --starts-runs
+    without its data set and names a data set too short to hold a window."""
+    from jaxfml.control.env import start_pool, window_length
+    from jaxfml.control.train_ppo import policy_matches, train_ppo
+
+    fml = tiny_run / "fml" / "fml1"
+    with np.load(tiny_run / "ppo" / "fml1" / "histories.npz") as z:
+        hist = z["histories"]
+    n_m = load_fml(fml)[0].config.n_m
+    assert hist.shape[1] > window_length(n_m)
+    u = np.random.default_rng(0).uniform(-1, 1, (len(hist), hist.shape[1] - 1))
+    pool = start_pool(hist, u.astype(np.float32), n_m, every=5)
+    cfg = presets.ppo_config("tiny", "fml1")
+    out = tmp_path / "ppo_pool"
+    window = presets.sweep_window("tiny", "fml1")
+    train_ppo(fml, hist, cfg, out, mpc_cfg=None, sweep_window=window, starts=pool)
+    info = json.loads((out / "policy.json").read_text())
+    assert info["starts"]["windows"] == len(pool) > 1
+    assert not policy_matches(out, fml, cfg, sweep_window=window)
+    assert policy_matches(out, fml, cfg, sweep_window=window,
+                          starts_digest=info["starts"]["digest"])
+    assert not policy_matches(tiny_run / "ppo" / "fml1", fml, cfg, sweep_window=window,
+                              starts_digest=info["starts"]["digest"])
+    common = ["train-ppo", "--preset", "tiny", "--model", "fml1", "--fml-dir", str(fml),
+              "--out", str(tmp_path / "x"), "--cache", str(tiny_run / "cache")]
+    with pytest.raises(SystemExit, match="needs --starts-data"):
+        main([*common, "--starts-runs", str(tiny_run / "refine" / "fml1")])
+    with pytest.raises(ConfigError, match="shorter than a window"):
+        main([*common, "--starts-data", str(tiny_run / "data" / "fml1")])
+    assert not (tmp_path / "x").exists()
+
+
 def test_a_policy_of_shorter_memory_trains_loads_and_runs_on_the_longer_model(tiny_run,
                                                                                tmp_path):
     """train-ppo --ppo memory=2 on the n_M = 4 model: the policy observes the newest two

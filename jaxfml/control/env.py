@@ -46,11 +46,15 @@ class SurrogateParams(NamedTuple):
     Attributes:
       fml_params, norm: the learned flow map.
       histories: [H, L, 2] developed uncontrolled (C_D, C_L) histories (u = 0).
+      starts: None, or [P, W, 3] recorded states (:func:`start_pool`) that ``reset``
+        restarts from instead of the developed histories: each a window of (C_D, C_L) and
+        the control that produced each sample, W = :func:`window_length`.
     """
 
     fml_params: dict
     norm: tuple
     histories: jnp.ndarray
+    starts: jnp.ndarray | None = None
 
 
 class Env(NamedTuple):
@@ -110,6 +114,42 @@ def initial_state(history: jnp.ndarray, n_m: int) -> EnvState:
     return EnvState(history[-w:], jnp.zeros((n_m,), history.dtype), jnp.int32(0))
 
 
+def start_pool(V: np.ndarray, u: np.ndarray, n_m: int, every: int = 10) -> np.ndarray:
+    """Recorded states to restart episodes from: windows of trajectories every ``every``
+    samples.
+
+    Args:
+      V: [N, S + 1, 2] recorded (C_D, C_L); u: [N, S] controls, u[:, j] takes V[:, j] to
+        V[:, j + 1] (a data set's layout, :class:`jaxfml.data.dataset.Dataset`).
+
+    Returns:
+      [P, W, 3]: (C_D, C_L, the control that produced that sample) over W =
+      :func:`window_length` samples, newest last; P = N x the windows that fit.
+
+    Raises:
+      ConfigError: trajectories shorter than a window, or non-finite values.
+    """
+    V, u = np.asarray(V, np.float32), np.asarray(u, np.float32)
+    w = window_length(n_m)
+    if V.ndim != 3 or V.shape[2] != 2 or u.shape != (V.shape[0], V.shape[1] - 1):
+        raise ConfigError(f"start pool: V must be [N, S + 1, 2] and u [N, S], got {V.shape} "
+                          f"and {u.shape}")
+    if V.shape[1] < w:
+        raise ConfigError(f"start pool: trajectories of {V.shape[1]} samples are shorter than "
+                          f"a window of {w}")
+    if not (np.all(np.isfinite(V)) and np.all(np.isfinite(u))):
+        raise ConfigError("start pool: trajectories contain NaN or inf")
+    produced = np.concatenate([np.zeros_like(u[:, :1]), u], axis=1)  # [N, S + 1]
+    rec = np.concatenate([V, produced[..., None]], axis=-1)
+    ends = np.arange(w - 1, V.shape[1], every)
+    return np.concatenate([rec[:, e - w + 1:e + 1] for e in ends]).astype(np.float32)
+
+
+def pool_state(window: jnp.ndarray, n_m: int) -> EnvState:
+    """The episode start a window [W, 3] of :func:`start_pool` holds."""
+    return EnvState(window[:, :2], window[window.shape[0] - n_m:, 2], jnp.int32(0))
+
+
 def push(state: EnvState, v_next, u_now) -> EnvState:
     """Appends V_{n+1} and u_n to the QoI history (shared by the surrogate and the CFD)."""
     return EnvState(jnp.concatenate([state.v_window[1:], v_next[None]]),
@@ -134,6 +174,9 @@ def make_surrogate_env(model: Model) -> Env:
     w = window_length(n_m)
 
     def reset(p: SurrogateParams, key) -> EnvState:
+        if p.starts is not None:  # recorded states (train_ppo's restart pool)
+            return pool_state(p.starts[jax.random.randint(key, (), 0, p.starts.shape[0])],
+                              n_m)
         pick, offset = jax.random.split(key)
         h = p.histories[jax.random.randint(pick, (), 0, p.histories.shape[0])]
         start = jax.random.randint(offset, (), 0, h.shape[0] - w + 1)

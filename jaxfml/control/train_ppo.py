@@ -47,7 +47,8 @@ def reward_map(histories: np.ndarray) -> tuple[float, float]:
 
 def train_ppo(fml_dir, histories: np.ndarray, cfg: PPOConfig, out_dir, seed: int = 0,
               mpc_cfg: MPCConfig | None = mpc_lib.DEFAULT, init_policy=None,
-              sweep_window: tuple[int, int | None] = (SWEEP_LENGTH, SWEEP_LAST)) -> dict:
+              sweep_window: tuple[int, int | None] = (SWEEP_LENGTH, SWEEP_LAST),
+              starts: np.ndarray | None = None) -> dict:
     """Trains ``cfg.seeds`` policies at once (vmapped) on the surrogate in ``fml_dir``, keeps
     the one with the best surrogate score (the mean C_D of episodes of ``cfg.episode_steps``
     from the episode starts) and writes ``out_dir``. ``fml_dir`` is one model folder or
@@ -63,6 +64,14 @@ def train_ppo(fml_dir, histories: np.ndarray, cfg: PPOConfig, out_dir, seed: int
 
     ``sweep_window`` (steps, scored last steps) is the episode of the baseline sweep
     (:func:`jaxfml.control.evaluate.pick_baselines`).
+
+    ``starts`` ([P, W, 3], :func:`jaxfml.control.env.start_pool`) makes every training
+    episode restart from a recorded state drawn from it (the CFD runs the model was
+    trained on, controlled ones included) instead of a developed uncontrolled history:
+    short model rollouts branched from real states (Janner et al. 2019, MBPO), so that the
+    policy learns where control takes the flow without running the model far from its
+    data. The seeds are still scored, and the baselines swept, from the developed
+    histories. The pool's size and digest are kept in ``policy.json``.
 
     ``init_policy`` (a policy folder) warm-starts every seed from that policy; its
     networks and observation scaling must be those this model gives (the closed-loop
@@ -95,9 +104,14 @@ def train_ppo(fml_dir, histories: np.ndarray, cfg: PPOConfig, out_dir, seed: int
         cfg = dataclasses.replace(cfg, base_gains=tuple(sweep["lift_pd"]["best"]))
     train, net = make_train(with_memory(env, memory), cfg, shift, scale)
     keys = jax.random.split(jax.random.PRNGKey(seed), cfg.seeds)
+    train_params, starts_info = env_params, {}
+    if starts is not None:
+        starts = np.asarray(starts, np.float32)
+        train_params = env_params._replace(starts=jnp.asarray(starts))
+        starts_info = {"starts": {"windows": int(len(starts)), "digest": digest(starts)}}
     t0 = time.perf_counter()
     result = jax.block_until_ready(
-        jax.jit(jax.vmap(train, in_axes=(0, None, None)))(keys, env_params, params0))
+        jax.jit(jax.vmap(train, in_axes=(0, None, None)))(keys, train_params, params0))
     wall = time.perf_counter() - t0
     policy = make_policy(net, shift, scale, cfg)
     zero = zero_cd(env, env_params, states, cfg.episode_steps)
@@ -119,7 +133,7 @@ def train_ppo(fml_dir, histories: np.ndarray, cfg: PPOConfig, out_dir, seed: int
             "seed": seed, "kept_seed": best,
             "seed_reduction_pct": seed_pct, "wall_s_including_compile": wall,
             "samples": cfg.episodes * EPISODE, "sweep_window": list(sweep_window),
-            **init_info}
+            **starts_info, **init_info}
     atomic_write_json(out / "policy.json", info)
     atomic_save_npz(out / "histories.npz", histories=np.asarray(histories, np.float32))
     curves = np.asarray(result.returns)
@@ -150,14 +164,17 @@ WARM_START_FORM = ("hidden", "log_std_init", "residual", "memory")
 
 def policy_matches(policy_dir, fml_dir, cfg: PPOConfig | None = None,
                    fields: tuple[str, ...] | None = None,
-                   sweep_window: tuple[int, int | None] | None = None) -> bool:
+                   sweep_window: tuple[int, int | None] | None = None,
+                   starts_digest: str | None = None) -> bool:
     """A finished policy in ``policy_dir`` (its surrogate evaluation written) trained on
     the model now in ``fml_dir`` with the settings ``cfg`` asks for (default: the default
     PPOConfig): every field in ``fields`` (default: all) equal, except those
     :func:`train_ppo` resolves itself (``j_ref``, ``j_scale``, ``base_gains``) where
     ``cfg`` leaves them to it; and, given a ``sweep_window``, its baseline sweep (whose
     settings the refinement and the closed loop take) made over that window (a folder
-    from before the window was recorded swept 200 steps scored whole)."""
+    from before the window was recorded swept 200 steps scored whole); and its episodes
+    restarted from the pool of recorded states whose digest is ``starts_digest`` (None:
+    from the developed histories)."""
     policy_dir, cfg = Path(policy_dir), cfg or PPOConfig()
     try:
         info = json.loads((policy_dir / "policy.json").read_text())
@@ -173,6 +190,8 @@ def policy_matches(policy_dir, fml_dir, cfg: PPOConfig | None = None,
     if any(getattr(old, n) != getattr(cfg, n) for n in names if n not in resolved):
         return False
     if sweep_window is not None and _stored_window(info) != list(sweep_window):
+        return False
+    if info.get("starts", {}).get("digest") != starts_digest:
         return False
     model, params, norm, _ = load_surrogate(fml_dir)
     return info.get("fml_digest") == digest(params, norm, model.config.to_dict())
