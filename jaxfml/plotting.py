@@ -49,7 +49,8 @@ def plot_simulation(t, cd, cl, u, cfg, state, path) -> Path:
 
 
 COLORS = {"baseline": "k", "zero": "k", "constant": "tab:olive", "lift_p": "g",
-          "lift_pd": "tab:cyan", "ppo": "b", "mpc": "r", "gain_mpc": "tab:purple"}
+          "lift_pd": "tab:cyan", "ppo": "b", "ppo_residual": "tab:orange", "mpc": "r",
+          "gain_mpc": "tab:purple"}
 """Line colour per run name; other runs cycle through green, magenta, cyan, yellow."""
 
 
@@ -121,4 +122,46 @@ def plot_type2(cases: list, path, window: int = 50) -> Path:
     axes.flat[0].legend(fontsize=8)
     for ax in axes.flat[len(cases):]:
         ax.set_visible(False)
+    return save(fig, path)
+
+
+def plot_predictions(points: list, path, band: float = 3.0) -> Path:
+    """What the surrogate predicts against what the CFD gave, one point per run: the
+    free-running prediction (left) and the one re-anchored on the run's own states
+    (right), each beside the identity and a band of +-``band`` points.
+
+    Args:
+      points: [(controller, Re, CFD reduction %, free-running % or None, re-anchored %
+        or None)].
+    """
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4.6), sharex=True, sharey=True)
+    cfd = np.asarray([p[2] for p in points], float)
+    names = list(dict.fromkeys(p[0] for p in points))
+    several_re = len({p[1] for p in points}) > 1
+    preds = {k: np.asarray([np.nan if p[k] is None else p[k] for p in points], float)
+             for k in (3, 4)}
+    every = np.concatenate([cfd, *preds.values()])
+    lo, hi = float(np.nanmin(every)) - 2.0, float(np.nanmax(every)) + 2.0
+    line = np.array([lo, hi])
+    for ax, k, title in ((axes[0], 3, "free-running"), (axes[1], 4, "re-anchored")):
+        pred = preds[k]
+        ok = np.isfinite(pred)
+        ax.fill_between(line, line - band, line + band, color="0.9",
+                        label=f"within {band:g} points")
+        ax.plot(line, line, color="0.5", lw=0.8)
+        for i, name in enumerate(names):
+            sel = ok & np.asarray([p[0] == name for p in points])
+            ax.plot(cfd[sel], pred[sel], "o", ms=5, color=_color(name, i), label=name)
+            if several_re:
+                for j in np.nonzero(sel)[0]:
+                    ax.annotate(f"{points[j][1]:g}", (cfd[j], pred[j]), fontsize=6,
+                                xytext=(3, 2), textcoords="offset points")
+        ax.set_xlim(lo, hi)
+        ax.set_ylim(lo, hi)
+        inside = np.abs(pred[ok] - cfd[ok]) <= band
+        ax.set_title(f"surrogate {title}: {int(inside.sum())} of {int(ok.sum())} runs "
+                     f"within {band:g} points", fontsize=9)
+        ax.set_xlabel("drag reduction on the CFD (%)")
+    axes[0].set_ylabel("drag reduction the surrogate predicts (%)")
+    axes[1].legend(fontsize=7, loc="upper left")
     return save(fig, path)

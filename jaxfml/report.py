@@ -18,7 +18,7 @@ from jaxfml.closed_loop import load_run
 from jaxfml.control.evaluate import ANCHOR_T
 from jaxfml.errors import RunFileError
 from jaxfml.io import atomic_write_json, atomic_write_text
-from jaxfml.plotting import plot_control_runs, plot_type2, plot_vorticity_grid
+from jaxfml.plotting import plot_control_runs, plot_predictions, plot_type2, plot_vorticity_grid
 
 COLUMNS = ("Re", "cells/D", "start", "run", "mean C_D", "drag reduction", "vs best baseline",
            "surrogate predicted", "surrogate re-anchored", "C_L rms", "mean abs u", "saturated",
@@ -123,7 +123,9 @@ def _row(res: dict, name: str, row: dict, err: dict | None, marg: dict) -> str:
 def write_report(root, title: str = "Closed loop") -> Path:
     """Writes ``root/results.md``, ``root/summary.json``, per Re ``closed_loop.png`` (C_D,
     control, C_L) and ``vorticity.png`` (baseline beside controlled at t_end / 2 and t_end),
-    and ``root/type2.png`` (one C_D panel per Re) when there are several Re. The figures and
+    ``root/type2.png`` (one C_D panel per Re) when there are several Re, and
+    ``root/predictions.png`` (the surrogate's predictions against the CFD) when the runs
+    have re-anchored predictions. The figures and
     summary.json show each Re's earliest start phase (``start_phase`` in the summary); the
     tables every start. The FML error
     column is the run's own surrogate predicting each recorded run (:func:`surrogate_errors`)."""
@@ -144,7 +146,7 @@ def write_report(root, title: str = "Closed loop") -> Path:
              "",
              "| " + " | ".join(COLUMNS) + " |",
              "|" + "---|" * len(COLUMNS)]
-    panels2, summary, by_phase = [], {}, {}
+    panels2, summary, by_phase, points = [], {}, {}, []
     # Figures and summary.json describe each Re's earliest start (the developed state when
     # it was run; cases come sorted by Re, then phase).
     earliest = {}
@@ -161,6 +163,9 @@ def write_report(root, title: str = "Closed loop") -> Path:
             if n != "baseline":
                 by_phase.setdefault((res["re"], n), []).append(
                     (row["drag_reduction_pct"], marg.get(f"{n}_margin_pts")))
+                points.append((n, res["re"], row["drag_reduction_pct"],
+                               res.get("surrogate_reduction_pct", {}).get(n),
+                               res.get("anchored_reduction_pct", {}).get(n)))
         phase = res.get("phase", 0.0)
         if phase != earliest[res["re"]]:
             continue
@@ -187,6 +192,8 @@ def write_report(root, title: str = "Closed loop") -> Path:
                for n, row in res["runs"].items()}, "margins": marg, "start_phase": phase}
     if len(panels2) > 1:
         plot_type2(panels2, root / "type2.png")
+    if any(p[4] is not None for p in points):
+        plot_predictions(points, root / "predictions.png")
     atomic_write_json(root / "summary.json", summary)
     if any(len(v) > 1 for v in by_phase.values()):
         lines += _phase_table(by_phase)

@@ -198,6 +198,7 @@ def test_control_re_anchors_the_surrogate_on_each_runs_own_states(tmp_path):
     assert anchored["lift_p"] != pytest.approx(res["surrogate_reduction_pct"]["lift_p"],
                                                abs=1e-3)
     assert "| surrogate re-anchored |" in (out / "results.md").read_text()
+    assert (out / "predictions.png").stat().st_size > 0
     assert res["anchored_window_t"] == pytest.approx(6.0)
     # Shorter windows re-anchor more often; the stored runs are reused as they are.
     main(["control", "--preset", "tiny", "--model", "fml1", "--controllers", "lift_p,mpc",

@@ -163,7 +163,7 @@ def test_reproduce_runs_type1_and_type2_and_resumes(tiny_run, capsys):
     assert set(type1["runs"]) == {"baseline", "constant", "lift_p", "lift_pd", "ppo",
                                   "ppo_residual", "mpc", "gain_mpc"}  # residual: FML-1 only
     assert set(type1["surrogate_reduction_pct"]) == {"zero", *type1["runs"]} - {"baseline"}
-    assert set(type1["anchored_reduction_pct"]) == set(type1["surrogate_reduction_pct"])
+    assert type1["anchored_reduction_pct"] == {}  # runs of 0.5: no window of history
     type2 = json.loads((tiny_run / "control" / "type2" / "summary.json").read_text())
     assert set(type2) == {"110", "140"} and all(
         set(r) == {"baseline", "constant", "lift_p", "lift_pd", "ppo", "mpc", "gain_mpc",
