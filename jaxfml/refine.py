@@ -51,10 +51,13 @@ from jaxfml.control.baselines import zero_controller
 from jaxfml.control.controllers import NAMES, make_set, ppo_controller
 from jaxfml.control.env import SurrogateParams, initial_state, make_surrogate_env, window_length
 from jaxfml.control.evaluate import (
+    ANCHOR_T,
     SWEEP_LAST,
     SWEEP_LENGTH,
+    anchor_starts,
     batched_episode,
     episode_starts,
+    make_anchored_prediction,
     make_episode,
 )
 from jaxfml.control.ppo import PPOConfig
@@ -393,11 +396,15 @@ def collect(cfg: RefineConfig, data_cfg, setup: Setup, r: int, model, fml_digest
 
 def _references(eval_re, model, params, norm, setup: Setup, data_cfg, cache_dir) -> dict:
     """Per evaluation Re, what every controller's row is measured against: the developed
-    history's start state, the uncontrolled CFD mean C_D and C_L amplitude, and the
-    surrogate's own zero-control mean over the same window."""
+    history's start state, the uncontrolled CFD mean C_D and C_L amplitude, the
+    surrogate's own zero-control mean over the same window, and its zero-control mean
+    re-anchored along the developed history (:func:`_anchored_window`; None when the
+    history is too short)."""
     n_m, n = model.config.n_m, data_cfg.n_step
     zero, zplan = zero_controller()
     zero_ep = jax.jit(make_episode(make_surrogate_env(model), zero, length=n))
+    window, last = _anchored_window(data_cfg)
+    anchored_zero = make_anchored_prediction(make_surrogate_env(model), {}, window)
     out = {}
     for re in eval_re:
         _, hist = developed_state(data_cfg.cfd, float(re), cache_dir=cache_dir,
@@ -411,7 +418,20 @@ def _references(eval_re, model, params, norm, setup: Setup, data_cfg, cache_dir)
             "amp": max(0.5 * float(np.ptp(hist[-min(len(hist), 200):, 1])), 1e-6),
             "cd_surrogate": float(np.asarray(zero_ep(sp, start, None, zplan)[0])
                                   [n // 2:].mean())}
+        starts = anchor_starts(len(hist), last, window)
+        out[float(re)]["cd_anchored"] = (
+            anchored_zero(sp, {"zero": (hist, np.zeros(len(hist), np.float32))},
+                          starts)["zero"]["cd_mean"]
+            if starts.size and starts[0] >= window_length(n_m) - 1 else None)
     return out
+
+
+def _anchored_window(data_cfg) -> tuple[int, int]:
+    """(window, scored samples) of a round's re-anchored predictions: the second half of
+    each T_sim run, in windows of :data:`jaxfml.control.evaluate.ANCHOR_T` (or the whole
+    half when shorter)."""
+    last = data_cfg.n_step - data_cfg.n_step // 2
+    return min(int(round(ANCHOR_T / QOI_DT)), last), last
 
 
 def measure(rec: dict, name: str, model, params, norm, ctrls: dict, refs: dict,
@@ -419,11 +439,16 @@ def measure(rec: dict, name: str, model, params, norm, ctrls: dict, refs: dict,
     """Rows of one controller's noise-free runs in ``rec``: the CFD's drag reduction over
     the second half of the run against the developed uncontrolled mean at that Re, the one
     the round's surrogate predicts from the same start over the same window (against its
-    own zero control), and the surrogate's error along the CFD run; ``refs`` from
-    :func:`_references`."""
+    own zero control), the same re-anchored on the run's own states every
+    :data:`jaxfml.control.evaluate.ANCHOR_T` (against zero control re-anchored along the
+    developed history; None when either is too short to hold a window of history), and
+    the surrogate's error along the CFD run; ``refs`` from :func:`_references`."""
     n_m, n = model.config.n_m, data_cfg.n_step
     ctrl, plan0, cp = ctrls[name]
-    episode = jax.jit(make_episode(make_surrogate_env(model), ctrl, length=n))
+    env = make_surrogate_env(model)
+    episode = jax.jit(make_episode(env, ctrl, length=n))
+    window, last = _anchored_window(data_cfg)
+    anchored = make_anchored_prediction(env, {name: ctrls[name]}, window)
     h, half = int(round(HORIZON / QOI_DT)), n // 2
     rows = []
     for i in np.nonzero(rec["eval"])[0]:
@@ -433,10 +458,19 @@ def measure(rec: dict, name: str, model, params, norm, ctrls: dict, refs: dict,
         v, u = rec["V"][i], rec["u"][i]
         starts = np.arange(max(n_m, n // 4), n - h - 1, int(round(1.0 / QOI_DT)))
         err = windowed_errors(model, params, norm, v, u, h, starts, ref["amp"])
+        # The run's controls as a closed-loop record holds them: each with the sample it
+        # produced (u[j] took v[j] to v[j + 1]).
+        produced = np.concatenate([[0.0], u]).astype(np.float32)
+        a_starts = anchor_starts(n + 1, last, window)
+        anch = None
+        if ref["cd_anchored"] is not None and a_starts[0] >= window_length(n_m) - 1:
+            cd_a = anchored(ref["params"], {name: (v, produced)}, a_starts)[name]["cd_mean"]
+            anch = 100.0 * (1.0 - cd_a / ref["cd_anchored"])
         rows.append({"controller": name, "re": re,
                      "cfd_reduction_pct": 100.0 * (1.0 - float(v[1 + half:, 0].mean())
                                                    / ref["cd_cfd"]),
                      "surrogate_reduction_pct": 100.0 * (1.0 - cd_s / ref["cd_surrogate"]),
+                     "anchored_reduction_pct": anch,
                      "cd_err": err["cd_rel_l2"], "cl_err": err["cl_rms_over_amp"],
                      "u_abs": float(np.abs(u[half:]).mean()),
                      "cfd_wall_s": float(rec["wall_s"])})
@@ -670,14 +704,18 @@ def _write_report(out: Path, cfg: RefineConfig, dirs, rows: list[dict], base: Da
               "horizon": HORIZON, "models": [[str(a), str(b)] for a, b in dirs], "rows": rows}
     atomic_write_json(out / "refine.json", report)
     head = ["round", "controller", "Re", "CFD reduction", "surrogate predicted", "gap",
+            f"re-anchored (T = {ANCHOR_T:g} windows)", "gap",
             f"FML C_D error, T = {HORIZON:g}", f"C_L error / amp, T = {HORIZON:g}",
             "mean abs u", "CFD s (round, controller)"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for w in rows:
+        anch = w.get("anchored_reduction_pct")
+        anch = "- | -" if anch is None else (
+            f"{anch:.1f}% | {anch - w['cfd_reduction_pct']:+.1f} pts")
         lines.append(
             f"| {w['round']} | {w['controller']} | {w['re']:g} | {w['cfd_reduction_pct']:.1f}% "
             f"| {w['surrogate_reduction_pct']:.1f}% | "
-            f"{w['surrogate_reduction_pct'] - w['cfd_reduction_pct']:+.1f} pts | "
+            f"{w['surrogate_reduction_pct'] - w['cfd_reduction_pct']:+.1f} pts | {anch} | "
             f"{100 * w['cd_err']:.2f}% | {100 * w['cl_err']:.1f}% | {w['u_abs']:.2f} | "
             f"{w['cfd_wall_s']:.0f} |")
     atomic_write_text(out / "refine.md", "\n".join(lines) + "\n")

@@ -106,3 +106,44 @@ def test_refine_refuses_an_ensemble_before_reading_anything(tmp_path):
         refine(None, f"{tmp_path / 'a'},{tmp_path / 'b'}", tmp_path / "ppo", RefineConfig(),
                None, out)
     assert not out.exists()
+
+
+def test_a_rounds_rows_re_anchor_the_surrogate_on_the_runs_own_states(surrogate):
+    """On a run the surrogate made itself under the P law, and a developed history it made
+    under zero control, the row's re-anchored prediction is the two records' ratio over
+    the run's second half: the run's controls line up with the samples they produced."""
+    import types
+
+    import jax.numpy as jnp
+
+    from jaxfml.control.baselines import make, zero_controller
+    from jaxfml.control.env import initial_state, make_surrogate_env, window_length
+    from jaxfml.control.evaluate import make_episode
+    from jaxfml.refine import measure
+
+    model, params = surrogate
+    env, n_m = make_surrogate_env(model), model.config.n_m
+    w, n = window_length(n_m), 400
+    hist0 = np.asarray(params.histories[0, :w])
+    lift, plan0 = make("lift_p")
+    gains = jnp.asarray([-0.5, 0.0], jnp.float32)
+
+    def record(ctrl, p0, cp, steps):
+        cd, cl, u = (np.asarray(x) for x in make_episode(env, ctrl, steps)(
+            params, initial_state(jnp.asarray(hist0), n_m), cp, p0))
+        return np.concatenate([hist0, np.stack([cd, cl], -1)]), u
+
+    hist, _ = record(*zero_controller(), None, 300)
+    v_all, u_all = record(lift, plan0, gains, n)
+    v, u = v_all[w - 1:], u_all  # the run: its start state's newest sample, then n steps
+    start = initial_state(jnp.asarray(v_all[:w]), n_m)
+    cd_hist = float(hist[-200:, 0].mean())
+    refs = {300.0: {"params": params, "start": start, "cd_cfd": cd_hist, "amp": 0.7,
+                    "cd_surrogate": cd_hist, "cd_anchored": cd_hist}}
+    rec = {"eval": np.array([True]), "re": np.array([300.0]), "V": v[None], "u": u[None],
+           "wall_s": 1.0}
+    (row,) = measure(rec, "lift_p", model, params.fml_params, params.norm,
+                     {"lift_p": (lift, plan0, gains)}, refs, types.SimpleNamespace(n_step=n))
+    expected = 100.0 * (1.0 - v[n // 2 + 1:, 0].mean() / cd_hist)
+    assert row["anchored_reduction_pct"] == pytest.approx(expected, abs=1e-3)
+    assert row["cfd_reduction_pct"] == pytest.approx(expected, abs=1e-3)
