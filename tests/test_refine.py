@@ -122,6 +122,8 @@ def test_a_rounds_rows_re_anchor_the_surrogate_on_the_runs_own_states(surrogate)
     from jaxfml.refine import measure
 
     model, params = surrogate
+    # Controls scaled up into G's input, so that a control one step out of line shows.
+    params = params._replace(norm=params.norm._replace(u_std=jnp.float32(0.02)))
     env, n_m = make_surrogate_env(model), model.config.n_m
     w, n = window_length(n_m), 400
     hist0 = np.asarray(params.histories[0, :w])
@@ -145,5 +147,5 @@ def test_a_rounds_rows_re_anchor_the_surrogate_on_the_runs_own_states(surrogate)
     (row,) = measure(rec, "lift_p", model, params.fml_params, params.norm,
                      {"lift_p": (lift, plan0, gains)}, refs, types.SimpleNamespace(n_step=n))
     expected = 100.0 * (1.0 - v[n // 2 + 1:, 0].mean() / cd_hist)
-    assert row["anchored_reduction_pct"] == pytest.approx(expected, abs=1e-3)
+    assert row["anchored_reduction_pct"] == pytest.approx(expected, abs=1e-4), row["anchored_reduction_pct"] - expected
     assert row["cfd_reduction_pct"] == pytest.approx(expected, abs=1e-3)
