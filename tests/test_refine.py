@@ -147,5 +147,5 @@ def test_a_rounds_rows_re_anchor_the_surrogate_on_the_runs_own_states(surrogate)
     (row,) = measure(rec, "lift_p", model, params.fml_params, params.norm,
                      {"lift_p": (lift, plan0, gains)}, refs, types.SimpleNamespace(n_step=n))
     expected = 100.0 * (1.0 - v[n // 2 + 1:, 0].mean() / cd_hist)
-    assert row["anchored_reduction_pct"] == pytest.approx(expected, abs=1e-4), row["anchored_reduction_pct"] - expected
+    assert row["anchored_reduction_pct"] == pytest.approx(expected, abs=1e-4)
     assert row["cfd_reduction_pct"] == pytest.approx(expected, abs=1e-3)
