@@ -583,7 +583,12 @@ def _control_state(args, settings: dict | None = None) -> dict:
     from jaxfml.control import baselines
     from jaxfml.control.controllers import make_set
     from jaxfml.control.env import SurrogateParams, make_surrogate_env
-    from jaxfml.control.evaluate import ANCHOR_T, make_anchored_prediction, make_comparison
+    from jaxfml.control.evaluate import (
+        ANCHOR_T,
+        anchor_window,
+        make_anchored_prediction,
+        make_comparison,
+    )
     from jaxfml.control.train_ppo import load_policy, policy_digest
     from jaxfml.fml.checkpoint import load_surrogate
     from jaxfml.io import digest
@@ -635,14 +640,15 @@ def _control_state(args, settings: dict | None = None) -> dict:
     compare = make_comparison(env, controllers, length=int(round(t_end / QOI_DT)),
                               last=int(round(score_window(t_end) / QOI_DT)))
     anchor_t = getattr(args, "anchor_t", None) or ANCHOR_T
-    window = int(round(min(anchor_t, score_window(t_end)) / QOI_DT))
+    window = anchor_window(int(round(score_window(t_end) / QOI_DT)),
+                           int(round(anchor_t / QOI_DT)))
     return {"args": args, "out": out, "n_m": n_m, "fml": (fml_params, norm), "info": info,
             "run_info": run_info, "settings": settings, "controllers": controllers,
             "compare": compare, "t_end": t_end, "predicted": {},
             "anchored": (make_anchored_prediction(env, controllers, window), window)}
 
 
-def _anchored(state: dict, runs: dict) -> dict:
+def _anchored(state: dict, runs: dict) -> tuple[float, dict]:
     """(window in time units, {controller: reduction in percent}): what the surrogate
     predicts re-anchored on each CFD run's own states
     (:func:`jaxfml.control.evaluate.make_anchored_prediction`) over the runs' scored window,
@@ -1285,7 +1291,8 @@ def main(argv=None) -> None:
             p.add_argument("--anchor-t", type=_anchor_time, default=None, metavar="T",
                            help="windows of the re-anchored prediction (the surrogate "
                                 "restarted from each run's own state every T of the scored "
-                                "window; default 10, or the whole window if shorter)")
+                                "window; default 10, or the longest shorter one that tiles "
+                                "the scored window)")
         if name in ("generate", "refine", "control"):
             what = {"generate": "the data chunks", "refine": "each round's CFD runs",
                     "control": "the (Re, start phase) cases"}[name]

@@ -211,7 +211,7 @@ def run_comparison(cfd: CylinderConfig, re: float, controllers: dict, n_m: int, 
                    spin_up: dict | None = None, info: dict | None = None,
                    surrogate: dict | Callable[[], dict] | None = None, phase: float = 0.0,
                    run_info: dict | None = None, set_aside_stale: bool = False,
-                   anchored: Callable[[dict], dict] | None = None) -> dict:
+                   anchored: Callable[[dict], tuple[float, dict]] | None = None) -> dict:
     """The uncontrolled baseline and each controller from the same developed state.
 
     Args:

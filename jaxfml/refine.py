@@ -55,6 +55,7 @@ from jaxfml.control.evaluate import (
     SWEEP_LAST,
     SWEEP_LENGTH,
     anchor_starts,
+    anchor_window,
     batched_episode,
     episode_starts,
     make_anchored_prediction,
@@ -428,10 +429,10 @@ def _references(eval_re, model, params, norm, setup: Setup, data_cfg, cache_dir)
 
 def _anchored_window(data_cfg) -> tuple[int, int]:
     """(window, scored samples) of a round's re-anchored predictions: the second half of
-    each T_sim run, in windows of :data:`jaxfml.control.evaluate.ANCHOR_T` (or the whole
-    half when shorter)."""
+    each T_sim run, in the longest windows up to :data:`jaxfml.control.evaluate.ANCHOR_T`
+    that tile it."""
     last = data_cfg.n_step - data_cfg.n_step // 2
-    return min(int(round(ANCHOR_T / QOI_DT)), last), last
+    return anchor_window(last, int(round(ANCHOR_T / QOI_DT))), last
 
 
 def measure(rec: dict, name: str, model, params, norm, ctrls: dict, refs: dict,

@@ -88,3 +88,20 @@ def test_anchored_prediction_of_the_surrogates_own_runs_is_exact(surrogate):
     assert rows["zero"]["reduction_pct"] == 0.0
     with pytest.raises(ConfigError, match="needs"):
         recorded_state(*records["zero"], n_m, w - 2)
+
+
+def test_anchored_windows_tile_the_scored_window_and_records_hold_a_control_per_sample():
+    import numpy as np
+
+    from jaxfml.control.evaluate import anchor_starts, anchor_window, recorded_state
+    from jaxfml.errors import ConfigError
+
+    assert anchor_window(1000, 100) == 100 and anchor_window(1000, 70) == 50
+    assert anchor_window(750, 100) == 75 and anchor_window(60, 100) == 60
+    starts = anchor_starts(2000, 1000, anchor_window(1000, 70))
+    assert len(starts) == 20 and starts[0] == 999 and starts[-1] + 50 == 1999
+    with pytest.raises(ConfigError, match="do not tile"):
+        anchor_starts(2000, 1000, 70)
+    v = np.zeros((80, 2), np.float32)
+    with pytest.raises(ConfigError, match="one control per sample"):
+        recorded_state(v, np.zeros(79, np.float32), 3, 60)  # a data set's layout

@@ -604,6 +604,12 @@ def test_ppo_restarted_from_recorded_states_is_keyed_by_its_pool(tiny_run, tmp_p
                           starts_digest=info["starts"]["digest"])
     assert not policy_matches(tiny_run / "ppo" / "fml1", fml, cfg, sweep_window=window,
                               starts_digest=info["starts"]["digest"])
+    from jaxfml.control.train_ppo import WARM_START_FORM
+
+    assert policy_matches(out, fml, cfg, WARM_START_FORM)  # a warm start needs the form only
+    with pytest.raises(ConfigError, match="pool of starts"):
+        train_ppo(fml, hist, cfg, tmp_path / "bad", mpc_cfg=None, starts=pool[:, 1:])
+    assert not (tmp_path / "bad").exists()
     common = ["train-ppo", "--preset", "tiny", "--model", "fml1", "--fml-dir", str(fml),
               "--out", str(tmp_path / "x"), "--cache", str(tiny_run / "cache")]
     with pytest.raises(SystemExit, match="needs --starts-data"):

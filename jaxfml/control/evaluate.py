@@ -198,6 +198,9 @@ def recorded_state(v: np.ndarray, u: np.ndarray, n_m: int, end: int) -> EnvState
       ConfigError: ``end`` leaves less than a window of record before it.
     """
     w = window_length(n_m)
+    if len(u) != len(v):
+        raise ConfigError(f"a closed-loop record holds one control per sample (the one that "
+                          f"produced it): got {len(u)} controls for {len(v)} samples")
     if not w - 1 <= end < len(v):
         raise ConfigError(f"a state at sample {end} needs {w} samples of record before it "
                           f"(record of {len(v)})")
@@ -205,9 +208,22 @@ def recorded_state(v: np.ndarray, u: np.ndarray, n_m: int, end: int) -> EnvState
                     jnp.asarray(u[end - n_m + 1:end + 1], jnp.float32), jnp.int32(0))
 
 
+def anchor_window(last: int, longest: int) -> int:
+    """Steps of the re-anchored windows over a scored window of ``last`` samples: the
+    longest up to ``longest`` that tiles it exactly, so that the prediction covers every
+    sample the CFD's figure does."""
+    return max(d for d in range(1, max(1, min(longest, last)) + 1) if last % d == 0)
+
+
 def anchor_starts(n: int, last: int, window: int) -> np.ndarray:
     """Newest-sample indices of the windows that tile the last ``last`` of ``n`` samples:
-    each window of ``window`` steps predicts the samples after its start."""
+    each window of ``window`` steps predicts the samples after its start.
+
+    Raises:
+      ConfigError: ``window`` does not divide ``last`` (:func:`anchor_window` picks one).
+    """
+    if window < 1 or last % window:
+        raise ConfigError(f"windows of {window} steps do not tile {last} scored samples")
     return np.arange(n - last - 1, n - window, window)
 
 
@@ -218,7 +234,9 @@ def make_anchored_prediction(env: Env, controllers: dict, window: int) -> Callab
 
     A long free-running prediction of a Re-blind surrogate forgets the Re it starts from;
     this one re-anchors the surrogate on the states the CFD run actually visited, so the
-    model only has to be right where and for as long as the controller relies on it.
+    model only has to be right where and for as long as the controller relies on it. At
+    each restart the controller's own carried state starts afresh from ``plan0`` (MPC's
+    warm plan, gain_mpc's held law), which the record does not hold.
 
     Args:
       controllers: {name: (controller, plan0, ctrl_params)}, as for :func:`make_comparison`.

@@ -16,7 +16,13 @@ from jaxfml.control import baselines
 from jaxfml.control import mpc as mpc_lib
 from jaxfml.control.controllers import make_set, ppo_controller
 from jaxfml.control.cost import W_LIFT, WINDOW
-from jaxfml.control.env import EPISODE, SurrogateParams, make_surrogate_env, with_memory
+from jaxfml.control.env import (
+    EPISODE,
+    SurrogateParams,
+    make_surrogate_env,
+    window_length,
+    with_memory,
+)
 from jaxfml.control.evaluate import (
     SWEEP_LAST,
     SWEEP_LENGTH,
@@ -29,7 +35,7 @@ from jaxfml.control.evaluate import (
 )
 from jaxfml.control.mpc import MPCConfig
 from jaxfml.control.ppo import ActorCritic, PPOConfig, make_policy, make_train, observation_scaling
-from jaxfml.errors import CheckpointError
+from jaxfml.errors import CheckpointError, ConfigError
 from jaxfml.fml.checkpoint import load_surrogate
 from jaxfml.io import atomic_save_npz, atomic_write_json, digest, read_tagged_json
 
@@ -84,6 +90,7 @@ def train_ppo(fml_dir, histories: np.ndarray, cfg: PPOConfig, out_dir, seed: int
     Raises:
       CheckpointError: ``init_policy`` has other networks, n_M, observation scaling or
         residual form.
+      ConfigError: ``starts`` not [P > 0, W, 3] for this model's window W, or not finite.
     """
     if cfg.j_ref == 0.0 and cfg.j_scale == 1.0:
         j_ref, j_scale = reward_map(histories)
@@ -91,6 +98,13 @@ def train_ppo(fml_dir, histories: np.ndarray, cfg: PPOConfig, out_dir, seed: int
     out = Path(out_dir).absolute()
     model, params, norm, _ = load_surrogate(fml_dir)
     n_m = model.config.n_m
+    if starts is not None:
+        starts = np.asarray(starts, np.float32)
+        want = (window_length(n_m), 3)
+        if starts.ndim != 3 or starts.shape[1:] != want or not len(starts) \
+                or not np.all(np.isfinite(starts)):
+            raise ConfigError(f"a pool of starts must be [P > 0, {want[0]}, 3] and finite "
+                              f"(control.env.start_pool), got {starts.shape}")
     memory = n_m if cfg.memory is None else cfg.memory
     env = make_surrogate_env(model)
     shift, scale = observation_scaling(norm, memory)
@@ -106,7 +120,6 @@ def train_ppo(fml_dir, histories: np.ndarray, cfg: PPOConfig, out_dir, seed: int
     keys = jax.random.split(jax.random.PRNGKey(seed), cfg.seeds)
     train_params, starts_info = env_params, {}
     if starts is not None:
-        starts = np.asarray(starts, np.float32)
         train_params = env_params._replace(starts=jnp.asarray(starts))
         starts_info = {"starts": {"windows": int(len(starts)), "digest": digest(starts)}}
     t0 = time.perf_counter()
@@ -174,7 +187,7 @@ def policy_matches(policy_dir, fml_dir, cfg: PPOConfig | None = None,
     settings the refinement and the closed loop take) made over that window (a folder
     from before the window was recorded swept 200 steps scored whole); and its episodes
     restarted from the pool of recorded states whose digest is ``starts_digest`` (None:
-    from the developed histories)."""
+    from the developed histories; not asked when ``fields`` is, as for a warm start)."""
     policy_dir, cfg = Path(policy_dir), cfg or PPOConfig()
     try:
         info = json.loads((policy_dir / "policy.json").read_text())
@@ -191,7 +204,7 @@ def policy_matches(policy_dir, fml_dir, cfg: PPOConfig | None = None,
         return False
     if sweep_window is not None and _stored_window(info) != list(sweep_window):
         return False
-    if info.get("starts", {}).get("digest") != starts_digest:
+    if fields is None and info.get("starts", {}).get("digest") != starts_digest:
         return False
     model, params, norm, _ = load_surrogate(fml_dir)
     return info.get("fml_digest") == digest(params, norm, model.config.to_dict())
