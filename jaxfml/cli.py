@@ -637,15 +637,14 @@ def _control_state(args, settings: dict | None = None) -> dict:
                            residual_policy=residual, gain_cfg=gain_cfg)
     t_end = presets.closed_loop_t_end(args.preset) if args.t_end is None else args.t_end
     # The surrogate predicts each CFD run like for like: as many steps, the same window.
-    compare = make_comparison(env, controllers, length=int(round(t_end / QOI_DT)),
-                              last=int(round(score_window(t_end) / QOI_DT)))
+    last = int(round(score_window(t_end) / QOI_DT))
+    compare = make_comparison(env, controllers, length=int(round(t_end / QOI_DT)), last=last)
     anchor_t = getattr(args, "anchor_t", None) or ANCHOR_T
-    window = anchor_window(int(round(score_window(t_end) / QOI_DT)),
-                           int(round(anchor_t / QOI_DT)))
+    window = anchor_window(last, int(round(anchor_t / QOI_DT)))
     return {"args": args, "out": out, "n_m": n_m, "fml": (fml_params, norm), "info": info,
             "run_info": run_info, "settings": settings, "controllers": controllers,
             "compare": compare, "t_end": t_end, "predicted": {},
-            "anchored": (make_anchored_prediction(env, controllers, window), window)}
+            "anchored": (make_anchored_prediction(env, controllers, window), window, last)}
 
 
 def _anchored(state: dict, runs: dict) -> tuple[float, dict]:
@@ -657,14 +656,12 @@ def _anchored(state: dict, runs: dict) -> tuple[float, dict]:
     import numpy as np
 
     from jaxfml.cfd.config import QOI_DT
-    from jaxfml.closed_loop import score_window
-    from jaxfml.control.env import SurrogateParams, window_length
+    from jaxfml.control.env import SurrogateParams
     from jaxfml.control.evaluate import anchor_starts
 
-    predict, window = state["anchored"]
-    last = int(round(score_window(state["t_end"]) / QOI_DT))
-    starts = anchor_starts(len(runs["baseline"].cd), last, window)
-    if starts.size == 0 or starts[0] < window_length(state["n_m"]) - 1:
+    predict, window, last = state["anchored"]
+    starts = anchor_starts(len(runs["baseline"].cd), last, window, state["n_m"])
+    if starts.size == 0:
         return window * QOI_DT, {}
     records = {("zero" if n == "baseline" else n): (np.stack([r.cd, r.cl], -1), r.u)
                for n, r in runs.items()}

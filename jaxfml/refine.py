@@ -49,7 +49,13 @@ from jaxfml.control import baselines, gain_mpc
 from jaxfml.control import mpc as mpc_lib
 from jaxfml.control.baselines import zero_controller
 from jaxfml.control.controllers import NAMES, make_set, ppo_controller
-from jaxfml.control.env import SurrogateParams, initial_state, make_surrogate_env, window_length
+from jaxfml.control.env import (
+    SurrogateParams,
+    controls_by_sample,
+    initial_state,
+    make_surrogate_env,
+    window_length,
+)
 from jaxfml.control.evaluate import (
     ANCHOR_T,
     SWEEP_LAST,
@@ -419,11 +425,10 @@ def _references(eval_re, model, params, norm, setup: Setup, data_cfg, cache_dir)
             "amp": max(0.5 * float(np.ptp(hist[-min(len(hist), 200):, 1])), 1e-6),
             "cd_surrogate": float(np.asarray(zero_ep(sp, start, None, zplan)[0])
                                   [n // 2:].mean())}
-        starts = anchor_starts(len(hist), last, window)
+        starts = anchor_starts(len(hist), last, window, n_m)
         out[float(re)]["cd_anchored"] = (
             anchored_zero(sp, {"zero": (hist, np.zeros(len(hist), np.float32))},
-                          starts)["zero"]["cd_mean"]
-            if starts.size and starts[0] >= window_length(n_m) - 1 else None)
+                          starts)["zero"]["cd_mean"] if starts.size else None)
     return out
 
 
@@ -459,13 +464,11 @@ def measure(rec: dict, name: str, model, params, norm, ctrls: dict, refs: dict,
         v, u = rec["V"][i], rec["u"][i]
         starts = np.arange(max(n_m, n // 4), n - h - 1, int(round(1.0 / QOI_DT)))
         err = windowed_errors(model, params, norm, v, u, h, starts, ref["amp"])
-        # The run's controls as a closed-loop record holds them: each with the sample it
-        # produced (u[j] took v[j] to v[j + 1]).
-        produced = np.concatenate([[0.0], u]).astype(np.float32)
-        a_starts = anchor_starts(n + 1, last, window)
+        a_starts = anchor_starts(n + 1, last, window, n_m)
         anch = None
-        if ref["cd_anchored"] is not None and a_starts[0] >= window_length(n_m) - 1:
-            cd_a = anchored(ref["params"], {name: (v, produced)}, a_starts)[name]["cd_mean"]
+        if ref["cd_anchored"] is not None and a_starts.size:
+            cd_a = anchored(ref["params"], {name: (v, controls_by_sample(u))},
+                            a_starts)[name]["cd_mean"]
             anch = 100.0 * (1.0 - cd_a / ref["cd_anchored"])
         rows.append({"controller": name, "re": re,
                      "cfd_reduction_pct": 100.0 * (1.0 - float(v[1 + half:, 0].mean())

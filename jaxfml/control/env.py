@@ -114,6 +114,14 @@ def initial_state(history: jnp.ndarray, n_m: int) -> EnvState:
     return EnvState(history[-w:], jnp.zeros((n_m,), history.dtype), jnp.int32(0))
 
 
+def controls_by_sample(u: np.ndarray) -> np.ndarray:
+    """Controls [..., S] in a data set's layout (u[..., j] takes V[..., j] to V[..., j + 1])
+    as a closed-loop record holds them, [..., S + 1]: the control that produced each
+    sample, 0 before the first."""
+    u = np.asarray(u, np.float32)
+    return np.concatenate([np.zeros_like(u[..., :1]), u], axis=-1)
+
+
 def start_pool(V: np.ndarray, u: np.ndarray, n_m: int, every: int = 10) -> np.ndarray:
     """Recorded states to restart episodes from: windows of trajectories every ``every``
     samples.
@@ -139,8 +147,7 @@ def start_pool(V: np.ndarray, u: np.ndarray, n_m: int, every: int = 10) -> np.nd
                           f"a window of {w}")
     if not (np.all(np.isfinite(V)) and np.all(np.isfinite(u))):
         raise ConfigError("start pool: trajectories contain NaN or inf")
-    produced = np.concatenate([np.zeros_like(u[:, :1]), u], axis=1)  # [N, S + 1]
-    rec = np.concatenate([V, produced[..., None]], axis=-1)
+    rec = np.concatenate([V, controls_by_sample(u)[..., None]], axis=-1)
     ends = np.arange(w - 1, V.shape[1], every)
     return np.concatenate([rec[:, e - w + 1:e + 1] for e in ends]).astype(np.float32)
 

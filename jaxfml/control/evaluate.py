@@ -215,16 +215,22 @@ def anchor_window(last: int, longest: int) -> int:
     return max(d for d in range(1, max(1, min(longest, last)) + 1) if last % d == 0)
 
 
-def anchor_starts(n: int, last: int, window: int) -> np.ndarray:
+def anchor_starts(n: int, last: int, window: int, n_m: int | None = None) -> np.ndarray:
     """Newest-sample indices of the windows that tile the last ``last`` of ``n`` samples:
-    each window of ``window`` steps predicts the samples after its start.
+    each window of ``window`` steps predicts the samples after its start. Given ``n_m``,
+    none when the first start has less than a controller's window of record before it
+    (:func:`recorded_state`), so that the prediction covers the whole scored window or
+    nothing.
 
     Raises:
       ConfigError: ``window`` does not divide ``last`` (:func:`anchor_window` picks one).
     """
     if window < 1 or last % window:
         raise ConfigError(f"windows of {window} steps do not tile {last} scored samples")
-    return np.arange(n - last - 1, n - window, window)
+    starts = np.arange(n - last - 1, n - window, window)
+    if n_m is not None and starts.size and starts[0] < window_length(n_m) - 1:
+        return starts[:0]
+    return starts
 
 
 def make_anchored_prediction(env: Env, controllers: dict, window: int) -> Callable:
